@@ -1,0 +1,186 @@
+"""The ``mentalsim`` console command: one subcommand per job.
+
+Errors a user can cause (a bad scene file, a bad option) print one line naming the problem and
+exit with status 2; they never print a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mentalsim.errors import MentalsimError
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _weights(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 6 comma-separated numbers, got {text!r}"
+        ) from None
+    if len(values) != 6 or any(not v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected 6 non-negative numbers, got {text!r}")
+    return values
+
+
+def _cmd_plan(args) -> int:
+    from mentalsim.cost import DEFAULT_WEIGHTS
+    from mentalsim.noise import Noise
+    from mentalsim.repetitions import plan_repetitions
+    from mentalsim.scene import load_scene
+
+    scene = load_scene(args.scene)
+    result = plan_repetitions(
+        scene,
+        args.repetitions,
+        seed=args.seed,
+        noise=Noise().scaled(args.noise),
+        weights=args.weights or DEFAULT_WEIGHTS,
+        exhaustive=args.exhaustive,
+        processes=args.processes,
+        progress=args.repetitions > 1 and sys.stderr.isatty(),
+    )
+    report = result.to_dict()
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0 if result.sequences else 1
+    _print_plan(report)
+    return 0 if result.sequences else 1
+
+
+def _print_plan(report: dict) -> None:
+    plans = report["plans"]
+    if not report["frequencies"]:
+        print("no feasible removal sequence: every order drops an object out of the workspace,")
+        print("pushes the object to grasp away, or has no plannable grasp")
+        return
+    best = report["frequencies"][0]["sequence"]
+    first = next(p for p in plans if p["sequence"] == best)
+    print("removal sequence: " + " -> ".join(best))
+    print(
+        f"cost: {first['cost']:.3f}  per node: "
+        + ", ".join(f"{c:.3f}" for c in first["node_costs"])
+    )
+    pruned = ", ".join(f"{k} {v}" for k, v in first["pruned"].items() if v)
+    print(
+        f"tree: {first['total_nodes']} nodes, {first['simulated_nodes']} simulated, "
+        f"{100 * first['pruned_fraction']:.0f}% pruned ({pruned or 'none'}), "
+        f"{first['seconds']:.2f} s"
+    )
+    if report["repetitions"] > 1:
+        print(f"first-ranked sequences over {report['repetitions']} repetitions:")
+        for entry in report["frequencies"]:
+            print(f"  {entry['count']:4d}  " + " -> ".join(entry["sequence"]))
+        labels = report["labels"]
+        width = max(len(label) for label in labels)
+        print("preference weights w_ij (row removed before column):")
+        print(" " * (width + 2) + " ".join(f"{label[:7]:>7}" for label in labels))
+        for label, row in zip(labels, report["preference_weights"], strict=True):
+            cells = " ".join("      -" if v is None else f"{v:7.2f}" for v in row)
+            print(f"  {label:<{width}}{cells}")
+
+
+def _cmd_generate(args) -> int:
+    from mentalsim.generation import generate_scenes, write_scenes
+    from mentalsim.scenarios import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    scenes = generate_scenes(
+        scenario,
+        args.scenes,
+        seed=args.seed,
+        variants=args.variants,
+        types=args.types.split(",") if args.types else None,
+        progress=sys.stderr.isatty(),
+    )
+    paths = write_scenes(scenes, Path(args.out))
+    print(f"wrote {len(paths)} scenes ({args.scenes} x {args.variants} variants) to {args.out}")
+    return 0
+
+
+def _cmd_bench_planner(args) -> int:
+    from mentalsim.planner_benchmark import run_benchmark
+
+    report = run_benchmark(scenes_per_scenario=args.scenes, seed=args.seed, progress=not args.json)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for key, value in report.items():
+            if key != "per_scene":
+                print(f"{key}: {value}")
+    return 0
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mentalsim",
+        description="Damage-avoiding manipulation planning by mental simulation.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = commands.add_parser("plan", help="plan the damage-minimising removal order of a scene")
+    p.add_argument("scene", help="scene JSON file")
+    p.add_argument("--repetitions", "-r", type=_positive, default=1, help="noisy plans (R)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected noise")
+    p.add_argument("--noise", type=float, default=1.0, help="noise scale (0 = nominal plan)")
+    p.add_argument("--weights", type=_weights, help="pose weights wx,wy,wz,wroll,wpitch,wyaw")
+    p.add_argument("--exhaustive", action="store_true", help="search without pruning")
+    p.add_argument("--processes", type=_positive, help="parallel processes (default: cores)")
+    p.add_argument("--json", action="store_true", help="print the full result as JSON")
+    p.set_defaults(func=_cmd_plan)
+
+    g = commands.add_parser("generate", help="generate training scenes (Section 2.2)")
+    g.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
+    g.add_argument("--scenes", type=_positive, required=True, help="base scenes")
+    g.add_argument("--variants", type=_positive, default=5, help="noisy variants per scene")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--types", help="comma-separated object types (default: the scenario's set)")
+    g.add_argument("--out", required=True, help="output directory")
+    g.set_defaults(func=_cmd_generate)
+
+    bench = commands.add_parser("bench", help="speed and quality benchmarks")
+    benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
+    planner = benches.add_parser("planner", help="planning speed, pruning and parallel speed-up")
+    planner.add_argument("--scenes", type=_positive, default=6, help="scenes per scenario")
+    planner.add_argument("--seed", type=int, default=0)
+    planner.add_argument("--json", action="store_true")
+    planner.set_defaults(func=_cmd_bench_planner)
+
+    from mentalsim import ranking_benchmark
+
+    ranking = benches.add_parser(
+        "ranking", help="RPC on the label-ranking benchmark data sets (10-fold CV)"
+    )
+    ranking_benchmark.add_arguments(ranking)
+    ranking.set_defaults(func=ranking_benchmark.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except MentalsimError as error:
+        print(f"mentalsim: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mentalsim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,13 @@
+"""Errors a user can cause. Each message names the problem and the field or file involved."""
+
+
+class MentalsimError(Exception):
+    """Base class: the CLI prints these as one line, the services as a 4xx."""
+
+
+class SceneError(MentalsimError, ValueError):
+    """A scene, object or scenario description is invalid."""
+
+
+class RankingInputError(MentalsimError, ValueError):
+    """Features or rankings given to a label ranker are invalid."""

@@ -1,0 +1,286 @@
+"""Damage-avoiding manipulation sequence planning (Section 3.2, Algorithms 2-3, Section 6.1.4).
+
+The search tree holds every removal order of the active objects. Each node removes one object
+from the scene its parent left behind (the parent's final simulated state), and costs the
+maximum weighted swept convex volume of the passive objects (Eq. 3.1). A sequence costs the
+sum of its nodes; the cheapest sequence wins. The tree is traversed depth-first and pruned as
+in Section 6.1.4:
+
+- ``known_subtree``: the same remaining objects at the same poses (within a tolerance) were
+  already searched: their result is reused without simulation;
+- ``cost_exceeded``: the branch cannot beat the best complete sequence. Every simulated node
+  costs at least 1 (an object that does not move costs exactly 1), so a branch is cut as soon
+  as its cost so far plus one per node still to come reaches the best total;
+- ``active_moved``: the active object was pushed away during the approach;
+- ``out_of_workspace``: an object fell out of the workspace;
+- ``planning_failure``: no plannable grasp exists for the active object.
+
+A pruned node is counted with all its descendants in its category; the tree size counts every
+removal with at least one passive object (Eq. 6.1 without the root and the final removals:
+40 nodes for four objects). ``exhaustive=True`` turns the first two off, for checking that
+pruning never changes the optimum.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mentalsim.cost import DEFAULT_WEIGHTS, node_cost
+from mentalsim.errors import SceneError
+from mentalsim.grasping import plan_grasp
+from mentalsim.noise import NOISELESS, Noise
+from mentalsim.scene import Scene
+from mentalsim.simulation import Physics
+
+PRUNE_CATEGORIES = (
+    "known_subtree",
+    "cost_exceeded",
+    "active_moved",
+    "out_of_workspace",
+    "planning_failure",
+)
+SIGNIFICANT_COST = 2.0  # a node costing more moved something significantly (Table 2)
+KNOWN_TRANSLATION = 0.001  # metres: poses this close make a known subtree
+KNOWN_ROTATION = 0.01  # radians
+
+
+def tree_size(n_active: int, extra_passive: bool = False) -> int:
+    """Number of removal nodes with at least one passive object (40 for 4 objects)."""
+    if n_active == 0:
+        return 0
+    below = tree_size(n_active - 1, extra_passive)
+    if n_active == 1:
+        return 1 if extra_passive else 0
+    return n_active * (1 + below)
+
+
+@dataclass
+class PlanResult:
+    """The outcome of planning one scene (one repetition)."""
+
+    sequence: list[str] | None  # removal order, first removed first; None if none is feasible
+    cost: float  # summed node costs of the sequence
+    node_costs: list[float]
+    second_sequence: list[str] | None  # the cheapest other complete sequence found
+    second_cost: float
+    second_node_costs: list[float]
+    total_nodes: int
+    simulated_nodes: int
+    significant_nodes: int  # simulated nodes with cost > SIGNIFICANT_COST
+    pruned: dict[str, int]
+    seconds: float
+    physics_seconds: float
+    final_poses: dict[str, list[float]] = field(default_factory=dict)  # extra passive objects
+
+    @property
+    def pruned_nodes(self) -> int:
+        return sum(self.pruned.values())
+
+    @property
+    def pruned_fraction(self) -> float:
+        return self.pruned_nodes / self.total_nodes if self.total_nodes else 0.0
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        for key in ("cost", "second_cost"):
+            if not math.isfinite(out[key]):
+                out[key] = None
+        out["pruned_fraction"] = self.pruned_fraction
+        return out
+
+
+@dataclass
+class _Subtree:
+    cost: float  # best completion cost below a state (inf: none feasible)
+    order: tuple[str, ...]
+    node_costs: tuple[float, ...]
+    bound: float  # lower bound on completions cut by cost pruning (inf: nothing cut)
+    final_poses: dict[str, np.ndarray]
+
+    @property
+    def exact(self) -> bool:
+        return self.cost <= self.bound
+
+
+class _Search:
+    def __init__(self, physics, scene, active, *, rng, noise, weights, exhaustive):
+        self.physics, self.scene, self.rng, self.noise = physics, scene, rng, noise
+        self.weights, self.exhaustive = weights, exhaustive
+        self.extra = [i for i in scene.ids if i not in active]
+        self.pruned = dict.fromkeys(PRUNE_CATEGORIES, 0)
+        self.simulated = self.significant = 0
+        self.best = (math.inf, (), ())
+        self.second = (math.inf, (), ())
+        self.cache: dict[frozenset, list[tuple[dict[str, np.ndarray], _Subtree]]] = {}
+
+    def offer(self, total: float, order: tuple, costs: tuple) -> None:
+        if total < self.best[0]:
+            self.best, self.second = (total, order, costs), self.best
+        elif total < self.second[0] and order != self.best[1]:
+            self.second = (total, order, costs)
+
+    def _lookup(self, remaining, poses):
+        for known, result in self.cache.get(frozenset(remaining), ()):
+            if all(_same_pose(poses[i], known[i]) for i in poses):
+                return result
+        return None
+
+    def expand(self, state, remaining, acc, prefix, costs) -> _Subtree:
+        """Search below ``state`` (objects ``remaining`` still to remove, ``acc`` spent)."""
+        physics = self.physics
+        in_scene = list(remaining) + self.extra
+        if len(remaining) == 0 or (len(remaining) == 1 and not self.extra):
+            self.offer(acc, prefix + tuple(remaining), costs)
+            physics.restore(state)
+            return _Subtree(0.0, tuple(remaining), (), math.inf, physics.poses(self.extra))
+        physics.restore(state)
+        poses = physics.poses(in_scene)
+        size = tree_size(len(remaining), bool(self.extra))
+        if not self.exhaustive:
+            known = self._lookup(remaining, poses)
+            if known is not None and known.exact:
+                self.pruned["known_subtree"] += size
+                if math.isfinite(known.cost):
+                    self.offer(acc + known.cost, prefix + known.order, costs + known.node_costs)
+                return known
+        min_rest = (
+            len(remaining) - 1 if self.extra else len(remaining) - 2
+        )  # nodes below, >= 1 each
+        best = _Subtree(math.inf, (), (), math.inf, {})
+        below = tree_size(len(remaining) - 1, bool(self.extra))
+        order = list(remaining)
+        if self.noise.shuffle:
+            self.rng.shuffle(order)
+        for active in order:
+            rest = tuple(r for r in remaining if r != active)
+            if not self.exhaustive and acc + 1 + min_rest >= self.best[0]:
+                self.pruned["cost_exceeded"] += 1 + below
+                best.bound = min(best.bound, 1 + min_rest)
+                continue
+            physics.restore(state)
+            pose = physics.pose(active)
+            shape = self.scene.object(active).type.shape
+            grasp = plan_grasp(shape, pose[:3], pose[3:], self.scene.scenario, self.rng, self.noise)
+            if grasp is None:
+                self.pruned["planning_failure"] += 1 + below
+                continue
+            passive = [i for i in in_scene if i != active]
+            removal = physics.remove(active, grasp, passive)
+            if removal.active_moved:
+                self.pruned["active_moved"] += 1 + below
+                continue
+            if removal.out_of_workspace:
+                self.pruned["out_of_workspace"] += 1 + below
+                continue
+            cost = node_cost(
+                {p: (physics.model_points(p), removal.trajectories[p]) for p in passive},
+                weights=self.weights,
+            ).cost
+            self.simulated += 1
+            self.significant += cost > SIGNIFICANT_COST
+            if not self.exhaustive and acc + cost + min_rest >= self.best[0]:
+                self.pruned["cost_exceeded"] += below
+                best.bound = min(best.bound, cost + min_rest)
+                continue
+            child = physics.save()
+            sub = self.expand(child, rest, acc + cost, prefix + (active,), costs + (cost,))
+            physics.discard(child)
+            if cost + sub.cost < best.cost:
+                best.cost = cost + sub.cost
+                best.order = (active,) + sub.order
+                best.node_costs = (cost,) + sub.node_costs
+                best.final_poses = sub.final_poses
+            best.bound = min(best.bound, cost + sub.bound)
+        self.cache.setdefault(frozenset(remaining), []).append((poses, best))
+        return best
+
+
+def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
+    if np.linalg.norm(a[:3] - b[:3]) > KNOWN_TRANSLATION:
+        return False
+    return abs(float(a[3:] @ b[3:])) >= math.cos(KNOWN_ROTATION / 2)
+
+
+def perturbed(scene: Scene, rng: np.random.Generator, noise: Noise) -> tuple[Scene, dict]:
+    """The scene as one noisy perception sees it, and each object's noisy friction."""
+    if noise.position == 0 and noise.rotation == 0 and noise.friction == 0:
+        return scene, {}
+    objects, friction = [], {}
+    for o in scene.objects:
+        position = np.asarray(o.position) + rng.normal(0.0, noise.position, 3)
+        turn = Rotation.from_rotvec(rng.normal(0.0, noise.rotation, 3))
+        orientation = (turn * Rotation.from_quat(o.orientation)).as_quat()
+        objects.append(o.with_pose(position, orientation))
+        friction[o.id] = o.type.friction * float(np.exp(rng.normal(0.0, noise.friction)))
+    return Scene(scene.scenario, tuple(objects)), friction
+
+
+def plan(
+    scene: Scene,
+    *,
+    rng: np.random.Generator | None = None,
+    noise: Noise = NOISELESS,
+    weights=DEFAULT_WEIGHTS,
+    exhaustive: bool = False,
+    active: list[str] | None = None,
+) -> PlanResult:
+    """Plan the cheapest removal sequence of a scene by mental simulation (Algorithm 3).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene as perceived (validated; interpenetration is checked here).
+    rng : numpy.random.Generator, optional
+        Source of all injected noise; ``default_rng(0)`` if omitted.
+    noise : Noise
+        Injected perception, grasp, friction and planner noise (``NOISELESS``: nominal plan).
+    weights : sequence of 6 floats
+        Pose weights of Eq. 3.2 (Eq. 3.3 by default).
+    exhaustive : bool
+        Search the whole tree without explicit pruning (for checking).
+    active : list of str, optional
+        The objects to remove (a cluster, Section 6.1.3); the others stay in the scene as
+        passive objects throughout. All objects by default.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    active = scene.ids if active is None else [i for i in scene.ids if i in set(active)]
+    start = time.perf_counter()
+    with Physics(scene) as physics:
+        noisy, friction = perturbed(scene, rng, noise)
+        physics.reset(noisy, friction)
+        physics.settle(scene.ids)
+        for object_id in scene.ids:
+            if not physics.in_workspace(object_id):
+                raise SceneError(
+                    f"object {object_id!r} is not stable: it leaves the workspace when the "
+                    "scene settles"
+                )
+        search = _Search(
+            physics, scene, active, rng=rng, noise=noise, weights=weights, exhaustive=exhaustive
+        )
+        root = physics.save()
+        result = search.expand(root, tuple(active), 0.0, (), ())
+        physics.discard(root)
+        physics_seconds = physics.timer.seconds
+    best_cost, best_order, best_costs = search.best
+    second_cost, second_order, second_costs = search.second
+    return PlanResult(
+        sequence=list(best_order) if math.isfinite(best_cost) else None,
+        cost=best_cost,
+        node_costs=list(best_costs),
+        second_sequence=list(second_order) if math.isfinite(second_cost) else None,
+        second_cost=second_cost,
+        second_node_costs=list(second_costs),
+        total_nodes=tree_size(len(active), bool(search.extra)),
+        simulated_nodes=search.simulated,
+        significant_nodes=search.significant,
+        pruned=search.pruned,
+        seconds=time.perf_counter() - start,
+        physics_seconds=physics_seconds,
+        final_poses={k: v.tolist() for k, v in result.final_poses.items()},
+    )

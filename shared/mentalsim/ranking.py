@@ -1,0 +1,493 @@
+"""Label ranking by pairwise comparison (RPC): the learned manipulation strategy (Section 4.1,
+Section 4.5, Eq. 4.2-4.5).
+
+One ridge-regularised logistic regression per label pair (i, j), i < j, estimates the
+confidence ``C_ij = P(label i before label j | x)`` (the paper's base classifier, its
+references 45 and 52). The votes ``C_ij`` are summed per label (Eq. 4.2, optionally weighted by
+preference weights, Eq. 4.3-4.5) and the labels are ranked by their sums.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import minimize
+from scipy.special import expit
+from sklearn.base import BaseEstimator
+from sklearn.exceptions import ConvergenceWarning
+from threadpoolctl import threadpool_limits
+
+from mentalsim.errors import RankingInputError
+from mentalsim.metrics import check_ranks, kendall_tau, preference_weights, ranks_to_order
+
+FORMAT = "mentalsim.rpc_ranker"
+FORMAT_VERSION = 1
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+_PARAMETER_CHECKS = {
+    "C": (lambda v: _is_number(v) and 0 < v < math.inf, "a positive finite number"),
+    "voting": (lambda v: isinstance(v, str) and v in ("soft", "binary"), "'soft' or 'binary'"),
+    "preference_weights": (
+        lambda v: v is None or not isinstance(v, str) or v == "training",
+        "None, 'training' or an array of shape (n_labels, n_labels)",
+    ),
+    "tol": (lambda v: _is_number(v) and 0 < v < math.inf, "a positive finite number"),
+    "max_iter": (
+        lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1,
+        "an integer >= 1",
+    ),
+}
+
+
+class RPCRanker(BaseEstimator):
+    """Label ranking by pairwise comparison with ridge logistic base classifiers.
+
+    Each base classifier minimises scikit-learn's ``LogisticRegression(C=C)`` objective
+    ``C * sum_s sample_weight_s * log_loss_s + ||coef||^2 / 2`` (intercept not penalised) on
+    standardised features. All pairs are solved at once by L-BFGS on identical rows merged
+    into one row with their summed weight and the weighted fraction of "i before j": the same
+    objective, so repeated scenes with different rankings (R planning repetitions) make the
+    classifier estimate the preference probability. A pair whose outcome never varies in the
+    training data predicts that outcome with probability exactly 1.
+
+    Parameters
+    ----------
+    C : float, default=1.0
+        Inverse ridge (L2) strength of every base classifier, as in scikit-learn.
+    voting : {"soft", "binary"}, default="soft"
+        ``C_ij`` in the vote (Eq. 4.2): the confidence in [0, 1], or 1 if it exceeds 0.5 and
+        0 otherwise.
+    preference_weights : None, "training" or array-like of shape (n_labels, n_labels), \
+default=None
+        Preference weights ``w_ij`` of Eq. 4.3-4.5. With weights a label earns
+        ``v_ij = w_ij * C_ij`` from pair (i, j) if ``C_ij > 0.5`` and nothing otherwise;
+        "training" uses ``preference_weights_``.
+    tol : float, default=1e-6
+        L-BFGS stops when every gradient component of the (weight-normalised) objective is
+        below ``tol``.
+    max_iter : int, default=1000
+        Maximum number of L-BFGS iterations.
+
+    Attributes
+    ----------
+    n_features_in_ : int
+        Number of features seen in ``fit``.
+    feature_names_in_ : list of str or None
+        The ``feature_names`` given to ``fit``.
+    label_names_ : list of str
+        The ``label_names`` given to ``fit``, else ``"0", "1", ...``.
+    mean_, scale_ : ndarray of shape (n_features,)
+        Weighted mean and standard deviation of the training features (scale 1 for a
+        constant feature); the classifiers see ``(X - mean_) / scale_``.
+    coef_ : ndarray of shape (n_pairs, n_features)
+        Coefficients on the standardised features, one row per pair (i, j), i < j, in the
+        order of ``numpy.triu_indices(n_labels, 1)``.
+    intercept_ : ndarray of shape (n_pairs,)
+        Intercepts; ``+inf`` (``-inf``) for a pair where label i always (never) came first.
+    preference_weights_ : ndarray of shape (n_labels, n_labels)
+        Eq. 4.5 on the training rankings: weighted fraction of samples ranking i before j.
+    n_iter_ : int
+        L-BFGS iterations of the last fit.
+
+    Notes
+    -----
+    Ties between vote sums are broken deterministically: the lower label index comes first.
+    ``voting``, ``preference_weights`` only affect prediction and may be changed on a fitted
+    model with ``set_params``.
+    """
+
+    def __init__(
+        self,
+        *,
+        C: float = 1.0,
+        voting: str = "soft",
+        preference_weights: str | ArrayLike | None = None,
+        tol: float = 1e-6,
+        max_iter: int = 1000,
+    ) -> None:
+        self.C = C
+        self.voting = voting
+        self.preference_weights = preference_weights
+        self.tol = tol
+        self.max_iter = max_iter
+
+    def fit(
+        self,
+        X: ArrayLike,
+        Y: ArrayLike,
+        sample_weight: ArrayLike | None = None,
+        *,
+        label_names: Sequence[str] | None = None,
+        feature_names: Sequence[str] | None = None,
+    ) -> RPCRanker:
+        """Fit one logistic regression per label pair.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Scene features.
+        Y : array-like of shape (n_samples, n_labels)
+            Rankings: ``Y[s, j]`` is the position of label j in sample s, 1 = first; every
+            row a permutation of 1..n_labels.
+        sample_weight : array-like of shape (n_samples,), default=None
+            Non-negative weight per sample; samples of weight 0 are ignored.
+        label_names : sequence of str of length n_labels, default=None
+        feature_names : sequence of str of length n_features, default=None
+
+        Returns
+        -------
+        self : RPCRanker
+        """
+        self._check_params()
+        X = _check_features(X)
+        Y = check_ranks(Y, name="Y")
+        if Y.ndim != 2 or len(Y) != len(X):
+            raise RankingInputError(
+                f"Y must have shape ({len(X)}, n_labels) to match X, got shape {Y.shape}"
+            )
+        n_labels = Y.shape[1]
+        weight = _check_sample_weight(sample_weight, len(X))
+        self.label_names_ = _check_names(label_names, n_labels, "label_names") or [
+            str(label) for label in range(n_labels)
+        ]
+        self.feature_names_in_ = _check_names(feature_names, X.shape[1], "feature_names")
+        self.n_features_in_ = X.shape[1]
+
+        kept = weight > 0
+        X, Y, weight = X[kept], Y[kept], weight[kept]
+        first, second = np.triu_indices(n_labels, k=1)
+        before = Y[:, first] < Y[:, second]
+        rows, group = _unique_rows(X)
+        row_weight = np.bincount(group, weights=weight)
+        fraction = (
+            np.column_stack([np.bincount(group, weights=weight * column) for column in before.T])
+            / row_weight[:, None]
+        )
+        self.mean_, self.scale_ = _standardisation(rows, row_weight)
+
+        always, never = before.all(axis=0), ~before.any(axis=0)
+        varies = ~(always | never)
+        self.coef_ = np.zeros((len(first), X.shape[1]))
+        self.intercept_ = np.where(always, np.inf, np.where(never, -np.inf, 0.0))
+        self.n_iter_ = 0
+        if varies.any():
+            coef, intercept, self.n_iter_ = _fit_logistic(
+                (rows - self.mean_) / self.scale_,
+                row_weight,
+                fraction[:, varies],
+                C=float(self.C),
+                tol=float(self.tol),
+                max_iter=int(self.max_iter),
+            )
+            self.coef_[varies], self.intercept_[varies] = coef, intercept
+        self.preference_weights_ = preference_weights(
+            ranks_to_order(Y), n_labels, sample_weight=weight
+        )
+        self._vote_weights()
+        return self
+
+    def predict_proba_pairs(self, X: ArrayLike) -> np.ndarray:
+        """Pairwise confidences of the base classifiers.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+
+        Returns
+        -------
+        P : ndarray of shape (n_samples, n_labels, n_labels)
+            ``P[s, i, j]`` = P(label i before label j), ``P[s, j, i] = 1 - P[s, i, j]``;
+            the diagonal is 0.
+        """
+        X = self._check_predict_features(X)
+        p = expit(((X - self.mean_) / self.scale_) @ self.coef_.T + self.intercept_)
+        n_labels = len(self.label_names_)
+        first, second = np.triu_indices(n_labels, k=1)
+        P = np.zeros((len(X), n_labels, n_labels))
+        P[:, first, second] = p
+        P[:, second, first] = 1.0 - p
+        return P
+
+    def predict(self, X: ArrayLike) -> np.ndarray:
+        """Rank the labels by their vote sums (Eq. 4.2-4.4), ties to the lower label index.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+
+        Returns
+        -------
+        Y : ndarray of int64 of shape (n_samples, n_labels)
+            Rankings, ``Y[s, j]`` the position of label j, 1 = first.
+        """
+        P = self.predict_proba_pairs(X)
+        votes = (P > 0.5).astype(float) if self.voting == "binary" else P
+        w = self._vote_weights()
+        if w is not None:
+            votes = np.where(votes > 0.5, w * votes, 0.0)
+        order = np.argsort(-votes.sum(axis=2), axis=1, kind="stable")
+        return np.argsort(order, axis=1) + 1
+
+    def score(self, X: ArrayLike, Y: ArrayLike) -> float:
+        """Mean Kendall's tau (Eq. 4.7) between ``predict(X)`` and the rankings ``Y``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+        Y : array-like of shape (n_samples, n_labels)
+
+        Returns
+        -------
+        tau : float
+        """
+        return float(np.mean(kendall_tau(self.predict(X), Y)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
+        self._check_fitted()
+        params = self.get_params()
+        if params["preference_weights"] is not None and params["preference_weights"] != "training":
+            params["preference_weights"] = np.asarray(params["preference_weights"]).tolist()
+        params["C"], params["tol"] = float(params["C"]), float(params["tol"])
+        params["max_iter"] = int(params["max_iter"])
+        pairs = []
+        for (i, j), coef, intercept in zip(
+            zip(*np.triu_indices(len(self.label_names_), k=1), strict=True),
+            self.coef_,
+            self.intercept_,
+            strict=True,
+        ):
+            pair: dict[str, Any] = {"labels": [int(i), int(j)]}
+            if np.isfinite(intercept):
+                pair.update(coef=coef.tolist(), intercept=float(intercept))
+            else:
+                pair["constant"] = 1.0 if intercept > 0 else 0.0
+            pairs.append(pair)
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "params": params,
+            "label_names": list(self.label_names_),
+            "feature_names": self.feature_names_in_,
+            "mean": self.mean_.tolist(),
+            "scale": self.scale_.tolist(),
+            "preference_weights": self.preference_weights_.tolist(),
+            "n_iter": int(self.n_iter_),
+            "pairs": pairs,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RPCRanker:
+        """Rebuild a fitted model from :meth:`to_dict` data; it predicts exactly the same."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise RankingInputError(f"not an RPCRanker model: 'format' must be {FORMAT!r}")
+        if data.get("format_version") != FORMAT_VERSION:
+            raise RankingInputError(
+                f"RPCRanker model format_version {data.get('format_version')!r} is not "
+                f"supported (this version reads {FORMAT_VERSION})"
+            )
+        try:
+            model = cls(**data["params"])
+            model._check_params()
+            model.label_names_ = [str(name) for name in data["label_names"]]
+            names = data["feature_names"]
+            model.feature_names_in_ = None if names is None else [str(name) for name in names]
+            model.mean_ = np.array(data["mean"], dtype=float)
+            model.scale_ = np.array(data["scale"], dtype=float)
+            model.n_features_in_ = len(model.mean_)
+            model.preference_weights_ = np.array(data["preference_weights"], dtype=float)
+            model.n_iter_ = int(data["n_iter"])
+            n_labels = len(model.label_names_)
+            pairs = data["pairs"]
+            expected = [list(pair) for pair in zip(*np.triu_indices(n_labels, k=1), strict=True)]
+            if [pair["labels"] for pair in pairs] != expected:
+                raise ValueError(f"'pairs' must list the label pairs {expected} in order")
+            model.coef_ = np.zeros((len(pairs), model.n_features_in_))
+            model.intercept_ = np.empty(len(pairs))
+            for k, pair in enumerate(pairs):
+                if "constant" in pair:
+                    if pair["constant"] not in (0, 1):
+                        raise ValueError(f"pair {pair['labels']}: 'constant' must be 0 or 1")
+                    model.intercept_[k] = np.inf if pair["constant"] else -np.inf
+                else:
+                    model.coef_[k] = pair["coef"]
+                    model.intercept_[k] = pair["intercept"]
+            shapes_match = (
+                model.scale_.shape == model.mean_.shape
+                and model.preference_weights_.shape == (n_labels, n_labels)
+                and (names is None or len(names) == model.n_features_in_)
+            )
+            if not shapes_match:
+                raise ValueError("array sizes do not match the numbers of labels and features")
+            model._vote_weights()
+        except RankingInputError as error:
+            raise RankingInputError(f"invalid RPCRanker model: {error}") from None
+        except (KeyError, TypeError, ValueError) as error:
+            raise RankingInputError(f"invalid RPCRanker model: {error!r}") from None
+        return model
+
+    def save(self, path: str | Path) -> None:
+        """Write the fitted model to ``path`` as JSON (no pickle)."""
+        Path(path).write_text(json.dumps(self.to_dict(), allow_nan=False) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> RPCRanker:
+        """Read a model written by :meth:`save`."""
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise RankingInputError(f"cannot read RPCRanker model {path}: {error}") from None
+        try:
+            return cls.from_dict(data)
+        except RankingInputError as error:
+            raise RankingInputError(f"{path}: {error}") from None
+
+    def _check_params(self) -> None:
+        for name, (valid, expected) in _PARAMETER_CHECKS.items():
+            value = getattr(self, name)
+            if not valid(value):
+                raise RankingInputError(
+                    f"RPCRanker parameter {name} must be {expected}, got {value!r}"
+                )
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "coef_"):
+            raise RankingInputError("this RPCRanker is not fitted yet: call fit(X, Y) first")
+
+    def _check_predict_features(self, X: ArrayLike) -> np.ndarray:
+        self._check_fitted()
+        X = _check_features(X)
+        if X.shape[1] != self.n_features_in_:
+            raise RankingInputError(
+                f"X has {X.shape[1]} features, but this RPCRanker was fitted with "
+                f"{self.n_features_in_}"
+            )
+        return X
+
+    def _vote_weights(self) -> np.ndarray | None:
+        """The w_ij of Eq. 4.4 for the current ``preference_weights`` parameter, or None."""
+        self._check_params()
+        if self.preference_weights is None:
+            return None
+        if isinstance(self.preference_weights, str):
+            return self.preference_weights_
+        n_labels = len(self.label_names_)
+        w = np.asarray(self.preference_weights, dtype=float)
+        if w.shape != (n_labels, n_labels) or not ((w >= 0) & (w <= 1)).all():
+            raise RankingInputError(
+                f"preference_weights must be an array of shape ({n_labels}, {n_labels}) with "
+                f"values in [0, 1], got shape {w.shape}"
+            )
+        return w
+
+
+def _check_features(X: ArrayLike) -> np.ndarray:
+    try:
+        X = np.asarray(X, dtype=float)
+    except (TypeError, ValueError):
+        raise RankingInputError("X must be a rectangular array of numbers") from None
+    if X.ndim != 2 or X.shape[0] == 0 or X.shape[1] == 0:
+        raise RankingInputError(
+            f"X must have shape (n_samples, n_features) with both >= 1, got shape {X.shape}"
+        )
+    if not np.isfinite(X).all():
+        raise RankingInputError("X contains NaN or infinity")
+    return X
+
+
+def _check_sample_weight(sample_weight: ArrayLike | None, n_samples: int) -> np.ndarray:
+    if sample_weight is None:
+        return np.ones(n_samples)
+    weight = np.asarray(sample_weight, dtype=float)
+    if weight.shape != (n_samples,):
+        raise RankingInputError(
+            f"sample_weight must have shape ({n_samples},), got shape {weight.shape}"
+        )
+    if not np.isfinite(weight).all() or (weight < 0).any() or weight.sum() <= 0:
+        raise RankingInputError("sample_weight must be finite, non-negative, with a positive sum")
+    return weight
+
+
+def _check_names(names: Sequence[str] | None, count: int, what: str) -> list[str] | None:
+    if names is None:
+        return None
+    names = [str(name) for name in names]
+    if len(names) != count:
+        raise RankingInputError(f"{what} must hold {count} names, got {len(names)}")
+    return names
+
+
+def _unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows (in order of first appearance) and each row's index among them."""
+    X = np.ascontiguousarray(X)
+    index: dict[bytes, int] = {}
+    group = np.fromiter(
+        (index.setdefault(row.tobytes(), len(index)) for row in X), dtype=np.intp, count=len(X)
+    )
+    first = np.unique(group, return_index=True)[1]
+    return X[first], group
+
+
+def _standardisation(rows: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean and standard deviation per column; a constant column gets its value and 1."""
+    constant = (rows == rows[0]).all(axis=0)
+    mean = np.where(constant, rows[0], weight @ rows / weight.sum())
+    std = np.sqrt(weight @ (rows - mean) ** 2 / weight.sum())
+    return mean, np.where(constant, 1.0, std)
+
+
+def _fit_logistic(
+    X: np.ndarray, weight: np.ndarray, target: np.ndarray, *, C: float, tol: float, max_iter: int
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Ridge logistic regression for every column of ``target`` at once.
+
+    Minimises ``sum_k [C sum_u weight_u CE(target_uk, sigmoid(X_u coef_k + b_k)) +
+    ||coef_k||^2 / 2]`` divided by ``C sum(weight)``, with CE the cross-entropy against the
+    fraction ``target_uk`` in [0, 1]. The problems are independent; one L-BFGS run over all of
+    them shares the passes over ``X``.
+    """
+    n_features, n_pairs = X.shape[1], target.shape[1]
+    share = weight / weight.sum()
+    ridge = 1.0 / (C * weight.sum())
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        params = theta.reshape(n_pairs, n_features + 1)
+        coef, intercept = params[:, :n_features], params[:, n_features]
+        z = X @ coef.T + intercept
+        residual = (expit(z) - target) * share[:, None]
+        gradient = np.empty_like(params)
+        gradient[:, :n_features] = (X.T @ residual).T + ridge * coef
+        gradient[:, n_features] = residual.sum(axis=0)
+        loss = share @ (np.logaddexp(0.0, z) - target * z)
+        return loss.sum() + 0.5 * ridge * np.vdot(coef, coef), gradient.ravel()
+
+    # One BLAS thread: L-BFGS-B's many small BLAS calls are slower threaded (measured, see
+    # docs/ranking.md), and the skinny products over X gain little from a second one.
+    with threadpool_limits(limits=1, user_api="blas"):
+        result = minimize(
+            objective,
+            np.zeros(n_pairs * (n_features + 1)),
+            jac=True,
+            method="L-BFGS-B",
+            options={"maxiter": max_iter, "gtol": tol, "ftol": 64 * np.finfo(float).eps},
+        )
+    if result.nit >= max_iter:
+        warnings.warn(
+            f"RPCRanker: L-BFGS did not converge in max_iter={max_iter} iterations",
+            ConvergenceWarning,
+            stacklevel=3,
+        )
+    params = result.x.reshape(n_pairs, n_features + 1)
+    return params[:, :n_features], params[:, n_features], int(result.nit)

@@ -1,0 +1,204 @@
+"""Scenarios (Section 2.1): the workspace, its static geometry and the robot that works in it.
+
+Frames as in the published worlds (``../shared/notes/reference-facts.md``): the robot stands in
+front of the workspace looking along +x, z is up, y points to the robot's left.
+
+- ``logistics``: a container, inner space x 2.1..3.94, y -1.065..1.065, z 0.16..2.56, walls and
+  floor 0.16 m thick, open at its front (x = 2.1).
+- ``supermarket``: a shelf whose open front is at x = 1.205, 0.59 m deep; the working level is
+  the gap between board 2 (top z = 0.6325) and board 3 (underside z = 1.2875). The PR2 works
+  right-handed: its gripper starts to the robot's right (-y) and its reach is centred on the right
+  shoulder, so objects on the left are harder to plan for (Section 4.4, Fig. 9).
+
+A user scenario is a JSON file with the same fields as :class:`Scenario`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mentalsim.errors import SceneError
+
+
+@dataclass(frozen=True)
+class StaticBox:
+    """An immovable box of the environment (wall, floor, shelf board)."""
+
+    centre: tuple[float, float, float]
+    half_extents: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Workspace, environment and robot of one application scenario."""
+
+    name: str
+    workspace_lo: tuple[float, float, float]  # inner space where objects must stay, metres
+    workspace_hi: tuple[float, float, float]
+    statics: tuple[StaticBox, ...]
+    gripper_start: tuple[float, float, float]  # where every approach starts
+    access: tuple[float, float, float]  # preferred outward normal of a grasp face
+    shoulder: tuple[float, float, float]  # centre of the arm's reachable sphere
+    reach: float  # radius of the reachable sphere, metres
+    spawn_lo: tuple[float, float, float]  # where training scene clusters are centred
+    spawn_hi: tuple[float, float, float]
+    object_set: tuple[str, ...]  # the object types of the published scenes
+    static_friction: float = 100.0  # reference facts: 100 on container floor / shelf
+    max_objects: int = 12
+    description: str = ""
+
+    @property
+    def floor_z(self) -> float:
+        return self.workspace_lo[2]
+
+    @property
+    def front_x(self) -> float:
+        """x of the open front through which objects are extracted towards the robot."""
+        return self.workspace_lo[0]
+
+    def contains(self, point: np.ndarray, tolerance: float = 0.0) -> bool:
+        """Whether a point lies inside the workspace, grown by ``tolerance`` metres."""
+        lo = np.asarray(self.workspace_lo) - tolerance
+        hi = np.asarray(self.workspace_hi) + tolerance
+        return bool(np.all(point >= lo) and np.all(point <= hi))
+
+
+_WALL = 0.16  # container walls and floor, metres
+
+
+def _container() -> Scenario:
+    x0, x1, y1, z0, z1 = 2.1, 3.94, 1.065, 0.16, 2.56
+    cx, hx = (x0 + x1) / 2, (x1 - x0) / 2
+    half_w = _WALL / 2
+    statics = (
+        StaticBox((cx, 0.0, z0 - half_w), (hx, y1 + _WALL, half_w)),  # floor
+        StaticBox((cx, 0.0, z1 + half_w), (hx, y1 + _WALL, half_w)),  # roof
+        StaticBox((cx, y1 + half_w, (z0 + z1) / 2), (hx, half_w, (z1 - z0) / 2)),  # left wall
+        StaticBox((cx, -y1 - half_w, (z0 + z1) / 2), (hx, half_w, (z1 - z0) / 2)),  # right
+        StaticBox((x1 + half_w, 0.0, (z0 + z1) / 2), (half_w, y1 + _WALL, (z1 - z0) / 2)),  # back
+        StaticBox((0.0, 0.0, -0.05), (10.0, 10.0, 0.05)),  # ground in front of the container
+    )
+    return Scenario(
+        name="logistics",
+        workspace_lo=(x0, -y1, z0),
+        workspace_hi=(x1, y1, z1),
+        statics=statics,
+        gripper_start=(1.85, 0.0, 0.75),
+        access=(-0.894, 0.0, 0.447),  # front faces first, top faces next
+        shoulder=(1.5, 0.0, 1.0),
+        reach=2.6,
+        spawn_lo=(2.41, -0.51, 0.16),
+        spawn_hi=(3.64, 0.51, 0.9),
+        object_set=("dhl_box", "dhl_box", "detergent_bottle", "barrel"),
+        description="container unloading (RobLog), unloading robot in front of the opening",
+    )
+
+
+def _shelf() -> Scenario:
+    x0, x1, y1 = 1.205, 1.795, 0.64
+    board = 0.035
+    boards = (0.615, 1.305, 1.785)  # board centres (boards 2, 3, 4)
+    statics = tuple(
+        StaticBox(((x0 + x1) / 2, 0.0, z), ((x1 - x0) / 2, y1, board / 2)) for z in boards
+    ) + (
+        StaticBox((x1 + 0.04, 0.0, 0.9), (0.04, y1, 0.9)),  # back panel 1.28 x 0.08 x 1.8
+        StaticBox((0.0, 0.0, -0.05), (10.0, 10.0, 0.05)),  # shop floor
+    )
+    return Scenario(
+        name="supermarket",
+        workspace_lo=(x0, -y1, 0.6325),
+        workspace_hi=(x1, y1, 1.2875),
+        statics=statics,
+        gripper_start=(0.95, -0.45, 0.85),  # right gripper, to the robot's right
+        access=(-0.958, 0.0, 0.287),
+        shoulder=(0.75, -0.19, 1.0),  # PR2 right shoulder
+        reach=1.05,
+        spawn_lo=(1.30, -0.45, 0.6325),
+        spawn_hi=(1.68, 0.10, 0.85),
+        object_set=("cornflakes_box", "salt_box", "can", "tomato_sauce_box"),
+        description="shelf replenishment, right-handed PR2 working on board 2",
+    )
+
+
+BUILTIN_SCENARIOS: dict[str, Scenario] = {s.name: s for s in (_container(), _shelf())}
+
+
+def _triple(data: dict[str, Any], key: str, where: str) -> tuple[float, float, float]:
+    value = data.get(key)
+    if (
+        not isinstance(value, list)
+        or len(value) != 3
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        or not np.all(np.isfinite(value))
+    ):
+        raise SceneError(f"{where}.{key} must be a list of 3 finite numbers, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def scenario_from_dict(data: Any, where: str = "scenario") -> Scenario:
+    """Build a user scenario from its JSON form (the fields of :class:`Scenario`)."""
+    if not isinstance(data, dict):
+        raise SceneError(f"{where} must be a JSON object")
+    name = data.get("name")
+    if not isinstance(name, str) or not name:
+        raise SceneError(f"{where}.name must be a non-empty string")
+    statics = []
+    for i, box in enumerate(data.get("statics", [])):
+        if not isinstance(box, dict):
+            raise SceneError(f"{where}.statics[{i}] must be an object")
+        statics.append(
+            StaticBox(
+                _triple(box, "centre", f"{where}.statics[{i}]"),
+                _triple(box, "half_extents", f"{where}.statics[{i}]"),
+            )
+        )
+    fields = {k: _triple(data, k, where) for k in ("workspace_lo", "workspace_hi", "gripper_start")}
+    if not np.all(np.array(fields["workspace_hi"]) > np.array(fields["workspace_lo"])):
+        raise SceneError(f"{where}: workspace_hi must exceed workspace_lo on every axis")
+    access = np.array(_triple(data, "access", where) if "access" in data else (-1.0, 0.0, 0.0))
+    if np.linalg.norm(access) < 1e-9:
+        raise SceneError(f"{where}.access must be a non-zero vector")
+    reach = data.get("reach", 2.0)
+    if not isinstance(reach, int | float) or not 0 < reach < 100:
+        raise SceneError(f"{where}.reach must be a positive number of metres, got {reach!r}")
+    object_set = data.get("object_set", [])
+    if not isinstance(object_set, list) or not all(isinstance(t, str) for t in object_set):
+        raise SceneError(f"{where}.object_set must be a list of type names")
+    return Scenario(
+        name=name,
+        statics=tuple(statics),
+        access=tuple((access / np.linalg.norm(access)).tolist()),
+        shoulder=_triple(data, "shoulder", where)
+        if "shoulder" in data
+        else fields["gripper_start"],
+        reach=float(reach),
+        spawn_lo=_triple(data, "spawn_lo", where) if "spawn_lo" in data else fields["workspace_lo"],
+        spawn_hi=_triple(data, "spawn_hi", where) if "spawn_hi" in data else fields["workspace_hi"],
+        object_set=tuple(object_set),
+        description=str(data.get("description", "")),
+        **fields,
+    )
+
+
+def load_scenario(name_or_path: str, base_dir: Path | None = None) -> Scenario:
+    """A built-in scenario by name, or a user scenario from a JSON file."""
+    if name_or_path in BUILTIN_SCENARIOS:
+        return BUILTIN_SCENARIOS[name_or_path]
+    if not name_or_path.endswith(".json"):
+        known = ", ".join(sorted(BUILTIN_SCENARIOS))
+        raise SceneError(
+            f"unknown scenario {name_or_path!r}: use one of {known} or a scenario .json file"
+        )
+    path = Path(name_or_path) if base_dir is None else base_dir / name_or_path
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as error:
+        raise SceneError(f"scenario file {str(path)!r} not found") from error
+    except json.JSONDecodeError as error:
+        raise SceneError(f"scenario file {str(path)!r} is not valid JSON: {error}") from error
+    return scenario_from_dict(data, where=path.name)

@@ -1,0 +1,495 @@
+"""The physics of mental simulation (Algorithm 3, lines 3-9), one pybullet client per object.
+
+:class:`Physics` owns a DIRECT-mode pybullet client with the scenario's static geometry, the
+scene's objects and a gripper body, and answers the planner's questions by name: settle the
+scene, save and restore a state, remove an object and report what happened to the others.
+
+A removal (:meth:`Physics.remove`) moves the gripper from its start pose to the pre-grasp pose
+and on to the grasp point, ignoring the other movable objects in its path (they are not
+obstacles: physics decides what happens to them), grasps, lifts and extracts the object out of
+the workspace towards the robot, releases it, and lets the scene settle. Every passive object's
+pose is recorded at every step. Free-space stretches of a motion, where the swept bounding box
+touches nothing, are skipped by teleporting: they cannot change the outcome.
+
+Determinism: ``deterministicOverlappingPairs`` makes a restored state simulate exactly as the
+first time, whatever ran in between (``../shared/notes/pybullet-facts.md``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mentalsim.errors import SceneError
+from mentalsim.grasping import Grasp
+from mentalsim.scene import Scene, SceneObject
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence what pybullet's C code prints on import and connect: stdout may carry JSON."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+with _quiet_stdout():
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
+
+TIMESTEP = 1.0 / 240.0  # seconds
+GRAVITY = -9.8  # m/s², as in the original worlds
+PENETRATION_TOLERANCE = 0.005  # metres two bodies of a given scene may overlap
+OUT_OF_WORKSPACE_TOLERANCE = 0.02  # metres an object's centre may leave the workspace
+
+_GRIPPER_HALF = (0.15, 0.04, 0.04)  # metres: palm and wrist link, long axis = approach axis
+_GRIPPER_MASS = 2.0  # kg
+_GRIPPER_FORCE = 2000.0  # N, the arm does not stop for a parcel in its way
+_GRASP_GAP = 0.003  # metres left between gripper and face at the grasp
+_TRANSFER_SPEED = 1.0  # m/s from the start pose to the pre-grasp pose
+_APPROACH_SPEED = 0.3  # m/s over the last APPROACH_OFFSET
+_EXTRACT_SPEED = 0.6  # m/s
+_LIFT = 0.03  # metres the object is lifted before it is pulled out
+_EXIT_MARGIN = 0.35  # metres beyond the open front where the object is released
+_CLEARANCE = 0.02  # metres: a bounding box this far from every other is in free space
+_SKIP_RESOLUTION = 0.01  # metres between samples of a free-space test along a path
+_RELEASE_CHECK = 6  # steps between tests whether the extracted object is clear
+_MOVED_TRANSLATION = 0.02  # metres: the active object moved during the approach
+_MOVED_ROTATION = 0.2  # radians
+_REST_LINEAR = 0.005  # m/s below which an object is at rest
+_REST_ANGULAR = 0.05  # rad/s
+_REST_CHECK = 8  # steps between rest tests
+_MAX_SETTLE = 1.5  # seconds of settling after a removal
+_MAX_INITIAL_SETTLE = 3.0  # seconds of settling of a new scene
+_PARKING_Z = -10.0  # metres: removed objects rest on a platform far below the workspace
+_PARKING_SPACING = 2.0  # metres between parked objects
+
+
+@dataclass
+class Removal:
+    """What happened when one object was removed."""
+
+    active: str
+    trajectories: dict[str, np.ndarray]  # passive id -> poses (m, 7), row 0 = before the removal
+    active_moved: bool  # the active object was pushed during the approach (Section 6.2.3)
+    out_of_workspace: list[str]  # passive objects that left the workspace
+    steps: int = 0
+
+
+@dataclass
+class PhysicsTimer:
+    """Wall time spent inside ``stepSimulation``, to report the physics share of planning."""
+
+    seconds: float = 0.0
+    steps: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def _pose(position, orientation) -> np.ndarray:
+    return np.concatenate([np.asarray(position, float), np.asarray(orientation, float)])
+
+
+def _quaternion_aligning_x(direction: np.ndarray) -> np.ndarray:
+    """Orientation whose local x axis points along ``direction`` (local z kept near world up)."""
+    x = direction / np.linalg.norm(direction)
+    up = np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    y = np.cross(up, x)
+    y /= np.linalg.norm(y)
+    z = np.cross(x, y)
+    return Rotation.from_matrix(np.column_stack([x, y, z])).as_quat()
+
+
+def _boxes_overlap(lo_a, hi_a, lo_b, hi_b, margin: float) -> bool:
+    return bool(np.all(lo_a - margin <= hi_b) and np.all(lo_b - margin <= hi_a))
+
+
+class Physics:
+    """A scene in its own pybullet client.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scenario and the objects at their poses.
+    friction : dict of str to float, optional
+        Per-object friction coefficients replacing the catalogue's (repetition noise).
+    validate : bool
+        Refuse a scene whose bodies interpenetrate by more than ``PENETRATION_TOLERANCE``.
+    """
+
+    def __init__(
+        self, scene: Scene, *, friction: dict[str, float] | None = None, validate: bool = True
+    ):
+        self.scene = scene
+        self.scenario = scene.scenario
+        self.timer = PhysicsTimer()
+        with _quiet_stdout():
+            self._client = BulletClient(connection_mode=pybullet.DIRECT)
+        client = self._client
+        cid = client._client
+        # hot-path calls bound once: BulletClient's per-call attribute lookup costs ~1 µs
+        self._step_simulation = partial(pybullet.stepSimulation, physicsClientId=cid)
+        self._get_pose = partial(pybullet.getBasePositionAndOrientation, physicsClientId=cid)
+        self._get_velocity = partial(pybullet.getBaseVelocity, physicsClientId=cid)
+        self._change_constraint = partial(pybullet.changeConstraint, physicsClientId=cid)
+        client.setTimeStep(TIMESTEP)
+        client.setGravity(0, 0, GRAVITY)
+        client.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        self._statics = [self._static_box(b.centre, b.half_extents) for b in self.scenario.statics]
+        self._statics.append(self._static_box((-40.0, 0.0, _PARKING_Z - 0.05), (35.0, 35.0, 0.05)))
+        self.bodies: dict[str, int] = {}
+        self._points: dict[str, np.ndarray] = {}
+        for obj in scene.objects:
+            self.bodies[obj.id] = self._object_body(obj, (friction or {}).get(obj.id))
+            self._points[obj.id] = obj.type.shape.model_points()
+        self._parking = {
+            obj.id: np.array([-10.0 - _PARKING_SPACING * i, 0.0, _PARKING_Z])
+            for i, obj in enumerate(scene.objects)
+        }
+        self._gripper = self._gripper_body()
+        self._gripper_constraint = client.createConstraint(
+            self._gripper,
+            -1,
+            -1,
+            -1,
+            pybullet.JOINT_FIXED,
+            [0, 0, 0],
+            [0, 0, 0],
+            self.scenario.gripper_start,
+        )
+        client.changeConstraint(self._gripper_constraint, maxForce=_GRIPPER_FORCE)
+        for body in self._statics:
+            client.setCollisionFilterPair(self._gripper, body, -1, -1, 0)
+        if validate:
+            self._check_interpenetration()
+
+    # -- construction -------------------------------------------------------------------------
+
+    def _static_box(self, centre, half_extents) -> int:
+        shape = self._client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half_extents)
+        body = self._client.createMultiBody(0, shape, -1, centre)
+        self._client.changeDynamics(body, -1, lateralFriction=self.scenario.static_friction)
+        return body
+
+    def _object_body(self, obj: SceneObject, friction: float | None) -> int:
+        client, shape = self._client, obj.type.shape
+        if shape.kind == "box":
+            collision = client.createCollisionShape(
+                pybullet.GEOM_BOX, halfExtents=[s / 2 for s in shape.size]
+            )
+        elif shape.kind == "cylinder":
+            collision = client.createCollisionShape(
+                pybullet.GEOM_CYLINDER, radius=shape.radius, height=shape.height
+            )
+        else:
+            collision = client.createCollisionShape(
+                pybullet.GEOM_MESH, vertices=[list(v) for v in shape.vertices]
+            )
+        body = client.createMultiBody(obj.type.mass, collision, -1, obj.position, obj.orientation)
+        client.changeDynamics(
+            body,
+            -1,
+            lateralFriction=obj.type.friction if friction is None else friction,
+            linearDamping=obj.type.damping,
+            angularDamping=obj.type.damping,
+        )
+        return body
+
+    def _gripper_body(self) -> int:
+        client = self._client
+        collision = client.createCollisionShape(
+            pybullet.GEOM_BOX,
+            halfExtents=_GRIPPER_HALF,
+            collisionFramePosition=[-_GRIPPER_HALF[0], 0, 0],  # body origin = tool tip
+        )
+        return client.createMultiBody(_GRIPPER_MASS, collision, -1, self.scenario.gripper_start)
+
+    def _check_interpenetration(self) -> None:
+        client = self._client
+        client.performCollisionDetection()
+        ids = {body: object_id for object_id, body in self.bodies.items()}
+        for object_id, body in self.bodies.items():
+            for contact in client.getContactPoints(bodyA=body):
+                other, depth = contact[2], contact[8]
+                if depth >= -PENETRATION_TOLERANCE or other == self._gripper:
+                    continue
+                if other in ids and ids[other] <= object_id:
+                    continue
+                what = f"object {ids[other]!r}" if other in ids else "the static environment"
+                raise SceneError(
+                    f"object {object_id!r} interpenetrates {what} by {-depth * 1000:.1f} mm "
+                    f"(tolerance {PENETRATION_TOLERANCE * 1000:.0f} mm)"
+                )
+
+    def close(self) -> None:
+        """Disconnect the client."""
+        if self._client is not None:
+            self._client.disconnect()
+            self._client = None
+
+    def __enter__(self) -> Physics:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- state --------------------------------------------------------------------------------
+
+    def save(self) -> int:
+        """Save the full dynamic state; returns a handle for :meth:`restore`."""
+        return self._client.saveState()
+
+    def restore(self, state: int) -> None:
+        self._client.restoreState(stateId=state)
+
+    def discard(self, state: int) -> None:
+        self._client.removeState(state)
+
+    def reset(self, scene: Scene, friction: dict[str, float] | None = None) -> None:
+        """Place the objects at the poses of ``scene`` (same ids), at rest, with new friction."""
+        for obj in scene.objects:
+            self.place(obj.id, obj.position, obj.orientation)
+            if friction and obj.id in friction:
+                self._client.changeDynamics(
+                    self.bodies[obj.id], -1, lateralFriction=friction[obj.id]
+                )
+
+    def place(self, object_id: str, position, orientation) -> None:
+        """Put one object at a pose, at rest."""
+        body = self.bodies[object_id]
+        self._client.resetBasePositionAndOrientation(body, list(position), list(orientation))
+        self._client.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0])
+
+    def park(self, object_id: str) -> None:
+        """Take an object out of the scene: it rests on a platform far below the workspace."""
+        half_height = self.scene.object(object_id).type.shape.extents.max() / 2
+        self.place(object_id, self._parking[object_id] + [0, 0, half_height + 0.01], [0, 0, 0, 1])
+
+    def penetration(self, object_id: str) -> float:
+        """Deepest overlap (metres, 0 if none) of an object with any other body but the gripper."""
+        body = self.bodies[object_id]
+        others = [b for b in (*self._statics, *self.bodies.values()) if b != body]
+        deepest = 0.0
+        for other in others:
+            for contact in self._client.getClosestPoints(body, other, 0.0):
+                deepest = max(deepest, -contact[8])
+        return deepest
+
+    def pose(self, object_id: str) -> np.ndarray:
+        """Pose of an object as (x, y, z, qx, qy, qz, qw)."""
+        return _pose(*self._client.getBasePositionAndOrientation(self.bodies[object_id]))
+
+    def poses(self, object_ids) -> dict[str, np.ndarray]:
+        return {i: self.pose(i) for i in object_ids}
+
+    def model_points(self, object_id: str) -> np.ndarray:
+        return self._points[object_id]
+
+    def in_workspace(self, object_id: str) -> bool:
+        return self.scenario.contains(self.pose(object_id)[:3], OUT_OF_WORKSPACE_TOLERANCE)
+
+    # -- stepping -----------------------------------------------------------------------------
+
+    def _step(self) -> None:
+        start = time.perf_counter()
+        self._step_simulation()
+        self.timer.seconds += time.perf_counter() - start
+        self.timer.steps += 1
+
+    def at_rest(self, object_ids, linear=_REST_LINEAR, angular=_REST_ANGULAR) -> bool:
+        """Whether every listed object moves slower than ``linear`` m/s and ``angular`` rad/s."""
+        for object_id in object_ids:
+            v, w = self._get_velocity(self.bodies[object_id])
+            if np.linalg.norm(v) > linear or np.linalg.norm(w) > angular:
+                return False
+        return True
+
+    def settle(
+        self,
+        object_ids,
+        max_seconds: float = _MAX_INITIAL_SETTLE,
+        record=None,
+        *,
+        linear: float = _REST_LINEAR,
+        angular: float = _REST_ANGULAR,
+    ) -> int:
+        """Step until the objects are at rest (or ``max_seconds``); returns the steps taken."""
+        object_ids = list(object_ids)
+        steps = 0
+        for steps in range(1, int(max_seconds / TIMESTEP) + 1):
+            self._step()
+            if record is not None:
+                record()
+            if steps % _REST_CHECK == 0 and self.at_rest(object_ids, linear, angular):
+                break
+        return steps
+
+    # -- removal ------------------------------------------------------------------------------
+
+    def _set_gripper(self, position, orientation) -> None:
+        self._client.resetBasePositionAndOrientation(self._gripper, position, orientation)
+        self._client.resetBaseVelocity(self._gripper, [0, 0, 0], [0, 0, 0])
+        self._drive_gripper(position, orientation)
+
+    def _drive_gripper(self, position, orientation) -> None:
+        self._change_constraint(
+            self._gripper_constraint,
+            jointChildPivot=list(position),
+            jointChildFrameOrientation=list(orientation),
+            maxForce=_GRIPPER_FORCE,
+        )
+
+    def _aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self._client.getAABB(body)
+        return np.asarray(lo), np.asarray(hi)
+
+    def _first_blocked(self, start, end, half, others) -> float:
+        """Fraction of the segment start->end that a box of half-size ``half`` travels freely."""
+        boxes = [self._aabb(self.bodies[o]) for o in others]
+        length = float(np.linalg.norm(end - start))
+        samples = max(2, int(length / _SKIP_RESOLUTION) + 1)
+        for k, t in enumerate(np.linspace(0.0, 1.0, samples)):
+            centre = start + t * (end - start)
+            if any(
+                _boxes_overlap(centre - half, centre + half, lo, hi, _CLEARANCE) for lo, hi in boxes
+            ):
+                return max(0.0, (k - 1) / (samples - 1))
+        return 1.0
+
+    def _move_gripper(self, end, orientation, speed, record, others=None, until=None) -> int:
+        """Drive the gripper in a straight line to ``end``.
+
+        With ``others`` (the empty gripper's approach), the stretch where the gripper's bounding
+        box stays clear of those objects is teleported. ``until`` is tested every few steps and
+        ends the motion early when it returns true.
+        """
+        start = np.asarray(self._client.getBasePositionAndOrientation(self._gripper)[0])
+        end = np.asarray(end, float)
+        if others is not None:
+            matrix = Rotation.from_quat(orientation).as_matrix()
+            half = np.abs(matrix) @ np.asarray(_GRIPPER_HALF)  # world AABB of the gripper box
+            offset = matrix @ np.array([-_GRIPPER_HALF[0], 0.0, 0.0])
+            free = self._first_blocked(start + offset, end + offset, half, others)
+            if free > 0:
+                start = start + free * (end - start)
+                self._set_gripper(start, orientation)
+        distance = float(np.linalg.norm(end - start))
+        steps = int(np.ceil(distance / (speed * TIMESTEP)))
+        for k in range(1, steps + 1):
+            self._drive_gripper(start + (end - start) * (k / steps), orientation)
+            self._step()
+            record()
+            if until is not None and k % _RELEASE_CHECK == 0 and until():
+                return k
+        return steps
+
+    def remove(self, active: str, grasp: Grasp, passive: list[str]) -> Removal:
+        """Remove ``active`` with ``grasp``; ``passive``: the other objects still in the scene."""
+        client = self._client
+        get_pose = self._get_pose
+        bodies = [(self.bodies[p], []) for p in passive]
+        trajectories = dict(zip(passive, (poses for _, poses in bodies), strict=True))
+
+        def record() -> None:
+            for body, poses in bodies:
+                poses.append(get_pose(body))
+
+        record()
+
+        steps_before = self.timer.steps
+        active_body = self.bodies[active]
+        for object_id, body in self.bodies.items():
+            client.setCollisionFilterPair(self._gripper, body, -1, -1, int(object_id != active))
+        orientation = _quaternion_aligning_x(-grasp.normal)
+        self._set_gripper(self.scenario.gripper_start, orientation)
+        before = self.pose(active)
+
+        # approach T1: start -> pre-grasp -> grasp point
+        self._move_gripper(grasp.pregrasp, orientation, _TRANSFER_SPEED, record, passive)
+        tip = grasp.point + _GRASP_GAP * grasp.normal
+        self._move_gripper(tip, orientation, _APPROACH_SPEED, record, passive)
+        after = self.pose(active)
+        rotation = (
+            Rotation.from_quat(after[3:]) * Rotation.from_quat(before[3:]).inv()
+        ).magnitude()
+        if (
+            np.linalg.norm(after[:3] - before[:3]) > _MOVED_TRANSLATION
+            or rotation > _MOVED_ROTATION
+        ):
+            return Removal(
+                active, self._stack(trajectories), True, [], self.timer.steps - steps_before
+            )
+
+        # grasp and extract T2: lift, then pull out through the open front towards the robot
+        gripper_pose = client.getBasePositionAndOrientation(self._gripper)
+        inverse = client.invertTransform(*gripper_pose)
+        relative = client.multiplyTransforms(*inverse, after[:3], after[3:])
+        grasp_constraint = client.createConstraint(
+            self._gripper,
+            -1,
+            active_body,
+            -1,
+            pybullet.JOINT_FIXED,
+            [0, 0, 0],
+            relative[0],
+            [0, 0, 0],
+            relative[1],
+            [0, 0, 0, 1],
+        )
+        client.changeConstraint(grasp_constraint, maxForce=_GRIPPER_FORCE)
+        tip = np.asarray(gripper_pose[0])
+        lifted = tip + np.array([0.0, 0.0, _LIFT])
+        self._move_gripper(lifted, orientation, _EXTRACT_SPEED, record)
+        exit_point = lifted.copy()
+        exit_point[0] = min(lifted[0], self.scenario.front_x) - _EXIT_MARGIN
+        self._move_gripper(
+            exit_point,
+            orientation,
+            _EXTRACT_SPEED,
+            record,
+            until=lambda: self._extraction_clear(active_body, passive, exit_point[0]),
+        )
+
+        # release: the object leaves the scene; the gripper returns to its start
+        client.removeConstraint(grasp_constraint)
+        self.park(active)
+        self._set_gripper(self.scenario.gripper_start, orientation)
+        for body, _ in bodies:
+            client.changeDynamics(body, -1, activationState=pybullet.ACTIVATION_STATE_WAKE_UP)
+        self.settle(passive, _MAX_SETTLE, record)
+        out = [p for p in passive if not self.in_workspace(p)]
+        return Removal(
+            active, self._stack(trajectories), False, out, self.timer.steps - steps_before
+        )
+
+    def _extraction_clear(self, active_body: int, passive: list[str], exit_x: float) -> bool:
+        """Whether the rest of the extraction path touches nothing: then it can be skipped."""
+        lo_a, hi_a = self._aabb(active_body)
+        lo_g, hi_g = self._aabb(self._gripper)
+        lo, hi = np.minimum(lo_a, lo_g), np.maximum(hi_a, hi_g)
+        lo[0] = exit_x
+        for p in passive:
+            lo_p, hi_p = self._aabb(self.bodies[p])
+            if _boxes_overlap(lo, hi, lo_p, hi_p, _CLEARANCE):
+                return False
+        return True
+
+    @staticmethod
+    def _stack(trajectories: dict[str, list[tuple]]) -> dict[str, np.ndarray]:
+        """Recorded (position, orientation) tuples as pose arrays of shape (m, 7)."""
+        return {
+            k: np.array([(*position, *orientation) for position, orientation in v])
+            for k, v in trajectories.items()
+        }

@@ -1,0 +1,86 @@
+"""Training scene generation (Section 2.2) and scenes with more than four objects (6.1.3)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from conftest import make_scene
+from mentalsim.clustering import clusters, plan_scene
+from mentalsim.generation import generate_scenes, write_scenes
+from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.scene import check_in_workspace, load_scene
+from mentalsim.simulation import Physics
+
+
+def test_generated_scenes_are_identical_for_the_same_seed():
+    a = generate_scenes(BUILTIN_SCENARIOS["supermarket"], 2, seed=5, variants=2)
+    b = generate_scenes(BUILTIN_SCENARIOS["supermarket"], 2, seed=5, variants=2)
+    assert [[s.to_dict() for s in g] for g in a] == [[s.to_dict() for s in g] for g in b]
+
+
+def test_generated_scenes_rest_inside_the_workspace_with_the_published_object_set():
+    for name in ("logistics", "supermarket"):
+        scenario = BUILTIN_SCENARIOS[name]
+        for group in generate_scenes(scenario, 2, seed=2, variants=3):
+            assert len(group) == 3
+            for scene in group:
+                assert sorted(o.type.name for o in scene.objects) == sorted(scenario.object_set)
+                for o in scene.objects:
+                    check_in_workspace(scenario, o)
+                with Physics(scene) as physics:  # no interpenetration beyond the tolerance
+                    physics.settle(scene.ids, 0.5)
+                    moved = [
+                        np.linalg.norm(physics.pose(o.id)[:3] - np.asarray(o.position))
+                        for o in scene.objects
+                    ]
+                assert max(moved) < 0.01  # settled scenes stay put
+
+
+def test_variants_of_a_scene_differ_but_stay_close():
+    (group,) = generate_scenes(BUILTIN_SCENARIOS["logistics"], 1, seed=3, variants=3)
+    base, variant = group[0], group[1]
+    shifts = [
+        np.linalg.norm(np.subtract(o.position[:2], variant.object(o.id).position[:2]))
+        for o in base.objects
+    ]
+    assert max(shifts) > 0
+    assert np.median(shifts) < 0.05
+
+
+def test_written_scenes_load_back(tmp_path):
+    scenes = generate_scenes(BUILTIN_SCENARIOS["supermarket"], 1, seed=0, variants=2)
+    paths = write_scenes(scenes, tmp_path)
+    assert [p.name for p in paths] == ["scene_000_v0.json", "scene_000_v1.json"]
+    loaded = load_scene(paths[1])
+    assert loaded.to_dict() == json.loads(paths[1].read_text())
+
+
+def _eight_objects():
+    return make_scene(
+        "logistics",
+        ("a1", "dhl_box", [2.5, -0.7, 0.309]),
+        ("a2", "dhl_box", [2.5, -0.7, 0.608]),
+        ("a3", "barrel", [2.6, -0.3, 0.281]),
+        ("a4", "detergent_bottle", [2.3, -0.5, 0.26]),
+        ("b1", "dhl_box", [3.5, 0.7, 0.309]),
+        ("b2", "dhl_box", [3.5, 0.7, 0.608]),
+        ("b3", "barrel", [3.4, 0.3, 0.281]),
+        ("b4", "detergent_bottle", [3.2, 0.6, 0.26]),
+    )
+
+
+def test_eight_objects_split_into_two_clusters_of_four_near_ones_first():
+    groups = clusters(_eight_objects())
+    assert [sorted(g) for g in groups] == [["a1", "a2", "a3", "a4"], ["b1", "b2", "b3", "b4"]]
+
+
+def test_eight_objects_are_planned_into_one_sequence_that_keeps_stacks_in_order():
+    result = plan_scene(_eight_objects())
+    assert sorted(result.sequence) == sorted(["a1", "a2", "a3", "a4", "b1", "b2", "b3", "b4"])
+    seq = result.sequence
+    assert seq.index("a2") < seq.index("a1") and seq.index("b2") < seq.index("b1")
+    # the first cluster plans with 4 extra passive objects (64 nodes), the second without (40)
+    assert result.total_nodes == 64 + 40
+    assert len(result.node_costs) == 7

@@ -1,0 +1,117 @@
+"""The mental simulation planner: physics that matches intuition, pruning that keeps the optimum."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import make_scene
+from mentalsim.generation import generate_scenes
+from mentalsim.noise import Noise
+from mentalsim.planner import plan, tree_size
+from mentalsim.repetitions import plan_repetitions
+from mentalsim.scenarios import BUILTIN_SCENARIOS
+
+
+def test_tree_of_four_objects_has_forty_removal_nodes():
+    assert tree_size(4) == 40
+    assert tree_size(3) == 9
+    assert tree_size(2, extra_passive=True) == 4
+
+
+def test_box_lying_on_top_of_another_is_removed_before_it(stacked_boxes):
+    result = plan(stacked_boxes)
+    sequence = result.sequence
+    assert sequence.index("top") < sequence.index("bottom")
+
+
+def test_pulling_the_bottom_box_disturbs_the_box_on_top(stacked_boxes):
+    result = plan(stacked_boxes, exhaustive=True, active=["bottom", "top"])
+    # removing "bottom" first drags "top" out of the container: that branch is infeasible
+    assert result.pruned["out_of_workspace"] >= 1
+    assert result.sequence[0] == "top"
+
+
+def test_object_in_front_is_removed_before_the_one_behind():
+    scene = make_scene(
+        "logistics",
+        ("front", "dhl_box", [2.6, 0.0, 0.309]),
+        ("behind", "dhl_box", [3.1, 0.0, 0.309]),
+    )
+    result = plan(scene, exhaustive=True)
+    assert result.sequence == ["front", "behind"]
+
+
+def test_can_in_front_on_the_shelf_is_removed_before_the_box_behind():
+    scene = make_scene(
+        "supermarket",
+        ("box", "cornflakes_box", [1.60, -0.25, 0.7775]),
+        ("can", "can", [1.45, -0.25, 0.675]),
+    )
+    assert plan(scene, exhaustive=True).sequence == ["can", "box"]
+
+
+def test_objects_far_apart_cost_one_per_node_whatever_the_order():
+    scene = make_scene(
+        "logistics",
+        ("a", "dhl_box", [2.5, -0.8, 0.309]),
+        ("b", "dhl_box", [2.5, 0.8, 0.309]),
+        ("c", "barrel", [3.6, -0.6, 0.281]),
+        ("d", "detergent_bottle", [3.6, 0.6, 0.26]),
+    )
+    result = plan(scene, exhaustive=True)
+    assert result.node_costs == pytest.approx([1.0, 1.0, 1.0], abs=0.02)
+    assert result.second_node_costs == pytest.approx([1.0, 1.0, 1.0], abs=0.02)
+
+
+def test_passive_object_that_does_not_move_costs_exactly_one():
+    scene = make_scene(
+        "logistics",
+        ("a", "dhl_box", [2.6, -0.6, 0.309]),
+        ("b", "barrel", [3.4, 0.6, 0.281]),
+    )
+    result = plan(scene, exhaustive=True)
+    assert result.node_costs == [1.0]
+    assert result.cost == 1.0
+
+
+def test_noisy_plans_are_identical_for_the_same_seed(stacked_boxes):
+    first = plan_repetitions(stacked_boxes, 3, seed=7, processes=1)
+    again = plan_repetitions(stacked_boxes, 3, seed=7, processes=1)
+    assert [p.sequence for p in first.plans] == [p.sequence for p in again.plans]
+    assert [p.node_costs for p in first.plans] == [p.node_costs for p in again.plans]
+
+
+def test_repetitions_in_parallel_match_repetitions_in_one_process(stacked_boxes):
+    serial = plan_repetitions(stacked_boxes, 4, seed=3, processes=1)
+    parallel = plan_repetitions(stacked_boxes, 4, seed=3, processes=2)
+    assert [p.sequence for p in serial.plans] == [p.sequence for p in parallel.plans]
+
+
+def test_preference_weights_of_repetitions_are_complementary(stacked_boxes):
+    result = plan_repetitions(stacked_boxes, 6, seed=1, noise=Noise(), processes=2)
+    w = result.weights()
+    off_diagonal = ~np.eye(4, dtype=bool)
+    assert np.allclose((w + w.T)[off_diagonal], 1.0)
+    top, bottom = result.labels.index("top"), result.labels.index("bottom")
+    assert w[top, bottom] == 1.0
+    assert sum(c for _, c in result.frequencies()) == 6
+
+
+@pytest.mark.parametrize("scenario", ["logistics", "supermarket"])
+def test_pruned_search_finds_the_exhaustive_optimum_on_generated_scenes(scenario):
+    scenes = generate_scenes(BUILTIN_SCENARIOS[scenario], 2, seed=11, variants=1)
+    for (scene,) in scenes:
+        pruned, full = plan(scene), plan(scene, exhaustive=True)
+        assert pruned.sequence == full.sequence
+        assert math.isclose(pruned.cost, full.cost, rel_tol=1e-9)
+        assert pruned.simulated_nodes <= full.simulated_nodes
+        assert pruned.pruned_nodes + pruned.simulated_nodes <= pruned.total_nodes
+
+
+def test_nominal_plan_does_not_depend_on_the_rng(stacked_boxes):
+    a = plan(stacked_boxes, rng=np.random.default_rng(1))
+    b = plan(stacked_boxes, rng=np.random.default_rng(2))
+    assert a.sequence == b.sequence and a.node_costs == b.node_costs

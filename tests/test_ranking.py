@@ -1,0 +1,238 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+from sklearn.base import clone
+from sklearn.linear_model import LogisticRegression
+from sklearn.preprocessing import StandardScaler
+
+from mentalsim.cli import main
+from mentalsim.errors import RankingInputError
+from mentalsim.label_ranking_data import load_label_ranking
+from mentalsim.metrics import order_to_ranks
+from mentalsim.ranking import RPCRanker
+from mentalsim.ranking_benchmark import DATA_ENV, find_data_dir, make_repeated_scenes
+
+
+def _repeated_scene(orders_and_counts):
+    """One scene (identical feature rows) planned many times, with the given orders."""
+    orders = [order for order, count in orders_and_counts for _ in range(count)]
+    return np.tile([0.3, -1.0], (len(orders), 1)), order_to_ranks(orders)
+
+
+# P(0 before 1) = P(0 before 2) = 0.55 and P(1 before 2) = 0.95: soft votes 1.1, 1.4, 0.5 put
+# label 1 first, binary votes 2, 1, 0 put label 0 first.
+SPLIT_SCENE = _repeated_scene([([0, 1, 2], 10), ([1, 2, 0], 9), ([0, 2, 1], 1)])
+SPLIT_SCENE_PROBABILITIES = [[0, 0.55, 0.55], [0.45, 0, 0.95], [0.45, 0.05, 0]]
+
+
+def test_rpc_recovers_a_linear_ranking_rule():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(1500, 5))
+    Y = np.argsort(np.argsort(-X @ rng.normal(size=(5, 4)), axis=1), axis=1) + 1
+    model = RPCRanker().fit(X[:1000], Y[:1000])
+    assert model.score(X[1000:], Y[1000:]) > 0.95
+
+
+def test_repeated_rows_make_pair_classifiers_estimate_preference_probabilities():
+    P = RPCRanker(tol=1e-10).fit(*SPLIT_SCENE).predict_proba_pairs(SPLIT_SCENE[0][:1])[0]
+    np.testing.assert_allclose(P, SPLIT_SCENE_PROBABILITIES, atol=1e-6)
+    np.testing.assert_array_equal(P + P.transpose(), 1 - np.eye(3))
+
+
+def test_soft_and_binary_voting_differ_where_confidences_outweigh_wins():
+    model = RPCRanker().fit(*SPLIT_SCENE)
+    x = SPLIT_SCENE[0][:1]
+    np.testing.assert_array_equal(model.predict(x), [[2, 1, 3]])
+    np.testing.assert_array_equal(model.set_params(voting="binary").predict(x), [[1, 2, 3]])
+
+
+def test_preference_weights_enter_the_vote_only_for_confident_pairs():
+    # Eq. 4.4: v_ij = w_ij C_ij if C_ij > 0.5, else 0.
+    model = RPCRanker().fit(*SPLIT_SCENE)
+    x = SPLIT_SCENE[0][:1]
+    np.testing.assert_allclose(model.preference_weights_, SPLIT_SCENE_PROBABILITIES)
+    # Unit weights: votes 0.55 + 0.55 = 1.1 for label 0, 0.95 for label 1, 0 for label 2.
+    model.set_params(preference_weights=np.ones((3, 3)))
+    np.testing.assert_array_equal(model.predict(x), [[1, 2, 3]])
+    # Training weights: 0.55^2 * 2 = 0.605 for label 0, 0.95^2 = 0.9025 for label 1.
+    model.set_params(preference_weights="training")
+    np.testing.assert_array_equal(model.predict(x), [[2, 1, 3]])
+
+
+def test_tied_votes_go_to_the_lower_label_index():
+    # Label 3 always first; labels 0, 1, 2 form a cycle, one binary vote each.
+    X, Y = _repeated_scene([([3, 0, 1, 2], 5), ([3, 1, 2, 0], 5), ([3, 2, 0, 1], 5)])
+    model = RPCRanker(voting="binary").fit(X, Y)
+    np.testing.assert_array_equal(model.predict(X[:1]), [[2, 3, 4, 1]])
+
+
+def test_pair_whose_outcome_never_varies_predicts_it_with_certainty():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(60, 3))
+    Y = np.where(X[:, :1] > 0, [[1, 2, 3]], [[1, 3, 2]])  # label 0 always first
+    model = RPCRanker().fit(X, Y)
+    P = model.predict_proba_pairs(rng.normal(size=(5, 3)))
+    assert (P[:, 0, 1] == 1.0).all() and (P[:, 0, 2] == 1.0).all()
+    assert (P[:, 1, 0] == 0.0).all()
+    np.testing.assert_array_equal(model.intercept_[:2], [np.inf, np.inf])
+
+
+def test_pair_classifiers_match_scikit_learn_logistic_regression_on_unmerged_rows():
+    X, Y = make_repeated_scenes(
+        n_scenes=30, repetitions=20, n_features=4, n_labels=3, random_state=0
+    )
+    weight = np.random.default_rng(4).uniform(0.5, 2.0, size=len(X))
+    model = RPCRanker(C=0.5, tol=1e-10).fit(X, Y, sample_weight=weight)
+    scaler = StandardScaler().fit(X, sample_weight=weight)
+    np.testing.assert_allclose(model.mean_, scaler.mean_)
+    np.testing.assert_allclose(model.scale_, scaler.scale_)
+    for pair, (i, j) in enumerate(zip(*np.triu_indices(3, k=1), strict=True)):
+        reference = LogisticRegression(C=0.5, tol=1e-12, max_iter=10_000)
+        reference.fit(scaler.transform(X), Y[:, i] < Y[:, j], sample_weight=weight)
+        np.testing.assert_allclose(model.coef_[pair], reference.coef_[0], atol=1e-5)
+        np.testing.assert_allclose(model.intercept_[pair], reference.intercept_[0], atol=1e-5)
+
+
+def test_json_round_trip_predicts_identically(tmp_path):
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(200, 4))
+    Y = np.argsort(np.argsort(-X[:, :3] - rng.normal(size=(200, 3)), axis=1), axis=1) + 1
+    Y = np.column_stack([Y + 1, np.ones(200, dtype=int)])  # label 3 always first: constant pairs
+    model = RPCRanker(C=0.3, preference_weights="training").fit(
+        X, Y, label_names=["box", "bottle", "barrel", "can"], feature_names=list("abcd")
+    )
+    path = tmp_path / "model.json"
+    model.save(path)
+    text = path.read_text()
+    json.loads(text, parse_constant=lambda name: pytest.fail(f"non-standard JSON {name}"))
+    loaded = RPCRanker.load(path)
+    X_new = rng.normal(size=(50, 4))
+    np.testing.assert_array_equal(
+        loaded.predict_proba_pairs(X_new), model.predict_proba_pairs(X_new)
+    )
+    np.testing.assert_array_equal(loaded.predict(X_new), model.predict(X_new))
+    assert loaded.get_params() == model.get_params()
+    assert loaded.label_names_ == ["box", "bottle", "barrel", "can"]
+    assert loaded.feature_names_in_ == ["a", "b", "c", "d"]
+    assert loaded.to_dict() == json.loads(text)
+
+
+def test_rpc_ranker_is_a_scikit_learn_estimator():
+    model = RPCRanker(C=2.0, voting="binary")
+    assert clone(model).get_params() == model.get_params()
+    assert "coef_" not in vars(model)
+
+
+@pytest.mark.parametrize(
+    ("X", "Y", "message"),
+    [
+        (np.zeros((3, 2)), [[1, 2], [2, 1]], r"Y must have shape \(3, n_labels\)"),
+        (np.zeros(3), [[1, 2]] * 3, r"X must have shape \(n_samples, n_features\)"),
+        (np.zeros((3, 2)), [[1, 2], [2, 1], [1, 1]], "Y row 2 is \\[1, 1\\]: a ranking must be"),
+        (np.zeros((2, 2)), [[0, 1], [1, 0]], "permutation of 1..2"),
+        (np.zeros((2, 2)), [[1, 2, 3], [1, 2, 4]], "permutation of 1..3"),
+        ([[0.0, np.nan], [1.0, 2.0]], [[1, 2], [2, 1]], "X contains NaN or infinity"),
+        ([[0.0, np.inf], [1.0, 2.0]], [[1, 2], [2, 1]], "X contains NaN or infinity"),
+        ([["a", "b"], ["c", "d"]], [[1, 2], [2, 1]], "X must be a rectangular array of numbers"),
+    ],
+)
+def test_invalid_training_data_is_rejected_with_a_clear_message(X, Y, message):
+    with pytest.raises(RankingInputError, match=message):
+        RPCRanker().fit(X, Y)
+
+
+@pytest.mark.parametrize(
+    ("params", "fit_kwargs", "message"),
+    [
+        ({"C": 0}, {}, "parameter C must be a positive finite number"),
+        ({"voting": "hard"}, {}, "parameter voting must be 'soft' or 'binary'"),
+        ({"max_iter": 0}, {}, "parameter max_iter must be an integer >= 1"),
+        ({"preference_weights": np.ones((2, 2))}, {}, r"shape \(3, 3\)"),
+        ({}, {"sample_weight": [1, -1, 1, 1]}, "sample_weight must be finite, non-negative"),
+        ({}, {"sample_weight": [1, 1]}, r"sample_weight must have shape \(4,\)"),
+        ({}, {"label_names": ["a", "b"]}, "label_names must hold 3 names, got 2"),
+    ],
+)
+def test_invalid_parameters_are_rejected_with_a_clear_message(params, fit_kwargs, message):
+    X, Y = np.arange(8.0).reshape(4, 2), [[1, 2, 3], [3, 2, 1], [2, 1, 3], [1, 3, 2]]
+    with pytest.raises(RankingInputError, match=message):
+        RPCRanker(**params).fit(X, Y, **fit_kwargs)
+
+
+def test_predicting_needs_a_fitted_model_and_the_fitted_feature_count():
+    with pytest.raises(RankingInputError, match="not fitted yet"):
+        RPCRanker().predict(np.zeros((1, 2)))
+    model = RPCRanker().fit(*SPLIT_SCENE)
+    with pytest.raises(RankingInputError, match="X has 3 features, but .* fitted with 2"):
+        model.predict(np.zeros((1, 3)))
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("{", "cannot read RPCRanker model"),
+        ('{"format": "other"}', "not an RPCRanker model"),
+        ('{"format": "mentalsim.rpc_ranker", "format_version": 99}', "format_version 99"),
+        ('{"format": "mentalsim.rpc_ranker", "format_version": 1}', "invalid RPCRanker model"),
+    ],
+)
+def test_loading_a_broken_model_file_names_the_problem(tmp_path, text, message):
+    path = tmp_path / "model.json"
+    path.write_text(text)
+    with pytest.raises(RankingInputError, match=message):
+        RPCRanker.load(path)
+
+
+def test_loader_reads_the_label_ranking_format(tmp_path):
+    path = tmp_path / "tiny.csv"
+    path.write_text("2,2,3\n0.5,-1,2,1,3\n1.5,2e-3,3,2,1\n")
+    data = load_label_ranking(path)
+    assert data.name == "tiny"
+    np.testing.assert_array_equal(data.X, [[0.5, -1.0], [1.5, 0.002]])
+    np.testing.assert_array_equal(data.Y, [[2, 1, 3], [3, 2, 1]])
+    assert data.Y.dtype == np.int64
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", "empty file"),
+        ("2,2\n", "line 1: the header must be n_samples,n_features,n_labels"),
+        ("2,2,3\n0,0,1,2,3\n", "announces 2 samples but the file holds 1"),
+        ("1,2,3\n0,0,1,2\n", "line 2: 4 values, expected 5"),
+        ("1,2,3\n0,x,1,2,3\n", "line 2: a value is not a number"),
+        ("1,2,3\n0,nan,1,2,3\n", "line 2: NaN or infinity"),
+        ("2,2,3\n0,0,1,2,3\n0,0,1,1,3\n", "line 3: the last 3 values must be a permutation"),
+    ],
+)
+def test_loader_rejects_malformed_files_naming_the_line(tmp_path, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(RankingInputError, match=message):
+        load_label_ranking(path)
+
+
+def test_data_directory_comes_from_the_environment_or_beside_the_repository(tmp_path, monkeypatch):
+    monkeypatch.setenv(DATA_ENV, str(tmp_path))
+    assert find_data_dir(None) == tmp_path
+    monkeypatch.delenv(DATA_ENV)
+    assert (find_data_dir(None) / "iris.csv").is_file()
+    with pytest.raises(RankingInputError, match="does not exist"):
+        find_data_dir(tmp_path / "missing")
+
+
+def test_benchmark_runs_on_iris_and_prints_json(tmp_path, capsys):
+    shutil.copy(find_data_dir(None) / "iris.csv", tmp_path)
+    assert main(["bench", "ranking", "--data", str(tmp_path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (iris,) = report["datasets"]
+    assert iris["name"] == "iris" and iris["n_samples"] == 150 and report["folds"] == 10
+    assert iris["tau_soft"] > 0.8 and iris["tau_soft"] >= iris["tau_reference"] - 0.005
+    assert report["speed"]["n_samples"] == 40_000 and report["speed"]["fit_seconds"] > 0
+
+
+def test_benchmark_reports_a_missing_data_directory_in_one_line(tmp_path, capsys):
+    assert main(["bench", "ranking", "--data", str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
