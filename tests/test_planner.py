@@ -13,6 +13,7 @@ from mentalsim.noise import Noise
 from mentalsim.planner import plan, tree_size
 from mentalsim.repetitions import plan_repetitions
 from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.scene import parse_scene
 
 
 def test_tree_of_four_objects_has_forty_removal_nodes():
@@ -115,3 +116,43 @@ def test_nominal_plan_does_not_depend_on_the_rng(stacked_boxes):
     a = plan(stacked_boxes, rng=np.random.default_rng(1))
     b = plan(stacked_boxes, rng=np.random.default_rng(2))
     assert a.sequence == b.sequence and a.node_costs == b.node_costs
+
+
+def test_scene_without_a_strictly_feasible_order_still_gets_a_full_sequence():
+    # a cornflakes box leaning on a can, a tomato-sauce box in front of the salt box: every order
+    # pushes the object to grasp away or drops something, so the relaxed search decides
+    scene = parse_scene(
+        {
+            "scenario": "supermarket",
+            "objects": [
+                {
+                    "id": "cornflakes_box",
+                    "type": "cornflakes_box",
+                    "position": [1.609936, -0.255442, 0.732696],
+                    "orientation": [0.8331656, 0.21321138, 0.12648242, 0.49434623],
+                },
+                {
+                    "id": "salt_box",
+                    "type": "salt_box",
+                    "position": [1.643681, -0.538919, 0.65499],
+                    "orientation": [0.70595426, -0.04035568, -0.04035554, 0.70595427],
+                },
+                {
+                    "id": "can",
+                    "type": "can",
+                    "position": [1.556464, -0.186461, 0.674942],
+                    "orientation": [-0.429929, -0.5611746, -0.11974875, 0.6970684],
+                },
+                {
+                    "id": "tomato_sauce_box",
+                    "type": "tomato_sauce_box",
+                    "position": [1.520218, -0.481617, 0.68749],
+                    "orientation": [-1.5e-07, -3e-08, 0.67542833, 0.73742563],
+                },
+            ],
+        }
+    )
+    result = plan(scene)
+    assert result.relaxed
+    assert sorted(result.sequence) == sorted(scene.ids)
+    assert result.pruned["active_moved"] > 0

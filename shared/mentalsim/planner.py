@@ -15,6 +15,12 @@ in Section 6.1.4:
 - ``out_of_workspace``: an object fell out of the workspace;
 - ``planning_failure``: no plannable grasp exists for the active object.
 
+If no sequence survives these rules (every order drops something or pushes the object to grasp
+away), a *relaxed* search decides instead, so that the robot still gets an order: a pushed
+active object is grasped again once from where it lies, and an object that falls out of the
+workspace costs what its fall swept and is *lost*: it leaves the scene and is listed at the end
+of the sequence (``PlanResult.lost``). Objects outside the planned cluster may not be lost.
+
 A pruned node is counted with all its descendants in its category; the tree size counts every
 removal with at least one passive object (Eq. 6.1 without the root and the final removals:
 40 nodes for four objects). ``exhaustive=True`` turns the first two off, for checking that
@@ -76,6 +82,8 @@ class PlanResult:
     seconds: float
     physics_seconds: float
     final_poses: dict[str, list[float]] = field(default_factory=dict)  # extra passive objects
+    relaxed: bool = False  # no strictly feasible sequence existed: the relaxed search decided
+    lost: list[str] = field(default_factory=list)  # relaxed: objects that fell out, listed last
 
     @property
     def pruned_nodes(self) -> int:
@@ -108,21 +116,47 @@ class _Subtree:
 
 
 class _Search:
-    def __init__(self, physics, scene, active, *, rng, noise, weights, exhaustive):
+    def __init__(self, physics, scene, active, *, rng, noise, weights, exhaustive, relaxed):
         self.physics, self.scene, self.rng, self.noise = physics, scene, rng, noise
-        self.weights, self.exhaustive = weights, exhaustive
+        self.weights, self.exhaustive, self.relaxed = weights, exhaustive, relaxed
         self.extra = [i for i in scene.ids if i not in active]
         self.pruned = dict.fromkeys(PRUNE_CATEGORIES, 0)
         self.simulated = self.significant = 0
-        self.best = (math.inf, (), ())
-        self.second = (math.inf, (), ())
+        self.best = (math.inf, (), (), ())  # total, order, node costs, lost objects
+        self.second = (math.inf, (), (), ())
         self.cache: dict[frozenset, list[tuple[dict[str, np.ndarray], _Subtree]]] = {}
 
-    def offer(self, total: float, order: tuple, costs: tuple) -> None:
+    def offer(self, total: float, order: tuple, costs: tuple, lost: tuple) -> None:
         if total < self.best[0]:
-            self.best, self.second = (total, order, costs), self.best
+            self.best, self.second = (total, order, costs, lost), self.best
         elif total < self.second[0] and order != self.best[1]:
-            self.second = (total, order, costs)
+            self.second = (total, order, costs, lost)
+
+    def _grasp(self, active):
+        pose = self.physics.pose(active)
+        shape = self.scene.object(active).type.shape
+        return plan_grasp(shape, pose[:3], pose[3:], self.scene.scenario, self.rng, self.noise)
+
+    def _remove(self, active, passive):
+        """Simulate one removal (``None``: no plannable grasp).
+
+        In relaxed mode a pushed active object is looked at again and grasped once more from
+        where it lies; the passive objects' trajectories of both attempts are joined.
+        """
+        grasp = self._grasp(active)
+        if grasp is None:
+            return None
+        removal = self.physics.remove(active, grasp, passive)
+        if not (removal.active_moved and self.relaxed):
+            return removal
+        grasp = self._grasp(active)
+        if grasp is None:
+            return removal
+        again = self.physics.remove(active, grasp, passive)
+        again.trajectories = {
+            p: np.concatenate([removal.trajectories[p], again.trajectories[p][1:]]) for p in passive
+        }
+        return again
 
     def _lookup(self, remaining, poses):
         for known, result in self.cache.get(frozenset(remaining), ()):
@@ -130,12 +164,12 @@ class _Search:
                 return result
         return None
 
-    def expand(self, state, remaining, acc, prefix, costs) -> _Subtree:
-        """Search below ``state`` (objects ``remaining`` still to remove, ``acc`` spent)."""
+    def expand(self, state, remaining, acc, prefix, costs, lost) -> _Subtree:
+        """Search below ``state``: ``remaining`` to remove, ``acc`` spent, ``lost`` fallen out."""
         physics = self.physics
         in_scene = list(remaining) + self.extra
         if len(remaining) == 0 or (len(remaining) == 1 and not self.extra):
-            self.offer(acc, prefix + tuple(remaining), costs)
+            self.offer(acc, prefix + tuple(remaining) + lost, costs, lost)
             physics.restore(state)
             return _Subtree(0.0, tuple(remaining), (), math.inf, physics.poses(self.extra))
         physics.restore(state)
@@ -146,11 +180,11 @@ class _Search:
             if known is not None and known.exact:
                 self.pruned["known_subtree"] += size
                 if math.isfinite(known.cost):
-                    self.offer(acc + known.cost, prefix + known.order, costs + known.node_costs)
+                    order = prefix + known.order + lost
+                    self.offer(acc + known.cost, order, costs + known.node_costs, lost)
                 return known
-        min_rest = (
-            len(remaining) - 1 if self.extra else len(remaining) - 2
-        )  # nodes below, >= 1 each
+        # nodes still to come below this one, each costing >= 1 (objects may be lost if relaxed)
+        min_rest = 0 if self.relaxed else len(remaining) - (1 if self.extra else 2)
         best = _Subtree(math.inf, (), (), math.inf, {})
         below = tree_size(len(remaining) - 1, bool(self.extra))
         order = list(remaining)
@@ -163,18 +197,16 @@ class _Search:
                 best.bound = min(best.bound, 1 + min_rest)
                 continue
             physics.restore(state)
-            pose = physics.pose(active)
-            shape = self.scene.object(active).type.shape
-            grasp = plan_grasp(shape, pose[:3], pose[3:], self.scene.scenario, self.rng, self.noise)
-            if grasp is None:
+            passive = [i for i in in_scene if i != active]
+            removal = self._remove(active, passive)
+            if removal is None:
                 self.pruned["planning_failure"] += 1 + below
                 continue
-            passive = [i for i in in_scene if i != active]
-            removal = physics.remove(active, grasp, passive)
             if removal.active_moved:
                 self.pruned["active_moved"] += 1 + below
                 continue
-            if removal.out_of_workspace:
+            fallen = tuple(removal.out_of_workspace)
+            if fallen and (not self.relaxed or set(fallen) & set(self.extra)):
                 self.pruned["out_of_workspace"] += 1 + below
                 continue
             cost = node_cost(
@@ -187,12 +219,17 @@ class _Search:
                 self.pruned["cost_exceeded"] += below
                 best.bound = min(best.bound, cost + min_rest)
                 continue
+            for object_id in fallen:  # relaxed: a fallen object is lost, not removed
+                physics.park(object_id)
+            rest = tuple(r for r in rest if r not in fallen)
             child = physics.save()
-            sub = self.expand(child, rest, acc + cost, prefix + (active,), costs + (cost,))
+            sub = self.expand(
+                child, rest, acc + cost, prefix + (active,), costs + (cost,), lost + fallen
+            )
             physics.discard(child)
             if cost + sub.cost < best.cost:
                 best.cost = cost + sub.cost
-                best.order = (active,) + sub.order
+                best.order = (active,) + sub.order + fallen
                 best.node_costs = (cost,) + sub.node_costs
                 best.final_poses = sub.final_poses
             best.bound = min(best.bound, cost + sub.bound)
@@ -260,15 +297,25 @@ def plan(
                     f"object {object_id!r} is not stable: it leaves the workspace when the "
                     "scene settles"
                 )
-        search = _Search(
-            physics, scene, active, rng=rng, noise=noise, weights=weights, exhaustive=exhaustive
-        )
         root = physics.save()
-        result = search.expand(root, tuple(active), 0.0, (), ())
+        for relaxed in (False, True):
+            search = _Search(
+                physics,
+                scene,
+                active,
+                rng=rng,
+                noise=noise,
+                weights=weights,
+                exhaustive=exhaustive,
+                relaxed=relaxed,
+            )
+            result = search.expand(root, tuple(active), 0.0, (), (), ())
+            if math.isfinite(search.best[0]):
+                break
         physics.discard(root)
         physics_seconds = physics.timer.seconds
-    best_cost, best_order, best_costs = search.best
-    second_cost, second_order, second_costs = search.second
+    best_cost, best_order, best_costs, lost = search.best
+    second_cost, second_order, second_costs, _ = search.second
     return PlanResult(
         sequence=list(best_order) if math.isfinite(best_cost) else None,
         cost=best_cost,
@@ -283,4 +330,6 @@ def plan(
         seconds=time.perf_counter() - start,
         physics_seconds=physics_seconds,
         final_poses={k: v.tolist() for k, v in result.final_poses.items()},
+        relaxed=search.relaxed,
+        lost=list(lost),
     )

@@ -19,11 +19,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import minimize
 from scipy.special import expit
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import ConvergenceWarning
-from threadpoolctl import threadpool_limits
 
 from mentalsim.errors import RankingInputError
 from mentalsim.metrics import check_ranks, kendall_tau, preference_weights, ranks_to_order
@@ -114,8 +112,8 @@ default=None
         C: float = 1.0,
         voting: str = "soft",
         preference_weights: str | ArrayLike | None = None,
-        tol: float = 1e-6,
-        max_iter: int = 1000,
+        tol: float = 1e-8,
+        max_iter: int = 100,
     ) -> None:
         self.C = C
         self.voting = voting
@@ -448,46 +446,60 @@ def _standardisation(rows: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, 
     return mean, np.where(constant, 1.0, std)
 
 
+def _softplus(z: np.ndarray) -> np.ndarray:
+    """log(1 + exp(z)) without overflow."""
+    return np.maximum(z, 0.0) + np.log1p(np.exp(-np.abs(z)))
+
+
 def _fit_logistic(
     X: np.ndarray, weight: np.ndarray, target: np.ndarray, *, C: float, tol: float, max_iter: int
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Ridge logistic regression for every column of ``target`` at once.
+    """Ridge logistic regression for every column of ``target`` at once, by Newton's method.
 
-    Minimises ``sum_k [C sum_u weight_u CE(target_uk, sigmoid(X_u coef_k + b_k)) +
-    ||coef_k||^2 / 2]`` divided by ``C sum(weight)``, with CE the cross-entropy against the
-    fraction ``target_uk`` in [0, 1]. The problems are independent; one L-BFGS run over all of
-    them shares the passes over ``X``.
+    Minimises, per column k, ``C sum_u weight_u CE(target_uk, sigmoid(X_u coef_k + b_k)) +
+    ||coef_k||^2 / 2`` divided by ``C sum(weight)``, with CE the cross-entropy against the
+    fraction ``target_uk`` in [0, 1]. Each Newton step solves the exact (n_features + 1)-square
+    Hessian of every unconverged column, with a backtracking (Armijo) line search per column.
+    The Hessians are accumulated in float32, twice as fast: they only steer the steps, while
+    the float64 gradient decides where the iteration converges.
     """
-    n_features, n_pairs = X.shape[1], target.shape[1]
+    n_pairs = target.shape[1]
+    design = np.column_stack([X, np.ones(len(X))])
+    design32 = design.astype(np.float32)
     share = weight / weight.sum()
-    ridge = 1.0 / (C * weight.sum())
+    ridge = np.full(design.shape[1], 1.0 / (C * weight.sum()))
+    ridge[-1] = 0.0  # the intercept is not penalised
 
-    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        params = theta.reshape(n_pairs, n_features + 1)
-        coef, intercept = params[:, :n_features], params[:, n_features]
-        z = X @ coef.T + intercept
-        residual = (expit(z) - target) * share[:, None]
-        gradient = np.empty_like(params)
-        gradient[:, :n_features] = (X.T @ residual).T + ridge * coef
-        gradient[:, n_features] = residual.sum(axis=0)
-        loss = share @ (np.logaddexp(0.0, z) - target * z)
-        return loss.sum() + 0.5 * ridge * np.vdot(coef, coef), gradient.ravel()
+    def objective(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        z = design @ params.T
+        return share @ (_softplus(z) - target * z) + 0.5 * (ridge * params**2).sum(axis=1), z
 
-    # One BLAS thread: L-BFGS-B's many small BLAS calls are slower threaded (measured, see
-    # docs/ranking.md), and the skinny products over X gain little from a second one.
-    with threadpool_limits(limits=1, user_api="blas"):
-        result = minimize(
-            objective,
-            np.zeros(n_pairs * (n_features + 1)),
-            jac=True,
-            method="L-BFGS-B",
-            options={"maxiter": max_iter, "gtol": tol, "ftol": 64 * np.finfo(float).eps},
-        )
-    if result.nit >= max_iter:
-        warnings.warn(
-            f"RPCRanker: L-BFGS did not converge in max_iter={max_iter} iterations",
-            ConvergenceWarning,
-            stacklevel=3,
-        )
-    params = result.x.reshape(n_pairs, n_features + 1)
-    return params[:, :n_features], params[:, n_features], int(result.nit)
+    params = np.zeros((n_pairs, design.shape[1]))
+    loss, z = objective(params)
+    for iteration in range(max_iter):
+        p = expit(z)
+        gradient = ((p - target) * share[:, None]).T @ design + ridge * params
+        active = np.abs(gradient).max(axis=1) > tol
+        if not active.any():
+            return params[:, :-1], params[:, -1], iteration
+        curvature = (p[:, active] * (1.0 - p[:, active]) * share[:, None]).astype(np.float32)
+        hessian = np.stack([(design32 * c[:, None]).T @ design32 for c in curvature.T])
+        hessian = hessian + np.diag(ridge)
+        step = np.zeros_like(params)
+        step[active] = -np.linalg.solve(hessian, gradient[active][:, :, None])[:, :, 0]
+        slope = (gradient * step).sum(axis=1)
+        length = np.ones(n_pairs)
+        while True:
+            new_loss, new_z = objective(params + length[:, None] * step)
+            accepted = new_loss <= loss + 1e-4 * length * slope
+            if accepted.all() or length.min() < 1e-10:
+                break
+            length[~accepted] /= 2.0
+        params += length[:, None] * step
+        loss, z = new_loss, new_z
+    warnings.warn(
+        f"RPCRanker: Newton's method did not converge in max_iter={max_iter} iterations",
+        ConvergenceWarning,
+        stacklevel=3,
+    )
+    return params[:, :-1], params[:, -1], max_iter

@@ -109,7 +109,15 @@ def _quaternion_aligning_x(direction: np.ndarray) -> np.ndarray:
     y = np.cross(up, x)
     y /= np.linalg.norm(y)
     z = np.cross(x, y)
-    return Rotation.from_matrix(np.column_stack([x, y, z])).as_quat()
+    return np.asarray(pybullet.getQuaternionFromEuler(_euler_xyz(np.column_stack([x, y, z]))))
+
+
+def _euler_xyz(matrix: np.ndarray) -> tuple[float, float, float]:
+    """pybullet's (roll, pitch, yaw) of a rotation matrix (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    pitch = float(np.arcsin(-np.clip(matrix[2, 0], -1.0, 1.0)))
+    roll = float(np.arctan2(matrix[2, 1], matrix[2, 2]))
+    yaw = float(np.arctan2(matrix[1, 0], matrix[0, 0]))
+    return roll, pitch, yaw
 
 
 def _boxes_overlap(lo_a, hi_a, lo_b, hi_b, margin: float) -> bool:
@@ -341,13 +349,13 @@ class Physics:
     def _set_gripper(self, position, orientation) -> None:
         self._client.resetBasePositionAndOrientation(self._gripper, position, orientation)
         self._client.resetBaseVelocity(self._gripper, [0, 0, 0], [0, 0, 0])
-        self._drive_gripper(position, orientation)
+        self._drive_gripper(list(position), list(orientation))
 
     def _drive_gripper(self, position, orientation) -> None:
         self._change_constraint(
             self._gripper_constraint,
-            jointChildPivot=list(position),
-            jointChildFrameOrientation=list(orientation),
+            jointChildPivot=position,
+            jointChildFrameOrientation=orientation,
             maxForce=_GRIPPER_FORCE,
         )
 
@@ -357,16 +365,18 @@ class Physics:
 
     def _first_blocked(self, start, end, half, others) -> float:
         """Fraction of the segment start->end that a box of half-size ``half`` travels freely."""
-        boxes = [self._aabb(self.bodies[o]) for o in others]
+        if not others:
+            return 1.0
+        boxes = np.array([self._aabb(self.bodies[o]) for o in others])  # (n, 2, 3)
         length = float(np.linalg.norm(end - start))
-        samples = max(2, int(length / _SKIP_RESOLUTION) + 1)
-        for k, t in enumerate(np.linspace(0.0, 1.0, samples)):
-            centre = start + t * (end - start)
-            if any(
-                _boxes_overlap(centre - half, centre + half, lo, hi, _CLEARANCE) for lo, hi in boxes
-            ):
-                return max(0.0, (k - 1) / (samples - 1))
-        return 1.0
+        t = np.linspace(0.0, 1.0, max(2, int(length / _SKIP_RESOLUTION) + 1))
+        centres = start + t[:, None] * (end - start)  # (samples, 3)
+        lo = (centres - half - _CLEARANCE)[:, None, :]
+        hi = (centres + half + _CLEARANCE)[:, None, :]
+        hits = np.all((lo <= boxes[None, :, 1]) & (boxes[None, :, 0] <= hi), axis=2).any(axis=1)
+        if not hits.any():
+            return 1.0
+        return max(0.0, float(t[max(0, int(np.argmax(hits)) - 1)]))
 
     def _move_gripper(self, end, orientation, speed, record, others=None, until=None) -> int:
         """Drive the gripper in a straight line to ``end``.
@@ -387,8 +397,10 @@ class Physics:
                 self._set_gripper(start, orientation)
         distance = float(np.linalg.norm(end - start))
         steps = int(np.ceil(distance / (speed * TIMESTEP)))
-        for k in range(1, steps + 1):
-            self._drive_gripper(start + (end - start) * (k / steps), orientation)
+        waypoints = np.linspace(start, end, steps + 1)[1:].tolist()
+        orientation = list(orientation)
+        for k, waypoint in enumerate(waypoints, start=1):
+            self._drive_gripper(waypoint, orientation)
             self._step()
             record()
             if until is not None and k % _RELEASE_CHECK == 0 and until():
