@@ -6,13 +6,20 @@ import pytest
 from sklearn.base import clone
 from sklearn.linear_model import LogisticRegression
 from sklearn.preprocessing import StandardScaler
+from tqdm import tqdm
 
 from mentalsim.cli import main
 from mentalsim.errors import RankingInputError
 from mentalsim.label_ranking_data import load_label_ranking
 from mentalsim.metrics import order_to_ranks
 from mentalsim.ranking import RPCRanker
-from mentalsim.ranking_benchmark import DATA_ENV, find_data_dir, make_repeated_scenes
+from mentalsim.ranking_benchmark import (
+    DATA_ENV,
+    find_data_dir,
+    format_report,
+    make_repeated_scenes,
+    measure_speed,
+)
 
 
 def _repeated_scene(orders_and_counts):
@@ -95,12 +102,13 @@ def test_pair_classifiers_match_scikit_learn_logistic_regression_on_unmerged_row
         np.testing.assert_allclose(model.intercept_[pair], reference.intercept_[0], atol=1e-5)
 
 
-def test_json_round_trip_predicts_identically(tmp_path):
+@pytest.mark.parametrize("weights", ["training", np.full((4, 4), 0.7)])
+def test_json_round_trip_predicts_identically(tmp_path, weights):
     rng = np.random.default_rng(5)
     X = rng.normal(size=(200, 4))
     Y = np.argsort(np.argsort(-X[:, :3] - rng.normal(size=(200, 3)), axis=1), axis=1) + 1
     Y = np.column_stack([Y + 1, np.ones(200, dtype=int)])  # label 3 always first: constant pairs
-    model = RPCRanker(C=0.3, preference_weights="training").fit(
+    model = RPCRanker(C=0.3, preference_weights=weights).fit(
         X, Y, label_names=["box", "bottle", "barrel", "can"], feature_names=list("abcd")
     )
     path = tmp_path / "model.json"
@@ -113,7 +121,7 @@ def test_json_round_trip_predicts_identically(tmp_path):
         loaded.predict_proba_pairs(X_new), model.predict_proba_pairs(X_new)
     )
     np.testing.assert_array_equal(loaded.predict(X_new), model.predict(X_new))
-    assert loaded.get_params() == model.get_params()
+    np.testing.assert_equal(loaded.get_params(), model.get_params())
     assert loaded.label_names_ == ["box", "bottle", "barrel", "can"]
     assert loaded.feature_names_in_ == ["a", "b", "c", "d"]
     assert loaded.to_dict() == json.loads(text)
@@ -175,7 +183,7 @@ def test_predicting_needs_a_fitted_model_and_the_fitted_feature_count():
         ("{", "cannot read RPCRanker model"),
         ('{"format": "other"}', "not an RPCRanker model"),
         ('{"format": "mentalsim.rpc_ranker", "format_version": 99}', "format_version 99"),
-        ('{"format": "mentalsim.rpc_ranker", "format_version": 1}', "invalid RPCRanker model"),
+        ('{"format": "mentalsim.rpc_ranker", "format_version": 1}', "missing field 'params'"),
     ],
 )
 def test_loading_a_broken_model_file_names_the_problem(tmp_path, text, message):
@@ -225,12 +233,23 @@ def test_data_directory_comes_from_the_environment_or_beside_the_repository(tmp_
 
 def test_benchmark_runs_on_iris_and_prints_json(tmp_path, capsys):
     shutil.copy(find_data_dir(None) / "iris.csv", tmp_path)
-    assert main(["bench", "ranking", "--data", str(tmp_path), "--json"]) == 0
+    assert main(["bench", "ranking", "--data", str(tmp_path), "--json", "--no-speed"]) == 0
     report = json.loads(capsys.readouterr().out)
     (iris,) = report["datasets"]
     assert iris["name"] == "iris" and iris["n_samples"] == 150 and report["folds"] == 10
     assert iris["tau_soft"] > 0.8 and iris["tau_soft"] >= iris["tau_reference"] - 0.005
-    assert report["speed"]["n_samples"] == 40_000 and report["speed"]["fit_seconds"] > 0
+    assert "speed" not in report
+
+
+def test_speed_measurement_reports_fit_and_prediction_times():
+    with tqdm(disable=True) as progress:
+        speed = measure_speed(progress, n_scenes=20, repetitions=5, n_features=6, n_labels=3)
+    assert speed["n_samples"] == 100 and speed["repetitions"] == 5
+    assert 0 < speed["predict_one_ms_median"] <= speed["predict_one_ms_p99"]
+    assert speed["fit_seconds"] > 0 and speed["fit_seconds_all_rows_distinct"] > 0
+    assert "RPC fit, 20 scenes x 5 repetitions" in format_report(
+        {"folds": 10, "seed": 0, "C": 1.0, "datasets": [], "speed": speed}
+    )
 
 
 def test_benchmark_reports_a_missing_data_directory_in_one_line(tmp_path, capsys):

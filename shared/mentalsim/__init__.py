@@ -10,6 +10,8 @@ The modules follow the paper (``../shared/paper/mental-simulation-paper.md``):
 - :mod:`mentalsim.planner`: the pruned search tree (Algorithms 2-3, Section 6.1.4)
 - :mod:`mentalsim.repetitions`: repeated noisy plans and preference weights (Sections 4.5, 6.2.3)
 - :mod:`mentalsim.clustering`: scenes with more than four objects (Section 6.1.3)
+- :mod:`mentalsim.features`: the scene features of Table 1, with :mod:`mentalsim.spatial_relations`
+  (attentional vector sum, Section 4.3.1) and :mod:`mentalsim.visibility` (Section 4.3.2)
 - :mod:`mentalsim.ranking`, :mod:`mentalsim.metrics`: label ranking by pairwise comparison,
   Kendall's tau and the preference-weighted tau_w (Section 4.1, 4.5)
 """

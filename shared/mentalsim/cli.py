@@ -111,6 +111,58 @@ def _cmd_generate(args) -> int:
     return 0
 
 
+def _cmd_features(args) -> int:
+    from mentalsim.features import scene_features
+    from mentalsim.scene import load_scene
+    from mentalsim.visibility import VisibilityCalibration
+
+    scene = load_scene(args.scene)
+    visibility = VisibilityCalibration.load(args.visibility) if args.visibility else None
+    features = scene_features(scene, visibility=visibility, progress=sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(features.to_dict()))
+        return 0
+    print("slots: " + ", ".join(f"{slot} = {i}" for slot, i in features.slots.items()))
+    width = max(len(name) for name in features.names)
+    for name, value in zip(features.names, features.values, strict=True):
+        print(f"{name:<{width}}  {value: .6g}")
+    return 0
+
+
+def _cmd_calibrate_visibility(args) -> int:
+    from mentalsim.visibility import calibrate_scenario
+
+    calibration, path = calibrate_scenario(
+        args.scenario,
+        args.types.split(",") if args.types else None,
+        placements=args.placements,
+        seed=args.seed,
+        out=args.out,
+        progress=sys.stderr.isatty(),
+    )
+    for name, entry in calibration.types.items():
+        print(
+            f"{name}: {entry.placements} placements ({entry.draws} drawn), "
+            f"r_vis {entry.r_vis_mean:.3f} +- {entry.r_vis_std:.3f}, "
+            f"{entry.mixture.n_components} x {entry.mixture.covariance_type}, {entry.seconds:.1f} s"
+        )
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_bench_features(args) -> int:
+    from mentalsim.features_benchmark import run_benchmark
+
+    report = run_benchmark(scenes_per_scenario=args.scenes, seed=args.seed, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for key, value in report.items():
+            if key != "per_scene":
+                print(f"{key}: {value}")
+    return 0
+
+
 def _cmd_bench_planner(args) -> int:
     from mentalsim.planner_benchmark import run_benchmark
 
@@ -151,6 +203,26 @@ def _build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="output directory")
     g.set_defaults(func=_cmd_generate)
 
+    f = commands.add_parser("features", help="the scene features of Table 1 (23n + 17p values)")
+    f.add_argument("scene", help="scene JSON file")
+    f.add_argument("--visibility", help="visibility calibration file (default: shipped/cached)")
+    f.add_argument("--json", action="store_true", help='print {"names": [...], "values": [...]}')
+    f.set_defaults(func=_cmd_features)
+
+    c = commands.add_parser(
+        "calibrate-visibility", help="fit the visibility mixtures of a scenario (Section 4.3.2)"
+    )
+    c.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
+    c.add_argument("--types", help="comma-separated object types (default: the scenario's set)")
+    c.add_argument("--placements", type=_positive, help="random placements per type (2000)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", help="calibration file (default: the cache under var/visibility)")
+    c.set_defaults(func=_cmd_calibrate_visibility)
+
+    from mentalsim import factory_cli
+
+    factory_cli.add_commands(commands)
+
     bench = commands.add_parser("bench", help="speed and quality benchmarks")
     benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
     planner = benches.add_parser("planner", help="planning speed, pruning and parallel speed-up")
@@ -158,6 +230,13 @@ def _build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--seed", type=int, default=0)
     planner.add_argument("--json", action="store_true")
     planner.set_defaults(func=_cmd_bench_planner)
+
+    features = benches.add_parser("features", help="feature extraction time per scene")
+    features.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")
+    features.add_argument("--repeats", type=_positive, default=5, help="timings per scene")
+    features.add_argument("--seed", type=int, default=0)
+    features.add_argument("--json", action="store_true")
+    features.set_defaults(func=_cmd_bench_features)
 
     from mentalsim import ranking_benchmark
 

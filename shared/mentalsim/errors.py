@@ -11,3 +11,7 @@ class SceneError(MentalsimError, ValueError):
 
 class RankingInputError(MentalsimError, ValueError):
     """Features or rankings given to a label ranker are invalid."""
+
+
+class CalibrationError(MentalsimError, ValueError):
+    """A visibility calibration cannot be made, or a calibration file is invalid."""

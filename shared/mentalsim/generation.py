@@ -164,9 +164,11 @@ def generate_scenes(
     seed: int,
     variants: int = 5,
     types: list[str] | None = None,
+    first: int = 0,
     progress: bool = False,
 ) -> list[list[Scene]]:
-    """``n_scenes`` scenes with their variants, scene s drawn from ``SeedSequence([seed, s])``."""
+    """Scenes ``first``.. ``first + n_scenes - 1`` with their variants; scene s is drawn from
+    ``SeedSequence([seed, s])``, so a campaign can grow without repeating a scene."""
     return [
         generate_scene(
             scenario,
@@ -174,7 +176,9 @@ def generate_scenes(
             types=types,
             variants=variants,
         )
-        for s in tqdm(range(n_scenes), desc="generating", unit="scene", disable=not progress)
+        for s in tqdm(
+            range(first, first + n_scenes), desc="generating", unit="scene", disable=not progress
+        )
     ]
 
 

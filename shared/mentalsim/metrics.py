@@ -203,9 +203,9 @@ def weighted_kendall_tau(
 
     Eq. 4.10 as printed reads ``d_ij = max(w_ij, w_ji) - 0.5``. That contradicts the paper's
     Fig. 10 (tau_w moves from 1 to tau as the weights go from 0.5 to 1) and the values of
-    Section 6.2.5 (tau = 0.333 with tau_w = 0.387 for four labels, below the printed
-    formula's minimum of 2/3). The factor 2 restores both: tau_w = tau when every weight is 0
-    or 1, and tau_w = 1 when every weight is 0.5.
+    Section 6.2.5 (tau = 0.333 with tau_w = 0.387 for four labels, where the printed formula
+    cannot go below 2/3). The factor 2 restores both: tau_w = tau when every weight is 0 or 1,
+    and tau_w = 1 when every weight is 0.5.
 
     Parameters
     ----------

@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike
 from scipy.special import expit
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import ConvergenceWarning
+from threadpoolctl import threadpool_limits
 
 from mentalsim.errors import RankingInputError
 from mentalsim.metrics import check_ranks, kendall_tau, preference_weights, ranks_to_order
@@ -54,8 +55,8 @@ class RPCRanker(BaseEstimator):
 
     Each base classifier minimises scikit-learn's ``LogisticRegression(C=C)`` objective
     ``C * sum_s sample_weight_s * log_loss_s + ||coef||^2 / 2`` (intercept not penalised) on
-    standardised features. All pairs are solved at once by L-BFGS on identical rows merged
-    into one row with their summed weight and the weighted fraction of "i before j": the same
+    standardised features, by Newton's method. Identical feature rows are merged into one row
+    carrying their summed weight and the weighted fraction of "i before j": the same
     objective, so repeated scenes with different rankings (R planning repetitions) make the
     classifier estimate the preference probability. A pair whose outcome never varies in the
     training data predicts that outcome with probability exactly 1.
@@ -73,10 +74,10 @@ default=None
         ``v_ij = w_ij * C_ij`` from pair (i, j) if ``C_ij > 0.5`` and nothing otherwise;
         "training" uses ``preference_weights_``.
     tol : float, default=1e-6
-        L-BFGS stops when every gradient component of the (weight-normalised) objective is
-        below ``tol``.
-    max_iter : int, default=1000
-        Maximum number of L-BFGS iterations.
+        A pair's Newton iteration stops when every component of the gradient of its objective,
+        divided by ``C * sum(sample_weight)``, is below ``tol``.
+    max_iter : int, default=100
+        Maximum number of Newton iterations.
 
     Attributes
     ----------
@@ -97,7 +98,7 @@ default=None
     preference_weights_ : ndarray of shape (n_labels, n_labels)
         Eq. 4.5 on the training rankings: weighted fraction of samples ranking i before j.
     n_iter_ : int
-        L-BFGS iterations of the last fit.
+        Newton iterations of the last fit (of its slowest pair).
 
     Notes
     -----
@@ -112,7 +113,7 @@ default=None
         C: float = 1.0,
         voting: str = "soft",
         preference_weights: str | ArrayLike | None = None,
-        tol: float = 1e-8,
+        tol: float = 1e-6,
         max_iter: int = 100,
     ) -> None:
         self.C = C
@@ -174,6 +175,10 @@ default=None
             / row_weight[:, None]
         )
         self.mean_, self.scale_ = _standardisation(rows, row_weight)
+        self.preference_weights_ = preference_weights(
+            ranks_to_order(Y), n_labels, sample_weight=weight
+        )
+        self._vote_weights()
 
         always, never = before.all(axis=0), ~before.any(axis=0)
         varies = ~(always | never)
@@ -181,19 +186,18 @@ default=None
         self.intercept_ = np.where(always, np.inf, np.where(never, -np.inf, 0.0))
         self.n_iter_ = 0
         if varies.any():
-            coef, intercept, self.n_iter_ = _fit_logistic(
-                (rows - self.mean_) / self.scale_,
-                row_weight,
-                fraction[:, varies],
-                C=float(self.C),
-                tol=float(self.tol),
-                max_iter=int(self.max_iter),
-            )
+            # One BLAS thread: threaded small products stall when the other core is busy
+            # (measured: over 10x slower), and the large ones gain only 1.3x from two.
+            with threadpool_limits(limits=1, user_api="blas"):
+                coef, intercept, self.n_iter_ = _fit_logistic(
+                    (rows - self.mean_) / self.scale_,
+                    row_weight,
+                    fraction[:, varies],
+                    C=float(self.C),
+                    tol=float(self.tol),
+                    max_iter=int(self.max_iter),
+                )
             self.coef_[varies], self.intercept_[varies] = coef, intercept
-        self.preference_weights_ = preference_weights(
-            ranks_to_order(Y), n_labels, sample_weight=weight
-        )
-        self._vote_weights()
         return self
 
     def predict_proba_pairs(self, X: ArrayLike) -> np.ndarray:
@@ -230,9 +234,9 @@ default=None
         Y : ndarray of int64 of shape (n_samples, n_labels)
             Rankings, ``Y[s, j]`` the position of label j, 1 = first.
         """
+        w = self._vote_weights()
         P = self.predict_proba_pairs(X)
         votes = (P > 0.5).astype(float) if self.voting == "binary" else P
-        w = self._vote_weights()
         if w is not None:
             votes = np.where(votes > 0.5, w * votes, 0.0)
         order = np.argsort(-votes.sum(axis=2), axis=1, kind="stable")
@@ -256,17 +260,15 @@ default=None
         """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
         self._check_fitted()
         params = self.get_params()
-        if params["preference_weights"] is not None and params["preference_weights"] != "training":
+        if not (
+            params["preference_weights"] is None or isinstance(params["preference_weights"], str)
+        ):
             params["preference_weights"] = np.asarray(params["preference_weights"]).tolist()
         params["C"], params["tol"] = float(params["C"]), float(params["tol"])
         params["max_iter"] = int(params["max_iter"])
         pairs = []
-        for (i, j), coef, intercept in zip(
-            zip(*np.triu_indices(len(self.label_names_), k=1), strict=True),
-            self.coef_,
-            self.intercept_,
-            strict=True,
-        ):
+        first, second = np.triu_indices(len(self.label_names_), k=1)
+        for i, j, coef, intercept in zip(first, second, self.coef_, self.intercept_, strict=True):
             pair: dict[str, Any] = {"labels": [int(i), int(j)]}
             if np.isfinite(intercept):
                 pair.update(coef=coef.tolist(), intercept=float(intercept))
@@ -309,7 +311,7 @@ default=None
             model.n_iter_ = int(data["n_iter"])
             n_labels = len(model.label_names_)
             pairs = data["pairs"]
-            expected = [list(pair) for pair in zip(*np.triu_indices(n_labels, k=1), strict=True)]
+            expected = np.column_stack(np.triu_indices(n_labels, k=1)).tolist()
             if [pair["labels"] for pair in pairs] != expected:
                 raise ValueError(f"'pairs' must list the label pairs {expected} in order")
             model.coef_ = np.zeros((len(pairs), model.n_features_in_))
@@ -329,11 +331,14 @@ default=None
             )
             if not shapes_match:
                 raise ValueError("array sizes do not match the numbers of labels and features")
+            finite = [model.mean_, model.scale_, model.coef_, model.preference_weights_]
+            if not all(np.isfinite(a).all() for a in finite) or (model.scale_ <= 0).any():
+                raise ValueError("values must be finite numbers and scales positive")
             model._vote_weights()
-        except RankingInputError as error:
+        except KeyError as error:
+            raise RankingInputError(f"invalid RPCRanker model: missing field {error}") from None
+        except (TypeError, ValueError) as error:  # RankingInputError is a ValueError
             raise RankingInputError(f"invalid RPCRanker model: {error}") from None
-        except (KeyError, TypeError, ValueError) as error:
-            raise RankingInputError(f"invalid RPCRanker model: {error!r}") from None
         return model
 
     def save(self, path: str | Path) -> None:
@@ -383,11 +388,12 @@ default=None
             return self.preference_weights_
         n_labels = len(self.label_names_)
         w = np.asarray(self.preference_weights, dtype=float)
-        if w.shape != (n_labels, n_labels) or not ((w >= 0) & (w <= 1)).all():
+        if w.shape != (n_labels, n_labels):
             raise RankingInputError(
-                f"preference_weights must be an array of shape ({n_labels}, {n_labels}) with "
-                f"values in [0, 1], got shape {w.shape}"
+                f"preference_weights must have shape ({n_labels}, {n_labels}), got {w.shape}"
             )
+        if not ((w >= 0) & (w <= 1)).all():
+            raise RankingInputError("preference_weights must hold values in [0, 1]")
         return w
 
 
@@ -460,12 +466,9 @@ def _fit_logistic(
     ||coef_k||^2 / 2`` divided by ``C sum(weight)``, with CE the cross-entropy against the
     fraction ``target_uk`` in [0, 1]. Each Newton step solves the exact (n_features + 1)-square
     Hessian of every unconverged column, with a backtracking (Armijo) line search per column.
-    The Hessians are accumulated in float32, twice as fast: they only steer the steps, while
-    the float64 gradient decides where the iteration converges.
     """
     n_pairs = target.shape[1]
     design = np.column_stack([X, np.ones(len(X))])
-    design32 = design.astype(np.float32)
     share = weight / weight.sum()
     ridge = np.full(design.shape[1], 1.0 / (C * weight.sum()))
     ridge[-1] = 0.0  # the intercept is not penalised
@@ -475,6 +478,8 @@ def _fit_logistic(
         return share @ (_softplus(z) - target * z) + 0.5 * (ridge * params**2).sum(axis=1), z
 
     params = np.zeros((n_pairs, design.shape[1]))
+    mean = np.clip(share @ target, 1e-6, 1 - 1e-6)
+    params[:, -1] = np.log(mean / (1 - mean))  # start from the best constant model
     loss, z = objective(params)
     for iteration in range(max_iter):
         p = expit(z)
@@ -482,16 +487,21 @@ def _fit_logistic(
         active = np.abs(gradient).max(axis=1) > tol
         if not active.any():
             return params[:, :-1], params[:, -1], iteration
-        curvature = (p[:, active] * (1.0 - p[:, active]) * share[:, None]).astype(np.float32)
-        hessian = np.stack([(design32 * c[:, None]).T @ design32 for c in curvature.T])
-        hessian = hessian + np.diag(ridge)
+        root = np.sqrt(p[:, active] * (1.0 - p[:, active]) * share[:, None])
+        hessian = np.empty((len(root.T), len(ridge), len(ridge)))
+        for k, r in enumerate(root.T):
+            scaled = design * r[:, None]
+            hessian[k] = scaled.T @ scaled  # numpy makes this one symmetric rank-k update
+        hessian += np.diag(ridge)
         step = np.zeros_like(params)
         step[active] = -np.linalg.solve(hessian, gradient[active][:, :, None])[:, :, 0]
         slope = (gradient * step).sum(axis=1)
         length = np.ones(n_pairs)
         while True:
             new_loss, new_z = objective(params + length[:, None] * step)
-            accepted = new_loss <= loss + 1e-4 * length * slope
+            # Armijo's sufficient decrease, with slack for rounding once converged.
+            slack = 16 * np.finfo(float).eps * np.abs(loss)
+            accepted = new_loss <= loss + 1e-4 * length * slope + slack
             if accepted.all() or length.min() < 1e-10:
                 break
             length[~accepted] /= 2.0

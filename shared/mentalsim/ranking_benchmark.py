@@ -31,8 +31,7 @@ DATA_ENV = "MENTALSIM_LABEL_RANKING_DATA"
 _FOLDS = 10
 _SEED = 0
 _C = 1.0
-_SPEED_SHAPE = {"n_scenes": 400, "repetitions": 100, "n_features": 194, "n_labels": 4}
-_SPEED_FITS = 3  # median of this many fits
+_SPEED_FITS = 5  # median of this many fits
 _PREDICT_CALLS = 1000
 
 
@@ -46,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "../shared/data/label_ranking beside the repository)",
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument(
+        "--no-speed",
+        action="store_true",
+        help="skip the speed measurement on 40,000 synthetic samples (about 20 s)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,20 +59,22 @@ def run(args: argparse.Namespace) -> int:
     if not paths:
         raise RankingInputError(f"no *.csv label-ranking files in {directory}")
     datasets = [load_label_ranking(path) for path in paths]
+    speed_steps = 0 if args.no_speed else 2 * _SPEED_FITS + 2
     with tqdm(
-        total=len(datasets) * _FOLDS + 2 * _SPEED_FITS + 2,
+        total=len(datasets) * _FOLDS + speed_steps,
         desc="bench ranking",
         unit="fit",
         file=sys.stderr,
         disable=None,
     ) as progress:
-        report = {
+        report: dict[str, Any] = {
             "folds": _FOLDS,
             "seed": _SEED,
             "C": _C,
             "datasets": [cross_validate(data, progress) for data in datasets],
-            "speed": measure_speed(progress),
         }
+        if not args.no_speed:
+            report["speed"] = measure_speed(progress)
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return 0
 
@@ -170,16 +176,22 @@ def make_repeated_scenes(
     return np.repeat(scenes, repetitions, axis=0), Y
 
 
-def measure_speed(progress: tqdm) -> dict[str, Any]:
-    """RPC fit time on 40,000 x 194 x 4 synthetic data, repeated scenes (the paper's case) and
-    all-distinct rows, the reference's fit time, and the latency of predicting one sample."""
+def measure_speed(
+    progress: tqdm,
+    *,
+    n_scenes: int = 400,
+    repetitions: int = 100,
+    n_features: int = 194,
+    n_labels: int = 4,
+) -> dict[str, Any]:
+    """RPC fit time on synthetic data of the paper's size (Section 6.2.6) with repeated scenes,
+    and with every row distinct; the reference's fit time; the latency of predicting one
+    sample."""
     progress.set_postfix_str("speed")
-    shape = _SPEED_SHAPE
-    n_samples = shape["n_scenes"] * shape["repetitions"]
-    repeated = make_repeated_scenes(**shape, random_state=_SEED)
-    distinct = make_repeated_scenes(
-        **{**shape, "n_scenes": n_samples, "repetitions": 1}, random_state=_SEED
-    )
+    n_samples = n_scenes * repetitions
+    shape = {"n_features": n_features, "n_labels": n_labels, "random_state": _SEED}
+    repeated = make_repeated_scenes(n_scenes=n_scenes, repetitions=repetitions, **shape)
+    distinct = make_repeated_scenes(n_scenes=n_samples, repetitions=1, **shape)
 
     def median_fit_seconds(X: np.ndarray, Y: np.ndarray) -> tuple[float, RPCRanker]:
         times = []
@@ -197,7 +209,7 @@ def measure_speed(progress: tqdm) -> dict[str, Any]:
     fit_reference = time.perf_counter() - start
     progress.update()
 
-    scenes = repeated[0][:: shape["repetitions"]]
+    scenes = repeated[0][::repetitions]
     latencies = []
     for call in range(_PREDICT_CALLS):
         sample = scenes[call % len(scenes)][None, :]
@@ -207,9 +219,10 @@ def measure_speed(progress: tqdm) -> dict[str, Any]:
     progress.update()
     return {
         "n_samples": n_samples,
-        "n_features": shape["n_features"],
-        "n_labels": shape["n_labels"],
-        "n_distinct_rows": shape["n_scenes"],
+        "n_features": n_features,
+        "n_labels": n_labels,
+        "n_scenes": n_scenes,
+        "repetitions": repetitions,
         "fit_seconds": fit_repeated,
         "fit_seconds_all_rows_distinct": fit_distinct,
         "fit_seconds_reference": fit_reference,
@@ -235,7 +248,9 @@ def format_report(report: dict[str, Any]) -> str:
             f"| {row['tau_soft'] - row['tau_reference']:+.4f} | {row['fit_seconds']:.3f} "
             f"| {row['fit_seconds_reference']:.3f} |"
         )
-    speed = report["speed"]
+    speed = report.get("speed")
+    if speed is None:
+        return "\n".join(lines)
     lines += [
         "",
         f"Speed: {speed['n_samples']} samples x {speed['n_features']} features, "
@@ -243,11 +258,11 @@ def format_report(report: dict[str, Any]) -> str:
         "",
         "| measure | value |",
         "|---|---:|",
-        f"| RPC fit, {speed['n_distinct_rows']} distinct scenes x "
-        f"{speed['n_samples'] // speed['n_distinct_rows']} repetitions | "
-        f"{speed['fit_seconds']:.3f} s |",
+        f"| RPC fit, {speed['n_scenes']} scenes x {speed['repetitions']} repetitions "
+        f"| {speed['fit_seconds']:.3f} s |",
         f"| RPC fit, all rows distinct | {speed['fit_seconds_all_rows_distinct']:.3f} s |",
-        f"| reference fit, repeated scenes | {speed['fit_seconds_reference']:.3f} s |",
+        f"| reference fit, {speed['n_scenes']} scenes x {speed['repetitions']} repetitions "
+        f"| {speed['fit_seconds_reference']:.3f} s |",
         f"| predict one sample, median | {speed['predict_one_ms_median']:.3f} ms |",
         f"| predict one sample, 99th percentile | {speed['predict_one_ms_p99']:.3f} ms |",
     ]

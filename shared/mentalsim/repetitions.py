@@ -65,7 +65,8 @@ class Repetitions:
 
 def _plan_one(job) -> PlanResult:
     scene, seed, repetition, noise, weights, exhaustive = job
-    rng = np.random.default_rng(np.random.SeedSequence([seed, repetition]))
+    entropy = seed if isinstance(seed, tuple) else (seed,)
+    rng = np.random.default_rng(np.random.SeedSequence([*entropy, repetition]))
     return plan_scene(scene, rng=rng, noise=noise, weights=weights, exhaustive=exhaustive)
 
 
@@ -78,14 +79,17 @@ def plan_repetitions(
     scene: Scene,
     repetitions: int,
     *,
-    seed: int = 0,
+    seed: int | tuple[int, ...] = 0,
     noise: Noise | None = None,
     weights=DEFAULT_WEIGHTS,
     exhaustive: bool = False,
     processes: int | None = None,
     progress: bool = False,
 ) -> Repetitions:
-    """Plan ``scene`` ``repetitions`` times with independent noise, on ``processes`` cores."""
+    """Plan ``scene`` ``repetitions`` times with independent noise, on ``processes`` cores.
+
+    Repetition r draws from ``SeedSequence([*seed, r])`` (``seed`` an int or a tuple of ints).
+    """
     if repetitions < 1:
         raise ValueError("repetitions must be at least 1")
     noise = Noise() if noise is None else noise

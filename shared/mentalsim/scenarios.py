@@ -10,12 +10,19 @@ front of the workspace looking along +x, z is up, y points to the robot's left.
   right-handed: its gripper starts to the robot's right (-y) and its reach is centred on the right
   shoulder, so objects on the left are harder to plan for (Section 4.4, Fig. 9).
 
-A user scenario is a JSON file with the same fields as :class:`Scenario`.
+Each scenario has a :class:`Camera`, the robot's depth sensor that the visibility features see
+through (Section 4.3.2): in the logistics scenario a sensor in front of the container opening
+looking in, in the supermarket the PR2's high head camera tilted down onto board 2.
+
+A user scenario is a JSON file with the same fields as :class:`Scenario`; its ``camera`` is
+``{"position": [...], "target": [...], "fov": degrees, "width": px, "height": px}`` and defaults
+to :func:`default_camera`.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +38,48 @@ class StaticBox:
 
     centre: tuple[float, float, float]
     half_extents: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole depth camera at ``position`` looking at ``target``, image rows up along +z.
+
+    ``fov`` is the vertical field of view in degrees; ``width`` x ``height`` the image in
+    pixels; ``near`` and ``far`` the clipping planes of the depth buffer in metres.
+    """
+
+    position: tuple[float, float, float]
+    target: tuple[float, float, float]
+    fov: float = 45.0
+    width: int = 160
+    height: int = 120
+    near: float = 0.1
+    far: float = 8.0
+
+
+_DEFAULT_CAMERA_ELEVATION = 35.0  # degrees above the horizontal, looking down from the robot
+_DEFAULT_CAMERA_MARGIN = 1.2  # the spawn region's bounding sphere fills 1/1.2 of the view
+
+
+def default_camera(spawn_lo, spawn_hi, access, fov: float = 50.0) -> Camera:
+    """A camera on the robot's side of the workspace, looking down onto the spawn region.
+
+    It looks at the centre of the spawn region's floor from the horizontal part of the
+    ``access`` direction (towards the robot), ``_DEFAULT_CAMERA_ELEVATION`` degrees up, far
+    enough away that the spawn region's bounding sphere fits the vertical field of view.
+    """
+    lo, hi = np.asarray(spawn_lo, float), np.asarray(spawn_hi, float)
+    target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    towards_robot = np.array([access[0], access[1], 0.0])
+    if np.linalg.norm(towards_robot) < 1e-6:
+        towards_robot = np.array([-1.0, 0.0, 0.0])
+    towards_robot /= np.linalg.norm(towards_robot)
+    elevation = math.radians(_DEFAULT_CAMERA_ELEVATION)
+    direction = math.cos(elevation) * towards_robot + np.array([0.0, 0.0, math.sin(elevation)])
+    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 0.1)
+    distance = _DEFAULT_CAMERA_MARGIN * radius / math.tan(math.radians(fov) / 2)
+    position = target + distance * direction
+    return Camera(tuple(position.tolist()), tuple(target.tolist()), fov=fov)
 
 
 @dataclass(frozen=True)
@@ -51,6 +100,12 @@ class Scenario:
     static_friction: float = 100.0  # reference facts: 100 on container floor / shelf
     max_objects: int = 12
     description: str = ""
+    camera: Camera | None = None  # the robot's depth sensor; None: :func:`default_camera`
+
+    def __post_init__(self):
+        if self.camera is None:
+            camera = default_camera(self.spawn_lo, self.spawn_hi, self.access)
+            object.__setattr__(self, "camera", camera)
 
     @property
     def floor_z(self) -> float:
@@ -96,6 +151,8 @@ def _container() -> Scenario:
         spawn_hi=(3.64, 0.51, 0.9),
         object_set=("dhl_box", "dhl_box", "detergent_bottle", "barrel"),
         description="container unloading (RobLog), unloading robot in front of the opening",
+        # the unloading robot's sensor, 0.5 m in front of the opening at 1.5 m, looking in
+        camera=Camera((1.6, 0.0, 1.5), (3.0, 0.0, 0.45), fov=42.0),
     )
 
 
@@ -122,6 +179,8 @@ def _shelf() -> Scenario:
         spawn_hi=(1.68, 0.10, 0.85),
         object_set=("cornflakes_box", "salt_box", "can", "tomato_sauce_box"),
         description="shelf replenishment, right-handed PR2 working on board 2",
+        # the PR2's head camera with the torso up, tilted down under board 3 onto board 2
+        camera=Camera((0.6, -0.1, 1.55), (1.5, -0.1, 0.68), fov=50.0),
     )
 
 
@@ -138,6 +197,24 @@ def _triple(data: dict[str, Any], key: str, where: str) -> tuple[float, float, f
     ):
         raise SceneError(f"{where}.{key} must be a list of 3 finite numbers, got {value!r}")
     return tuple(float(v) for v in value)
+
+
+def _camera_from_dict(data: Any, where: str) -> Camera:
+    if not isinstance(data, dict):
+        raise SceneError(f"{where} must be an object with position, target, fov, width, height")
+    position, target = _triple(data, "position", where), _triple(data, "target", where)
+    if np.linalg.norm(np.subtract(target, position)) < 1e-3:
+        raise SceneError(f"{where}: position and target must be apart")
+    fov = data.get("fov", 50.0)
+    if isinstance(fov, bool) or not isinstance(fov, int | float) or not 1 <= fov <= 170:
+        raise SceneError(f"{where}.fov must be a vertical field of view of 1..170 degrees")
+    size = {}
+    for key, default in (("width", 160), ("height", 120)):
+        value = data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int) or not 16 <= value <= 1024:
+            raise SceneError(f"{where}.{key} must be an integer of 16..1024 pixels, got {value!r}")
+        size[key] = value
+    return Camera(position, target, fov=float(fov), **size)
 
 
 def scenario_from_dict(data: Any, where: str = "scenario") -> Scenario:
@@ -181,6 +258,7 @@ def scenario_from_dict(data: Any, where: str = "scenario") -> Scenario:
         spawn_hi=_triple(data, "spawn_hi", where) if "spawn_hi" in data else fields["workspace_hi"],
         object_set=tuple(object_set),
         description=str(data.get("description", "")),
+        camera=_camera_from_dict(data["camera"], f"{where}.camera") if "camera" in data else None,
         **fields,
     )
 

@@ -505,3 +505,71 @@ class Physics:
             k: np.array([(*position, *orientation) for position, orientation in v])
             for k, v in trajectories.items()
         }
+
+    # -- perception (features) ---------------------------------------------------------------
+
+    def contact(self, a: str, b: str, *, max_distance: float = 0.001):
+        """The contact of object ``a`` with object ``b`` found by the last simulation step.
+
+        Returns ``(point, normal, force)`` over the contact points closer than ``max_distance``
+        metres: the mean contact point (the midpoint of the two bodies' points, metres, shape
+        (3,)), the mean contact normal on ``b`` pointing towards ``a`` (unit length, shape (3,))
+        and the total normal force (N). All zeros when the two do not touch.
+        """
+        points = [
+            c
+            for c in self._client.getContactPoints(bodyA=self.bodies[a], bodyB=self.bodies[b])
+            if c[8] <= max_distance
+        ]
+        if not points:
+            return np.zeros(3), np.zeros(3), 0.0
+        data = np.array([(*c[5], *c[6], *c[7], c[9]) for c in points])
+        point = (data[:, 0:3] + data[:, 3:6]).mean(axis=0) / 2
+        normal = data[:, 6:9].mean(axis=0)
+        length = float(np.linalg.norm(normal))
+        if length > 1e-9:
+            normal = normal / length
+        return point, normal, float(data[:, 9].sum())
+
+    def surface_distance(self, object_id: str, others, max_distance: float) -> float:
+        """Distance (m) from an object's surface to the nearest surface of ``others``.
+
+        At most ``max_distance`` (also when ``others`` is empty); 0 when they touch or overlap.
+        """
+        body = self.bodies[object_id]
+        nearest = max_distance
+        for other in others:
+            for point in self._client.getClosestPoints(body, self.bodies[other], max_distance):
+                nearest = min(nearest, point[8])
+        return max(float(nearest), 0.0)
+
+    def render(self, view_matrix, projection_matrix, width: int, height: int):
+        """Depth buffer and object labels of one camera image (pybullet's tiny renderer).
+
+        ``view_matrix`` and ``projection_matrix`` are row-major 4x4 OpenGL matrices. Returns
+        ``(depth, labels)``, both of shape (height, width) with row 0 at the top of the image:
+        the non-linear depth buffer in [0, 1], and the index into ``scene.objects`` of the
+        object seen at each pixel (-1: the environment or nothing). The gripper is moved out
+        of view for the image and put back.
+        """
+        client = self._client
+        position, orientation = client.getBasePositionAndOrientation(self._gripper)
+        velocity = client.getBaseVelocity(self._gripper)
+        client.resetBasePositionAndOrientation(self._gripper, [0.0, 0.0, _PARKING_Z], orientation)
+        try:
+            image = client.getCameraImage(
+                width,
+                height,
+                viewMatrix=np.asarray(view_matrix, float).T.ravel().tolist(),
+                projectionMatrix=np.asarray(projection_matrix, float).T.ravel().tolist(),
+                renderer=pybullet.ER_TINY_RENDERER,
+            )
+        finally:
+            client.resetBasePositionAndOrientation(self._gripper, position, orientation)
+            client.resetBaseVelocity(self._gripper, *velocity)
+        bodies = [self.bodies[o.id] for o in self.scene.objects]
+        index = np.full(max(bodies + self._statics + [self._gripper]) + 2, -1)  # [-1] -> -1
+        index[bodies] = np.arange(len(bodies))
+        depth = np.reshape(image[3], (height, width))
+        labels = index[np.reshape(image[4], (height, width))]
+        return depth, labels

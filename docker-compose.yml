@@ -1,0 +1,73 @@
+# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, and workers.
+#   docker compose up -d                      # one worker
+#   docker compose up -d --scale worker=8     # eight workers (one core each)
+# Workers on other machines join the same pool with `mentalsim worker` and the same
+# REDIS_URL and DATABASE_URL. Settings come from the environment (mentalsim/settings.py).
+
+x-mentalsim: &mentalsim
+  image: mentalsim:latest
+  build: .
+  environment: &environment
+    DATABASE_URL: postgresql://mentalsim:mentalsim@postgres:5432/mentalsim
+    REDIS_URL: redis://redis:6379/0
+    MENTALSIM_TASK_SOFT_LIMIT: "3000"
+    MENTALSIM_TASK_HARD_LIMIT: "3600"
+    MENTALSIM_LOAD_THRESHOLD: "${MENTALSIM_LOAD_THRESHOLD:-50}"
+    MENTALSIM_WINDOW: "${MENTALSIM_WINDOW:-}"
+  restart: unless-stopped
+
+services:
+  redis:
+    image: redis:7
+    command: redis-server --appendonly yes --save ""
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: mentalsim
+      POSTGRES_PASSWORD: mentalsim
+      POSTGRES_DB: mentalsim
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "mentalsim"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  migrate:
+    <<: *mentalsim
+    command: mentalsim migrate
+    restart: "no"
+    depends_on:
+      postgres:
+        condition: service_healthy
+
+  worker:
+    <<: *mentalsim
+    command: mentalsim worker --concurrency 1
+    depends_on:
+      redis:
+        condition: service_healthy
+      migrate:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "mentalsim", "status"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+    # longer than the hard time limit of a task: a stopped worker finishes its job first
+    stop_grace_period: 65m
+
+volumes:
+  redis-data:
+  postgres-data:

@@ -1,0 +1,95 @@
+"""A consumer bootstep in the worker's main process: heartbeat, load-free times, reaper.
+
+Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU, lets the :class:`LoadGate` decide
+whether the worker may take new work (cancelling or re-adding the queue consumer), stores the
+worker's state with its heartbeat, and, holding a short Redis lock so that one worker of the
+pool does it at a time, requeues jobs whose heartbeat went stale and sends the queued jobs that
+have no message yet (enqueued while the broker was down, or requeued).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from datetime import datetime
+from functools import partial
+
+import redis
+from celery import bootsteps
+
+from mentalsim.factory import dispatch, reap_stale_jobs
+from mentalsim.load_gate import CpuMeter, LoadGate
+from mentalsim.queue import QUEUE, send_jobs
+from mentalsim.storage import Worker, make_engine, make_sessions, utcnow
+
+log = logging.getLogger("mentalsim.worker")
+_REAPER_LOCK = "mentalsim:reaper"
+
+
+class FactoryStep(bootsteps.StartStopStep):
+    requires = {"celery.worker.consumer.tasks:Tasks"}
+
+    def __init__(self, consumer, **kwargs):
+        super().__init__(consumer, **kwargs)
+        self.thread: threading.Thread | None = None
+        self.stopping = threading.Event()
+
+    def start(self, consumer) -> None:
+        from mentalsim_worker.app import settings
+
+        self.consumer, self.queue, self.settings = consumer, QUEUE, settings
+        self.name = consumer.hostname
+        self.sessions = make_sessions(make_engine(settings.database_url))
+        self.gate = LoadGate(settings.load_threshold, settings.window)
+        self.meter = CpuMeter(os.getpid())
+        self.state = "working"
+        self.stopping.clear()
+        self.thread = threading.Thread(target=self._loop, daemon=True, name="mentalsim-step")
+        self.thread.start()
+
+    def stop(self, consumer) -> None:
+        self.stopping.set()
+        if self.thread is not None:
+            self.thread.join(timeout=5)
+        self._record("stopped", None, None)
+
+    def _loop(self) -> None:
+        while not self.stopping.wait(self.settings.heartbeat):
+            try:
+                self._tick()
+            except Exception:  # a database or broker hiccup must not kill the worker
+                log.exception("worker heartbeat failed; retrying at the next beat")
+
+    def _tick(self) -> None:
+        host, other = self.meter.sample()
+        state = self.gate.update(other, datetime.now())
+        if state != self.state:
+            if state == "working":
+                self.consumer.add_task_queue(self.queue)
+            elif self.state == "working":
+                self.consumer.cancel_task_queue(self.queue)
+            log.info("worker %s: %s -> %s (other CPU %.0f%%)", self.name, self.state, state, other)
+            self.state = state
+        self._record(state, host, other)
+        self._reap()
+
+    def _record(self, state: str, host: float | None, other: float | None) -> None:
+        with self.sessions.begin() as session:
+            worker = session.get(Worker, self.name)
+            if worker is None:
+                worker = Worker(name=self.name, concurrency=self.consumer.pool.num_processes)
+                session.add(worker)
+            worker.state, worker.heartbeat_at = state, utcnow()
+            worker.host_cpu, worker.other_cpu = host, other
+
+    def _reap(self) -> None:
+        """One worker at a time: requeue stale jobs, then send every job without a message."""
+        broker = redis.Redis.from_url(self.settings.redis_url)
+        if not broker.set(_REAPER_LOCK, self.name, nx=True, ex=int(self.settings.heartbeat) + 1):
+            return
+        for job_id in reap_stale_jobs(self.sessions, stale_after=self.settings.stale_after):
+            log.warning("job %s: heartbeat went stale, requeued", job_id)
+        sent = dispatch(self.sessions, partial(send_jobs, self.consumer.app))
+        if sent:
+            log.info("sent %d queued job(s) to the broker", sent)

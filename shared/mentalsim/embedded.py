@@ -1,0 +1,146 @@
+"""``mentalsim up``: the whole factory on one machine, nothing to install but the README's set-up.
+
+Starts a real Redis locally (unless ``REDIS_URL`` points elsewhere or one already answers),
+brings the database (SQLite in ``var/`` by default) to the newest schema, starts one worker
+process per core, prints where to look and a live progress line, and stops everything cleanly
+on Ctrl-C. Queued work survives a restart: it lives in the jobs table and in Redis's
+append-only file.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from urllib.parse import urlparse
+
+from mentalsim.broker import RedisServer
+from mentalsim.settings import Settings
+from mentalsim.storage import make_engine, make_sessions, migrate
+
+_STOP_GRACE = 15.0  # seconds a worker gets to finish its shutdown before it is killed
+_LINE_EVERY = 10.0  # seconds between progress lines when stderr is not a terminal
+
+
+def worker_command(concurrency: int, name: str = "worker") -> list[str]:
+    """The command of one worker service process (what ``mentalsim worker`` runs)."""
+    return [
+        sys.executable, "-m", "celery", "-A", "mentalsim_worker.app", "worker",
+        "--concurrency", str(concurrency), "--pool", "prefork",
+        "--hostname", f"{name}-{os.getpid()}@%h", "--loglevel", "INFO",
+    ]  # fmt: skip
+
+
+def _local(url: str) -> bool:
+    return urlparse(url).hostname in ("127.0.0.1", "localhost")
+
+
+class Factory:
+    """The processes of the embedded factory (use as a context manager)."""
+
+    def __init__(self, settings: Settings, *, workers: int):
+        self.settings = settings
+        self.workers = workers
+        self.redis: RedisServer | None = None
+        self.processes: list[subprocess.Popen] = []
+        self.logs = settings.var_dir / "logs"
+
+    def start(self) -> Factory:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        redis = RedisServer(self.settings.redis_url, self.settings.var_dir / "redis")
+        if _local(self.settings.redis_url) and not redis.ping():
+            self.redis = redis.start()
+        migrate(self.settings.database_url)
+        log = open(self.logs / "worker.log", "ab")  # noqa: SIM115 - closed in stop()
+        self._log = log
+        self.processes.append(
+            subprocess.Popen(
+                worker_command(self.workers),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,  # its own process group: stopped as a whole
+                env=os.environ.copy(),
+            )
+        )
+        return self
+
+    def stop(self) -> None:
+        for process in self.processes:
+            if process.poll() is None:
+                os.killpg(process.pid, signal.SIGTERM)
+        deadline = time.monotonic() + _STOP_GRACE
+        for process in self.processes:
+            try:
+                process.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)  # running jobs are requeued (acks late)
+                process.wait()
+        self.processes.clear()
+        if self.redis is not None:
+            self.redis.stop()
+            self.redis = None
+        if getattr(self, "_log", None):
+            self._log.close()
+
+    def alive(self) -> bool:
+        return all(p.poll() is None for p in self.processes)
+
+    def __enter__(self) -> Factory:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def run_up(settings: Settings, *, workers: int, until_done: bool = False) -> int:
+    """Run the factory in the foreground until Ctrl-C (or, with ``until_done``, no work left)."""
+    from tqdm import tqdm
+
+    from mentalsim.factory import status_summary
+
+    print(f"mentalsim factory: database {settings.database_url}")
+    print(f"                   broker   {settings.redis_url}")
+    print(f"                   logs     {settings.var_dir / 'logs'}")
+    print(f"                   {workers} worker process(es); Ctrl-C stops everything")
+    sessions = make_sessions(make_engine(settings.database_url))
+    stop = {"now": False}
+
+    def _stop(*_):
+        stop["now"] = True
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    with Factory(settings, workers=workers) as factory:
+        bar = tqdm(desc="jobs", unit="job", dynamic_ncols=True, disable=not sys.stderr.isatty())
+        last_line = 0.0
+        try:
+            while not stop["now"]:
+                with sessions() as session:
+                    summary = status_summary(session)
+                jobs = summary["jobs"]
+                total = sum(jobs.values())
+                states = ",".join(w["state"] for w in summary["workers"] if w["state"] != "stopped")
+                line = (
+                    f"done {jobs['done']}/{total} running {jobs['running']} failed {jobs['failed']}"
+                    f" {summary['jobs_per_hour']:.0f}/h workers [{states}]"
+                )
+                if bar.disable and time.monotonic() - last_line >= _LINE_EVERY:
+                    print(line, flush=True)
+                    last_line = time.monotonic()
+                bar.total, bar.n = total, jobs["done"] + jobs["failed"]
+                bar.set_postfix_str(line.split(" ", 2)[2])
+                if not factory.alive():
+                    print("\nmentalsim: the worker stopped; see its log", file=sys.stderr)
+                    return 1
+                if until_done and total and jobs["queued"] == jobs["running"] == 0:
+                    print(line, flush=True)
+                    break
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            bar.close()
+            print("mentalsim: stopping the factory ...", file=sys.stderr)
+            signal.signal(signal.SIGTERM, previous)
+    return 0

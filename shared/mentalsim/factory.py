@@ -1,0 +1,339 @@
+"""The data factory's job lifecycle (Section 5, Algorithm 4 lines 5-9): store, execute, reap.
+
+Data flows one way with ids only between stages: :func:`enqueue_scenes` stores a campaign's
+scenes and their jobs and returns the job ids to send to the broker; a worker calls
+:func:`execute_job` with a job id, which plans the variant's search tree with all its
+repetitions and stores samples and features in one transaction. The jobs table is the truth:
+
+- a job is started at most ``max_attempts`` times; a worker that dies mid-task leaves the job
+  ``running`` with an attempt counted, and the broker redelivers the message (late
+  acknowledgement); when the cap is reached the job fails with its reason;
+- a running job whose heartbeat went stale is requeued by :func:`reap_stale_jobs`;
+- storing is idempotent: samples are unique per (variant, repetition), so a duplicate delivery
+  after a broker restart stores nothing twice.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from mentalsim.errors import MentalsimError
+from mentalsim.scene import Scene as SceneModel
+from mentalsim.scene import parse_scene
+from mentalsim.storage import Campaign, Features, Job, Sample, Scene, Variant, Worker, utcnow
+
+#: What a job's work function returns: sample rows and, optionally, the variant's features.
+WorkResult = tuple[list[dict[str, Any]], dict[str, Any] | None]
+
+
+class JobError(MentalsimError):
+    """A job cannot be done: its reason is stored with the failed job."""
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    name: str
+    scenario: str
+    object_set: list[str]
+    variants: int = 5
+    repetitions: int = 100
+    seed: int = 0
+    noise: float = 1.0
+
+
+def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
+    """The campaign named ``spec.name``, created from ``spec`` if it does not exist yet."""
+    campaign = session.scalar(select(Campaign).where(Campaign.name == spec.name))
+    if campaign is not None:
+        return campaign
+    campaign = Campaign(
+        name=spec.name,
+        scenario=spec.scenario,
+        object_set=list(spec.object_set),
+        params={
+            "variants": spec.variants,
+            "repetitions": spec.repetitions,
+            "seed": spec.seed,
+            "noise": spec.noise,
+        },
+    )
+    session.add(campaign)
+    session.flush()
+    return campaign
+
+
+def next_scene_index(session: Session, campaign_name: str) -> int:
+    """Index the next base scene of a campaign gets (0 for a new campaign)."""
+    return session.scalar(
+        select(func.coalesce(func.max(Scene.index) + 1, 0))
+        .join(Campaign, Scene.campaign_id == Campaign.id)
+        .where(Campaign.name == campaign_name)
+    )
+
+
+def enqueue_scenes(
+    session: Session,
+    campaign: Campaign,
+    scenes: list[list[SceneModel]],
+    *,
+    splits: list[str] | None = None,
+    batch: int = 0,
+) -> list[int]:
+    """Store base scenes (each a list of variants) with one queued job per variant."""
+    start = next_scene_index(session, campaign.name)
+    job_ids = []
+    for offset, group in enumerate(scenes):
+        split = splits[offset] if splits else "train"
+        scene = Scene(campaign_id=campaign.id, index=start + offset, split=split, batch=batch)
+        session.add(scene)
+        session.flush()
+        for number, variant_scene in enumerate(group):
+            variant = Variant(scene_id=scene.id, variant=number, scene_json=variant_scene.to_dict())
+            session.add(variant)
+            session.flush()
+            job = Job(variant_id=variant.id, campaign_id=campaign.id)
+            session.add(job)
+            session.flush()
+            job_ids.append(job.id)
+    return job_ids
+
+
+def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> WorkResult:
+    """Plan one variant ``params["repetitions"]`` times in this process (one core)."""
+    from mentalsim.noise import Noise
+    from mentalsim.repetitions import plan_repetitions
+
+    scene = parse_scene(scene_json)
+    result = plan_repetitions(
+        scene,
+        int(params.get("repetitions", 1)),
+        seed=entropy,
+        noise=Noise().scaled(float(params.get("noise", 1.0))),
+        processes=1,
+    )
+    samples = []
+    for repetition, p in enumerate(result.plans):
+        samples.append(
+            {
+                "repetition": repetition,
+                "sequence": p.sequence,
+                "cost": p.cost if np.isfinite(p.cost) else None,
+                "node_costs": p.node_costs,
+                "second_cost": p.second_cost if np.isfinite(p.second_cost) else None,
+                "second_node_costs": p.second_node_costs,
+                "pruned": p.pruned,
+                "total_nodes": p.total_nodes,
+                "simulated_nodes": p.simulated_nodes,
+                "significant_nodes": p.significant_nodes,
+                "relaxed": p.relaxed,
+                "seconds": p.seconds,
+            }
+        )
+    return samples, _features(scene)
+
+
+def _features(scene: SceneModel) -> dict[str, Any] | None:
+    from mentalsim.features import scene_features
+
+    features = scene_features(scene)
+    return {"labels": scene.ids, "names": list(features.names), "values": features.values.tolist()}
+
+
+class _Heartbeat(threading.Thread):
+    """Touches a running job's heartbeat until stopped, so the reaper leaves it alone."""
+
+    def __init__(self, sessions: sessionmaker, job_id: int, every: float):
+        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
+        self.sessions, self.job_id, self.every = sessions, job_id, every
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        while not self.stopped.wait(self.every):
+            with self.sessions.begin() as session:
+                session.execute(
+                    update(Job)
+                    .where(Job.id == self.job_id, Job.status == "running")
+                    .values(heartbeat_at=utcnow())
+                )
+
+    def stop(self) -> None:
+        self.stopped.set()
+        self.join()
+
+
+def _fail(sessions: sessionmaker, job_id: int, reason: str) -> str:
+    with sessions.begin() as session:
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(status="failed", error=reason[:2000], finished_at=utcnow())
+        )
+    return "failed"
+
+
+def execute_job(
+    sessions: sessionmaker,
+    job_id: int,
+    *,
+    worker: str,
+    max_attempts: int,
+    heartbeat: float,
+    stale_after: float,
+    work: Callable[[dict, dict, tuple[int, ...]], WorkResult] = plan_variant,
+) -> str:
+    """Run one job; returns ``done``, ``failed``, ``retry`` (queued again), ``busy`` (another
+    worker holds it) or ``missing``.
+
+    Safe to call twice for the same job: a finished job is left alone.
+    """
+    with sessions.begin() as session:
+        job = session.get(Job, job_id, with_for_update=True)
+        if job is None:
+            return "missing"
+        if job.status in ("done", "failed"):
+            return job.status
+        fresh = utcnow() - timedelta(seconds=stale_after)
+        if job.status == "running" and job.heartbeat_at and job.heartbeat_at > fresh:
+            return "busy"  # a duplicate delivery while another worker is on it
+        if job.attempts >= max_attempts:
+            job.status, job.finished_at = "failed", utcnow()
+            job.error = f"gave up after {job.attempts} attempts: the worker was lost each time" + (
+                f" (last error: {job.error})" if job.error else ""
+            )
+            return "failed"
+        job.attempts += 1
+        job.status, job.worker = "running", worker
+        job.started_at = job.heartbeat_at = utcnow()
+        variant = session.get(Variant, job.variant_id)
+        scene = session.get(Scene, variant.scene_id)
+        campaign = session.get(Campaign, job.campaign_id)
+        scene_json, params = variant.scene_json, dict(campaign.params)
+        entropy = (int(params.get("seed", 0)), scene.index, variant.variant)
+    beat = _Heartbeat(sessions, job_id, heartbeat)
+    beat.start()
+    start = time.perf_counter()
+    try:
+        samples, features = work(scene_json, params, entropy)
+    except MentalsimError as error:  # the scene itself is bad: retrying cannot help
+        return _fail(sessions, job_id, f"{type(error).__name__}: {error}")
+    except Exception as error:  # anything else may be transient: queue it again, count it
+        with sessions.begin() as session:
+            session.execute(
+                update(Job)
+                .where(Job.id == job_id)
+                .values(
+                    status="queued",
+                    worker=None,
+                    sent_at=None,
+                    error=f"{type(error).__name__}: {error}",
+                )  # fmt: skip
+            )
+        return "retry"
+    finally:
+        beat.stop()
+    _store(sessions, job_id, variant.id, samples, features, time.perf_counter() - start)
+    return "done"
+
+
+def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
+    """Samples, features and the job's completion in one transaction; duplicates are skipped."""
+    with sessions.begin() as session:
+        known = set(
+            session.scalars(select(Sample.repetition).where(Sample.variant_id == variant_id))
+        )
+        for row in samples:
+            if row["repetition"] not in known:
+                session.add(Sample(variant_id=variant_id, job_id=job_id, **row))
+        if features is not None and session.get(Features, variant_id) is None:
+            session.add(Features(variant_id=variant_id, **features))
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(status="done", finished_at=utcnow(), seconds=seconds, error=None)
+        )
+
+
+def dispatch(sessions: sessionmaker, send: Callable[[list[int]], list[int]]) -> int:
+    """Send the queued jobs that have no message yet (broker was down, or reaped); returns
+    how many were sent. ``send`` is :func:`mentalsim.queue.send_jobs` bound to a producer."""
+    with sessions() as session:
+        unsent = list(
+            session.scalars(
+                select(Job.id).where(Job.status == "queued", Job.sent_at.is_(None)).order_by(Job.id)
+            )
+        )
+    if not unsent:
+        return 0
+    try:
+        sent = send(unsent)
+    except MentalsimError as error:
+        sent = getattr(error, "sent", [])
+        mark_sent(sessions, sent)
+        raise
+    mark_sent(sessions, sent)
+    return len(sent)
+
+
+def mark_sent(sessions: sessionmaker, job_ids: list[int]) -> None:
+    if job_ids:
+        with sessions.begin() as session:
+            session.execute(update(Job).where(Job.id.in_(job_ids)).values(sent_at=utcnow()))
+
+
+def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:
+    """Requeue running jobs whose heartbeat is older than ``stale_after`` seconds; the next
+    :func:`dispatch` sends them again."""
+    limit = utcnow() - timedelta(seconds=stale_after)
+    with sessions.begin() as session:
+        stale = list(
+            session.scalars(select(Job.id).where(Job.status == "running", Job.heartbeat_at < limit))
+        )
+        if stale:
+            session.execute(
+                update(Job)
+                .where(Job.id.in_(stale))
+                .values(
+                    status="queued",
+                    worker=None,
+                    sent_at=None,
+                    error="requeued: heartbeat went stale",
+                )  # fmt: skip
+            )
+    return stale
+
+
+def status_summary(session: Session, *, window: float = 600.0) -> dict[str, Any]:
+    """Jobs by state, throughput over the last ``window`` seconds, workers and their states."""
+    counts = dict.fromkeys(("queued", "running", "done", "failed"), 0)
+    for state, n in session.execute(select(Job.status, func.count()).group_by(Job.status)):
+        counts[state] = n
+    since = utcnow() - timedelta(seconds=window)
+    recent = session.scalar(
+        select(func.count()).where(Job.status == "done", Job.finished_at >= since)
+    )
+    workers = [
+        {
+            "name": w.name,
+            "state": w.state,
+            "heartbeat_age": (utcnow() - w.heartbeat_at).total_seconds(),
+            "host_cpu": w.host_cpu,
+            "other_cpu": w.other_cpu,
+            "concurrency": w.concurrency,
+        }
+        for w in session.scalars(select(Worker).order_by(Worker.name))
+    ]
+    return {
+        "jobs": counts,
+        "jobs_per_hour": recent * 3600.0 / window,
+        "samples": session.scalar(select(func.count()).select_from(Sample)),
+        "workers": workers,
+    }

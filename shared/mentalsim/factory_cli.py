@@ -1,0 +1,165 @@
+"""Factory commands of ``mentalsim``: ``up``, ``worker``, ``enqueue``, ``status``, ``migrate``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from mentalsim.errors import MentalsimError
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _cmd_up(args) -> int:
+    from mentalsim.embedded import run_up
+    from mentalsim.repetitions import default_processes
+    from mentalsim.settings import load_settings
+
+    settings = load_settings()
+    return run_up(settings, workers=args.workers or default_processes(), until_done=args.until_done)
+
+
+def _cmd_worker(args) -> int:
+    from mentalsim.embedded import worker_command
+    from mentalsim.repetitions import default_processes
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import migrate
+
+    migrate(load_settings().database_url)
+    command = worker_command(args.concurrency or default_processes())
+    os.execv(command[0], command)  # becomes the Celery worker: signals go straight to it
+    return 0  # pragma: no cover
+
+
+def _cmd_migrate(args) -> int:
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import migrate
+
+    settings = load_settings()
+    migrate(settings.database_url)
+    print(f"database {settings.database_url} is at the newest schema")
+    return 0
+
+
+def _cmd_enqueue(args) -> int:
+    from mentalsim.factory import (
+        CampaignSpec,
+        enqueue_scenes,
+        get_or_create_campaign,
+        mark_sent,
+        next_scene_index,
+    )
+    from mentalsim.generation import generate_scenes
+    from mentalsim.queue import BrokerUnavailable, producer, send_jobs
+    from mentalsim.scenarios import load_scenario
+    from mentalsim.scene import load_scene
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import make_engine, make_sessions, migrate
+
+    settings = load_settings()
+    migrate(settings.database_url)
+    sessions = make_sessions(make_engine(settings.database_url))
+    scenario = load_scenario(args.scenario)
+    with sessions.begin() as session:
+        first = next_scene_index(session, args.campaign)
+    if args.scene:
+        groups = [[load_scene(path)] for path in args.scene]
+        scenario = groups[0][0].scenario
+    else:
+        groups = generate_scenes(
+            scenario,
+            args.scenes,
+            seed=args.seed,
+            variants=args.variants,
+            types=args.types.split(",") if args.types else None,
+            first=first,
+            progress=sys.stderr.isatty(),
+        )
+    object_set = sorted(o.type.name for o in groups[0][0].objects)
+    spec = CampaignSpec(
+        name=args.campaign,
+        scenario=scenario.name,
+        object_set=object_set,
+        variants=args.variants,
+        repetitions=args.repetitions,
+        seed=args.seed,
+        noise=args.noise,
+    )
+    with sessions.begin() as session:
+        campaign = get_or_create_campaign(session, spec)
+        if campaign.scenario != scenario.name or campaign.object_set != object_set:
+            raise MentalsimError(
+                f"campaign {args.campaign!r} plans {campaign.scenario} scenes of "
+                f"{campaign.object_set}, not {scenario.name} scenes of {object_set}"
+            )
+        job_ids = enqueue_scenes(session, campaign, groups)
+    print(f"campaign {args.campaign}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
+    try:
+        mark_sent(sessions, send_jobs(producer(settings), job_ids))
+    except BrokerUnavailable as error:
+        mark_sent(sessions, error.sent)
+        print(f"{error}; the jobs stay queued and are sent when a worker runs (mentalsim up)")
+    return 0
+
+
+def _cmd_status(args) -> int:
+    from mentalsim.factory import status_summary
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import make_engine, make_sessions, migrate
+
+    settings = load_settings()
+    migrate(settings.database_url)
+    with make_sessions(make_engine(settings.database_url))() as session:
+        summary = status_summary(session)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    jobs = summary["jobs"]
+    print("jobs: " + ", ".join(f"{k} {v}" for k, v in jobs.items()))
+    print(f"throughput: {summary['jobs_per_hour']:.0f} jobs/h (last 10 min)")
+    print(f"samples: {summary['samples']}")
+    for w in summary["workers"]:
+        cpu = "" if w["other_cpu"] is None else f", other CPU {w['other_cpu']:.0f}%"
+        print(f"worker {w['name']}: {w['state']} ({w['heartbeat_age']:.0f} s ago{cpu})")
+    return 0
+
+
+def add_commands(commands) -> None:
+    """Register the factory subcommands on the ``mentalsim`` parser."""
+    up = commands.add_parser("up", help="run the whole factory on this machine (Ctrl-C stops)")
+    up.add_argument("--workers", type=_positive, help="worker processes (default: cores)")
+    up.add_argument("--until-done", action="store_true", help="stop when no work is left")
+    up.set_defaults(func=_cmd_up)
+
+    worker = commands.add_parser("worker", help="run a worker that joins REDIS_URL's pool")
+    worker.add_argument("--concurrency", type=_positive, help="processes (default: cores)")
+    worker.set_defaults(func=_cmd_worker)
+
+    enqueue = commands.add_parser("enqueue", help="generate and queue a campaign's scenes")
+    enqueue.add_argument("--campaign", required=True, help="campaign name (created if new)")
+    enqueue.add_argument("--scenario", default="logistics", help="scenario of generated scenes")
+    enqueue.add_argument("--scenes", type=_positive, default=10, help="base scenes to generate")
+    enqueue.add_argument("--variants", type=_positive, default=5, help="variants per scene")
+    enqueue.add_argument("--repetitions", type=_positive, default=100, help="plans per variant")
+    enqueue.add_argument("--seed", type=int, default=0)
+    enqueue.add_argument("--noise", type=float, default=1.0, help="noise scale of the plans")
+    enqueue.add_argument("--types", help="comma-separated object types of generated scenes")
+    enqueue.add_argument("--scene", nargs="+", help="queue these scene files instead")
+    enqueue.set_defaults(func=_cmd_enqueue)
+
+    status = commands.add_parser("status", help="jobs by state, throughput, workers")
+    status.add_argument("--json", action="store_true")
+    status.set_defaults(func=_cmd_status)
+
+    migrate = commands.add_parser("migrate", help="bring the database to the newest schema")
+    migrate.set_defaults(func=_cmd_migrate)

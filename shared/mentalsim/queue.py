@@ -1,0 +1,72 @@
+"""The broker side of the factory: one queue of job ids, JSON only.
+
+The worker service (``services/worker``) consumes it; anything that enqueues (the CLI, later
+the API and the trainer) produces with :func:`send_jobs`. Configuration lives here once, as
+data, so producers and consumers cannot disagree (``../shared/notes/service-facts.md``).
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+from kombu.exceptions import OperationalError
+
+from mentalsim.errors import MentalsimError
+from mentalsim.settings import Settings
+
+
+class BrokerUnavailable(MentalsimError):
+    """The broker did not take a message."""
+
+
+QUEUE = "plan"
+PLAN_TASK = "mentalsim.plan_job"
+
+
+def celery_config(settings: Settings) -> dict:
+    """Late acknowledgement, prefetch 1, requeue on worker loss, visibility > hard limit."""
+    return {
+        "broker_url": settings.redis_url,
+        "broker_connection_retry_on_startup": True,
+        "broker_connection_max_retries": None,  # keep reconnecting while Redis restarts
+        "broker_transport_options": {"visibility_timeout": settings.visibility_timeout},
+        "task_serializer": "json",
+        "accept_content": ["json"],
+        "task_ignore_result": True,
+        "task_acks_late": True,
+        "task_reject_on_worker_lost": True,
+        "worker_prefetch_multiplier": 1,
+        "task_soft_time_limit": settings.soft_time_limit,
+        "task_time_limit": settings.hard_time_limit,
+        "task_default_queue": QUEUE,
+        "worker_send_task_events": True,
+        "worker_hijack_root_logger": False,
+        "worker_max_tasks_per_child": 50,
+    }
+
+
+def producer(settings: Settings) -> Celery:
+    """A Celery app that only sends (no tasks registered)."""
+    app = Celery("mentalsim-producer")
+    app.conf.update(celery_config(settings))
+    return app
+
+
+def send_jobs(app: Celery, job_ids) -> list[int]:
+    """Send one message per job id (the id, never the scene); returns the ids sent.
+
+    Raises :class:`BrokerUnavailable` when the broker cannot be reached; the ids sent before
+    that are in the exception's ``sent`` attribute.
+    """
+    sent: list[int] = []
+    for job_id in job_ids:
+        try:
+            app.send_task(
+                PLAN_TASK, args=[int(job_id)], queue=QUEUE, retry=True,
+                retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5},
+            )  # fmt: skip
+        except OperationalError as error:
+            failure = BrokerUnavailable(f"broker {app.conf.broker_url} unreachable: {error}")
+            failure.sent = sent
+            raise failure from error
+        sent.append(int(job_id))
+    return sent

@@ -1,0 +1,102 @@
+"""Settings of the data factory, one instance read from the environment.
+
+Every service reads the same variables, so a worker on another machine joins the pool by
+pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
+
+| variable | default | meaning |
+|---|---|---|
+| ``MENTALSIM_VAR`` | ``./var`` | runtime data of the embedded mode (database, Redis, logs) |
+| ``DATABASE_URL`` | ``sqlite:///$MENTALSIM_VAR/mentalsim.db`` | SQLite or ``postgresql://...`` |
+| ``REDIS_URL`` | ``redis://127.0.0.1:6390/0`` | the broker; the embedded Redis listens on 6390 |
+| ``MENTALSIM_TASK_SOFT_LIMIT``, ``..._HARD_LIMIT`` | 3000, 3600 s | limits of one task |
+| ``MENTALSIM_MAX_ATTEMPTS`` | 3 | attempts before a job is failed |
+| ``MENTALSIM_HEARTBEAT`` | 10 s | how often a running job and a worker report |
+| ``MENTALSIM_STALE_AFTER`` | 120 s | a running job silent this long is requeued by the reaper |
+| ``MENTALSIM_LOAD_THRESHOLD`` | 50 % | host CPU used by *other* work above which workers pause |
+| ``MENTALSIM_WINDOW`` | (always) | daily window such as ``22:00-06:00``; outside it workers pause |
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from datetime import time
+from pathlib import Path
+
+from mentalsim.errors import MentalsimError
+
+
+class SettingsError(MentalsimError):
+    """A setting from the environment is malformed."""
+
+
+def _number(name: str, default: float) -> float:
+    text = os.environ.get(name)
+    if text is None or text == "":
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        raise SettingsError(f"{name} must be a number, got {text!r}") from None
+    if value <= 0:
+        raise SettingsError(f"{name} must be positive, got {text!r}")
+    return value
+
+
+def parse_window(text: str | None) -> tuple[time, time] | None:
+    """``"22:00-06:00"`` -> (22:00, 06:00); empty -> None (always inside)."""
+    if not text:
+        return None
+    try:
+        start, end = (time.fromisoformat(part.strip()) for part in text.split("-"))
+    except ValueError:
+        raise SettingsError(f"MENTALSIM_WINDOW must look like 22:00-06:00, got {text!r}") from None
+    return start, end
+
+
+def _database_url(url: str) -> str:
+    if url.startswith("postgresql://") or url.startswith("postgres://"):
+        return "postgresql+psycopg://" + url.split("://", 1)[1]
+    return url
+
+
+@dataclass(frozen=True)
+class Settings:
+    var_dir: Path
+    database_url: str
+    redis_url: str
+    soft_time_limit: float
+    hard_time_limit: float
+    max_attempts: int
+    heartbeat: float
+    stale_after: float
+    load_threshold: float
+    window: tuple[time, time] | None
+
+    @property
+    def visibility_timeout(self) -> float:
+        """Redis redelivers unacknowledged tasks after this: kept above the hard time limit."""
+        return self.hard_time_limit * 2
+
+
+def load_settings() -> Settings:
+    """Read the settings from the environment (see the module docstring)."""
+    var_dir = Path(os.environ.get("MENTALSIM_VAR", "var")).absolute()
+    soft = _number("MENTALSIM_TASK_SOFT_LIMIT", 3000)
+    hard = _number("MENTALSIM_TASK_HARD_LIMIT", 3600)
+    if soft >= hard:
+        raise SettingsError("MENTALSIM_TASK_SOFT_LIMIT must be below MENTALSIM_TASK_HARD_LIMIT")
+    return Settings(
+        var_dir=var_dir,
+        database_url=_database_url(
+            os.environ.get("DATABASE_URL") or f"sqlite:///{var_dir / 'mentalsim.db'}"
+        ),
+        redis_url=os.environ.get("REDIS_URL") or "redis://127.0.0.1:6390/0",
+        soft_time_limit=soft,
+        hard_time_limit=hard,
+        max_attempts=int(_number("MENTALSIM_MAX_ATTEMPTS", 3)),
+        heartbeat=_number("MENTALSIM_HEARTBEAT", 10),
+        stale_after=_number("MENTALSIM_STALE_AFTER", 120),
+        load_threshold=_number("MENTALSIM_LOAD_THRESHOLD", 50),
+        window=parse_window(os.environ.get("MENTALSIM_WINDOW")),
+    )

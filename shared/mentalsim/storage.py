@@ -1,0 +1,191 @@
+"""Storage of the data factory (Section 5): campaigns, scenes, jobs, samples, features, workers.
+
+SQLAlchemy 2 with Alembic migrations (``mentalsim/migrations``). SQLite is the embedded default:
+several worker processes write to it, so every connection runs in WAL mode with a busy timeout
+and every transaction starts with ``BEGIN IMMEDIATE`` (``../shared/notes/service-facts.md``:
+plain transactions lost updates or raised "database is locked"). PostgreSQL (psycopg 3) serves a
+cluster. Engines must be created after a fork, never before.
+
+The jobs table is the source of truth for the state of the work; the broker only carries job
+ids. Samples are unique per (variant, repetition), so storing a retried job's result twice
+changes nothing.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from pathlib import Path
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    event,
+)
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
+
+JOB_STATES = ("queued", "running", "done", "failed")
+WORKER_STATES = ("starting", "working", "paused_load", "outside_window", "stopped")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC).replace(tzinfo=None)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict: JSON, list: JSON}
+
+
+class Campaign(Base):
+    """A scenario, an object set and how its scenes are generated and planned."""
+
+    __tablename__ = "campaigns"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    scenario: Mapped[str] = mapped_column(String(200))
+    object_set: Mapped[list] = mapped_column(JSON)
+    params: Mapped[dict] = mapped_column(JSON)  # variants, repetitions, seed, noise, ...
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    scenes: Mapped[list[Scene]] = relationship(back_populates="campaign")
+
+
+class Scene(Base):
+    """A base scene of a campaign; its variants are what gets planned."""
+
+    __tablename__ = "scenes"
+    __table_args__ = (UniqueConstraint("campaign_id", "index"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
+    index: Mapped[int] = mapped_column(Integer)
+    split: Mapped[str] = mapped_column(String(10), default="train")  # train | test
+    batch: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    campaign: Mapped[Campaign] = relationship(back_populates="scenes")
+    variants: Mapped[list[Variant]] = relationship(back_populates="scene")
+
+
+class Variant(Base):
+    """One noisy variant of a base scene: the poses that are planned (Section 2.2)."""
+
+    __tablename__ = "variants"
+    __table_args__ = (UniqueConstraint("scene_id", "variant"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    scene_id: Mapped[int] = mapped_column(ForeignKey("scenes.id"), index=True)
+    variant: Mapped[int] = mapped_column(Integer)
+    scene_json: Mapped[dict] = mapped_column(JSON)
+    scene: Mapped[Scene] = relationship(back_populates="variants")
+
+
+class Job(Base):
+    """Planning one variant with all its repetitions: the unit of work of a worker."""
+
+    __tablename__ = "jobs"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), unique=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
+    status: Mapped[str] = mapped_column(String(10), default="queued", index=True)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    worker: Mapped[str | None] = mapped_column(String(200))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
+    queued_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    sent_at: Mapped[datetime | None] = mapped_column(DateTime)  # message handed to the broker
+    started_at: Mapped[datetime | None] = mapped_column(DateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    seconds: Mapped[float | None] = mapped_column(Float)  # planning time of the last attempt
+    error: Mapped[str | None] = mapped_column(Text)
+
+
+class Sample(Base):
+    """One planning repetition of a variant: the sequence and what the search saw (Table 2)."""
+
+    __tablename__ = "samples"
+    __table_args__ = (UniqueConstraint("variant_id", "repetition"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), index=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), index=True)
+    repetition: Mapped[int] = mapped_column(Integer)
+    sequence: Mapped[list | None] = mapped_column(JSON)  # object ids, first removed first
+    cost: Mapped[float | None] = mapped_column(Float)
+    node_costs: Mapped[list] = mapped_column(JSON)
+    second_cost: Mapped[float | None] = mapped_column(Float)
+    second_node_costs: Mapped[list] = mapped_column(JSON)
+    pruned: Mapped[dict] = mapped_column(JSON)
+    total_nodes: Mapped[int] = mapped_column(Integer)
+    simulated_nodes: Mapped[int] = mapped_column(Integer)
+    significant_nodes: Mapped[int] = mapped_column(Integer)
+    relaxed: Mapped[bool] = mapped_column(Boolean, default=False)
+    seconds: Mapped[float] = mapped_column(Float)
+    rejected: Mapped[bool] = mapped_column(Boolean, default=False)  # set by the trainer
+
+
+class Features(Base):
+    """The scene features of a variant (Table 1), in the canonical label order."""
+
+    __tablename__ = "features"
+    variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), primary_key=True)
+    labels: Mapped[list] = mapped_column(JSON)  # object ids in label order
+    names: Mapped[list] = mapped_column(JSON)
+    values: Mapped[list] = mapped_column(JSON)
+
+
+class Worker(Base):
+    """A worker's last heartbeat and state (working, paused for load, outside the window)."""
+
+    __tablename__ = "workers"
+    name: Mapped[str] = mapped_column(String(200), primary_key=True)
+    state: Mapped[str] = mapped_column(String(20), default="starting")
+    heartbeat_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    host_cpu: Mapped[float | None] = mapped_column(Float)  # percent, all processes
+    other_cpu: Mapped[float | None] = mapped_column(Float)  # percent, without the worker's own
+    concurrency: Mapped[int] = mapped_column(Integer, default=1)
+
+
+def _sqlite_pragmas(engine: Engine) -> None:
+    @event.listens_for(engine, "connect")
+    def _connect(dbapi_connection, _record):
+        dbapi_connection.isolation_level = None  # let SQLAlchemy emit BEGIN itself
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA busy_timeout=30000")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _begin(connection):
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, a busy timeout and ``BEGIN IMMEDIATE``."""
+    if url.startswith("sqlite"):
+        path = url.split("///", 1)[-1]
+        if path and path != ":memory:":
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(url, connect_args={"timeout": 30})
+        _sqlite_pragmas(engine)
+        return engine
+    return create_engine(url, pool_pre_ping=True)
+
+
+def make_sessions(engine: Engine) -> sessionmaker:
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def migrate(url: str) -> None:
+    """Bring the database at ``url`` to the newest schema (Alembic ``upgrade head``)."""
+    from alembic import command
+    from alembic.config import Config
+
+    config = Config()
+    config.set_main_option("script_location", str(Path(__file__).parent / "migrations"))
+    config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    command.upgrade(config, "head")

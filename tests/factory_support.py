@@ -1,0 +1,128 @@
+"""Real parts for the factory tests: a Redis of their own, fresh databases, worker processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+
+import psycopg
+from sqlalchemy import select
+
+from mentalsim.broker import RedisServer
+from mentalsim.storage import Job, make_engine, make_sessions, migrate
+
+POSTGRES_ADMIN = "postgresql://postgres@127.0.0.1:5432/postgres"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def redis_server(data_dir: Path):
+    server = RedisServer(f"redis://127.0.0.1:{free_port()}/0", data_dir)
+    with server:
+        yield server
+
+
+@contextmanager
+def fresh_database(kind: str, tmp_path: Path):
+    """A migrated, empty database: SQLite in ``tmp_path`` or a new PostgreSQL database."""
+    if kind == "sqlite":
+        url = f"sqlite:///{tmp_path / 'factory.db'}"
+        migrate(url)
+        yield url
+        return
+    name = f"mentalsim_test_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+        admin.execute(f'CREATE DATABASE "{name}"')
+    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    try:
+        migrate(url)
+        yield url
+    finally:
+        with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+            admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def factory_env(database_url: str, redis_url: str, var: Path, **extra: str) -> dict[str, str]:
+    """Environment of a factory process: short heartbeats so failures show up in seconds."""
+    env = dict(os.environ)
+    env.update(
+        DATABASE_URL=database_url,
+        REDIS_URL=redis_url,
+        MENTALSIM_VAR=str(var),
+        MENTALSIM_HEARTBEAT="0.5",
+        MENTALSIM_STALE_AFTER="4",
+        MENTALSIM_LOAD_THRESHOLD="100",  # never pause for load unless a test asks for it
+        MENTALSIM_MAX_ATTEMPTS="3",
+    )
+    env.update(extra)
+    return env
+
+
+class WorkerProcess:
+    """A ``mentalsim worker`` (a Celery worker) in its own process group."""
+
+    def __init__(self, env: dict[str, str], log: Path, concurrency: int = 1):
+        self.log = open(log, "ab")  # noqa: SIM115 - closed in stop()
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "mentalsim.cli", "worker", "--concurrency", str(concurrency)],
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def kill(self) -> None:
+        """SIGKILL the whole worker: main process and pool processes."""
+        os.killpg(self.process.pid, signal.SIGKILL)
+        self.process.wait()
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGTERM)
+            try:
+                self.process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.log.close()
+
+
+def wait_for(condition, timeout: float, what: str, every: float = 0.2):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def job_states(database_url: str) -> dict[int, tuple[str, int, str | None]]:
+    """Job id -> (status, attempts, worker)."""
+    engine = make_engine(database_url)
+    try:
+        with make_sessions(engine)() as session:
+            rows = session.execute(select(Job.id, Job.status, Job.attempts, Job.worker)).all()
+    finally:
+        engine.dispose()
+    return {r.id: (r.status, r.attempts, r.worker) for r in rows}
+
+
+def all_finished(database_url: str) -> bool:
+    states = job_states(database_url)
+    return bool(states) and all(s in ("done", "failed") for s, _, _ in states.values())

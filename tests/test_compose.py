@@ -1,0 +1,102 @@
+"""docker-compose.yml, run without Docker: every service's command as a local process.
+
+No Docker engine runs here, so the compose file is read, hosts are mapped to 127.0.0.1, and
+each of our services runs with its own command and environment against the machine's real
+Redis (127.0.0.1:6379) and PostgreSQL (127.0.0.1:5432). The redis and postgres services are
+those real servers.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import psycopg
+import pytest
+import redis
+import yaml
+
+from factory_support import POSTGRES_ADMIN, all_finished, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _compose() -> dict:
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def _resolve(value: str) -> str:
+    """Compose's ${VAR:-default} substitution, then service hosts mapped to 127.0.0.1."""
+    value = re.sub(
+        r"\$\{(\w+):-([^}]*)\}", lambda m: os.environ.get(m.group(1), m.group(2)), str(value)
+    )
+    return value.replace("@postgres:", "@127.0.0.1:").replace("//redis:", "//127.0.0.1:")
+
+
+def _service(name: str, tmp_path: Path) -> tuple[list[str], dict[str, str]]:
+    service = _compose()["services"][name]
+    env = dict(os.environ, MENTALSIM_VAR=str(tmp_path / "var"), MENTALSIM_HEARTBEAT="0.5")
+    env.update({k: _resolve(v) for k, v in service["environment"].items()})
+    env["MENTALSIM_LOAD_THRESHOLD"] = "100"  # the test machine is busy with the test itself
+    command = shlex.split(service["command"])
+    assert command[0] == "mentalsim"
+    return [sys.executable, "-m", "mentalsim.cli", *command[1:]], env
+
+
+def test_compose_file_defines_the_factory_services_with_health_checks_and_grace():
+    services = _compose()["services"]
+    assert {"redis", "postgres", "migrate", "worker"} <= set(services)
+    assert "--appendonly yes" in services["redis"]["command"]
+    for name in ("redis", "postgres", "worker"):
+        assert "healthcheck" in services[name]
+    grace = services["worker"]["stop_grace_period"]
+    hard_limit = int(services["worker"]["environment"]["MENTALSIM_TASK_HARD_LIMIT"])
+    assert int(grace.rstrip("m")) * 60 > hard_limit
+    assert services["migrate"]["restart"] == "no"
+
+
+@pytest.fixture
+def compose_database():
+    """The compose file's PostgreSQL role and database, created fresh on the real server."""
+    with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+        admin.execute("DROP DATABASE IF EXISTS mentalsim WITH (FORCE)")
+        if not admin.execute("SELECT 1 FROM pg_roles WHERE rolname = 'mentalsim'").fetchone():
+            admin.execute("CREATE ROLE mentalsim LOGIN PASSWORD 'mentalsim'")
+        admin.execute("CREATE DATABASE mentalsim OWNER mentalsim")
+    yield
+    with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+        admin.execute("DROP DATABASE IF EXISTS mentalsim WITH (FORCE)")
+
+
+def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
+    tmp_path, compose_database
+):
+    migrate, env = _service("migrate", tmp_path)
+    redis.Redis.from_url(env["REDIS_URL"]).flushdb()  # nothing left from an earlier run
+    subprocess.run(migrate, env=env, check=True, capture_output=True, timeout=120)
+    worker_command, worker_env = _service("worker", tmp_path)
+    log = open(tmp_path / "worker.log", "wb")  # noqa: SIM115
+    worker = subprocess.Popen(worker_command, env=worker_env, stdout=log, stderr=log)
+    try:
+        scene = str(ROOT / "examples" / "supermarket_scene.json")
+        enqueue = [sys.executable, "-m", "mentalsim.cli", "enqueue", "--campaign", "compose"]
+        subprocess.run(
+            [*enqueue, "--scene", scene, "--repetitions", "2"],
+            env=env, check=True, capture_output=True, timeout=120,
+        )  # fmt: skip
+        database = env["DATABASE_URL"].replace("postgresql://", "postgresql+psycopg://")
+        wait_for(lambda: all_finished(database), 180, "the compose worker to plan the scene")
+        status = subprocess.run(
+            [sys.executable, "-m", "mentalsim.cli", "status", "--json"],
+            env=env, check=True, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert '"done": 1' in status.stdout
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+        log.close()
+    assert worker.returncode == 0  # a warm shutdown on SIGTERM, as docker compose stop sends

@@ -1,0 +1,260 @@
+"""The data factory against a real Redis, real databases and real worker processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime
+from datetime import time as clock
+
+import pytest
+from sqlalchemy import func, select
+
+from factory_support import (
+    WorkerProcess,
+    all_finished,
+    factory_env,
+    fresh_database,
+    job_states,
+    redis_server,
+    wait_for,
+)
+from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, mark_sent
+from mentalsim.load_gate import LoadGate, in_window
+from mentalsim.queue import producer, send_jobs
+from mentalsim.scene import load_scene
+from mentalsim.settings import load_settings
+from mentalsim.storage import Features, Job, Sample, Scene, Variant, make_engine, make_sessions
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+
+
+def _enqueue(database_url, redis_url, monkeypatch, *, scenes=2, repetitions=4, raw=None):
+    """Store jobs for the example scenes (or raw scene JSON) and send their ids."""
+    monkeypatch.setenv("REDIS_URL", redis_url)
+    engine = make_engine(database_url)
+    sessions = make_sessions(engine)
+    scene = load_scene(os.path.join(EXAMPLES, "logistics_scene.json"))
+    spec = CampaignSpec(
+        name="test", scenario="logistics", object_set=[], variants=1, repetitions=repetitions
+    )
+    with sessions.begin() as session:
+        campaign = get_or_create_campaign(session, spec)
+        ids = enqueue_scenes(session, campaign, [[scene]] * scenes)
+        if raw is not None:
+            variant = session.get(Variant, session.get(Job, ids[-1]).variant_id)
+            variant.scene_json = raw
+    mark_sent(sessions, send_jobs(producer(load_settings()), ids))
+    engine.dispose()
+    return ids
+
+
+def _counts(database_url):
+    engine = make_engine(database_url)
+    with make_sessions(engine)() as session:
+        samples = session.scalar(select(func.count()).select_from(Sample))
+        unique = session.scalar(
+            select(func.count()).select_from(
+                select(Sample.variant_id, Sample.repetition).distinct().subquery()
+            )
+        )
+        features = session.scalar(select(func.count()).select_from(Features))
+    engine.dispose()
+    return samples, unique, features
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database(request, tmp_path):
+    with fresh_database(request.param, tmp_path) as url:
+        yield url
+
+
+@pytest.fixture
+def broker(tmp_path):
+    with redis_server(tmp_path / "redis") as server:
+        yield server
+
+
+def test_queued_jobs_are_planned_and_every_sample_is_stored_once(
+    database, broker, tmp_path, monkeypatch
+):
+    ids = _enqueue(database, broker.url, monkeypatch, scenes=3, repetitions=3)
+    worker = WorkerProcess(factory_env(database, broker.url, tmp_path), tmp_path / "w.log", 2)
+    try:
+        wait_for(lambda: all_finished(database), 180, "all jobs to finish")
+    finally:
+        worker.stop()
+    assert {s for s, _, _ in job_states(database).values()} == {"done"}
+    assert _counts(database) == (len(ids) * 3, len(ids) * 3, len(ids))
+
+
+def test_a_killed_worker_leaves_its_job_to_another_and_nothing_is_stored_twice(
+    broker, tmp_path, monkeypatch
+):
+    with fresh_database("postgresql", tmp_path) as database:
+        ids = _enqueue(database, broker.url, monkeypatch, scenes=4, repetitions=12)
+        env = factory_env(database, broker.url, tmp_path)
+        victim = WorkerProcess(env, tmp_path / "victim.log")
+        running = wait_for(
+            lambda: [i for i, (s, _, w) in job_states(database).items() if s == "running"],
+            120,
+            "the first worker to start a job",
+        )
+        victim.kill()
+        survivor = WorkerProcess(env, tmp_path / "survivor.log")
+        try:
+            wait_for(lambda: all_finished(database), 240, "the survivor to finish every job")
+        finally:
+            survivor.stop()
+        states = job_states(database)
+        assert {s for s, _, _ in states.values()} == {"done"}
+        assert states[running[0]][1] == 2  # started by the victim, finished by the survivor
+        assert _counts(database) == (len(ids) * 12, len(ids) * 12, len(ids))
+
+
+def test_a_redis_restart_loses_no_job(tmp_path, monkeypatch):
+    with fresh_database("sqlite", tmp_path) as database:
+        with redis_server(tmp_path / "redis") as broker:
+            ids = _enqueue(database, broker.url, monkeypatch, scenes=6, repetitions=4)
+            worker = WorkerProcess(factory_env(database, broker.url, tmp_path), tmp_path / "w.log")
+            try:
+                wait_for(
+                    lambda: any(s == "done" for s, _, _ in job_states(database).values()),
+                    120,
+                    "a first job to finish",
+                )
+                broker.stop()  # the append-only file keeps the queued messages
+                time.sleep(2)
+                broker.start()
+                wait_for(lambda: all_finished(database), 240, "every job after the restart")
+            finally:
+                worker.stop()
+        assert {s for s, _, _ in job_states(database).values()} == {"done"}
+        assert _counts(database)[0] == len(ids) * 4
+
+
+def test_a_job_that_crashes_its_worker_every_time_fails_after_the_attempt_cap(
+    tmp_path, monkeypatch
+):
+    with fresh_database("sqlite", tmp_path) as database, redis_server(tmp_path / "r") as broker:
+        ids = _enqueue(database, broker.url, monkeypatch, scenes=3, repetitions=40)
+        poisoned = ids[0]
+        worker = WorkerProcess(factory_env(database, broker.url, tmp_path), tmp_path / "w.log")
+        killed = set()
+
+        def crash_poisoned_job():
+            status, attempts, who = job_states(database)[poisoned]
+            if status == "running" and (attempts, who) not in killed:
+                killed.add((attempts, who))
+                os.kill(int(who.rsplit(":", 1)[1]), signal.SIGKILL)  # as a segfault would
+            return all_finished(database)
+
+        try:
+            wait_for(crash_poisoned_job, 300, "the campaign to end", every=0.05)
+        finally:
+            worker.stop()
+        states = job_states(database)
+        assert states[poisoned][0] == "failed"
+        assert states[poisoned][1] == 3
+        assert all(states[i][0] == "done" for i in ids[1:])
+        engine = make_engine(database)
+        with make_sessions(engine)() as session:
+            error = session.get(Job, poisoned).error
+        engine.dispose()
+        assert "gave up after 3 attempts" in error
+
+
+def test_a_scene_that_fails_validation_becomes_a_failed_job_with_a_readable_reason(
+    tmp_path, monkeypatch
+):
+    bad = {
+        "scenario": "logistics",
+        "objects": [{"id": "x", "type": "piano", "position": [3, 0, 1]}],
+    }
+    with fresh_database("sqlite", tmp_path) as database, redis_server(tmp_path / "r") as broker:
+        ids = _enqueue(database, broker.url, monkeypatch, scenes=2, repetitions=2, raw=bad)
+        worker = WorkerProcess(factory_env(database, broker.url, tmp_path), tmp_path / "w.log")
+        try:
+            wait_for(lambda: all_finished(database), 120, "both jobs to end")
+        finally:
+            worker.stop()
+        engine = make_engine(database)
+        with make_sessions(engine)() as session:
+            failed = session.get(Job, ids[-1])
+            done = session.get(Job, ids[0])
+        engine.dispose()
+        assert failed.status == "failed" and failed.attempts == 1
+        assert "unknown object type 'piano'" in failed.error
+        assert done.status == "done"
+
+
+def test_a_worker_pauses_while_the_host_is_busy_with_other_work_and_resumes_after(tmp_path):
+    burn = "import time\nend = time.time() + 60\nwhile time.time() < end: pass\n"
+    with fresh_database("sqlite", tmp_path) as database, redis_server(tmp_path / "r") as broker:
+        env = factory_env(database, broker.url, tmp_path, MENTALSIM_LOAD_THRESHOLD="40")
+        worker = WorkerProcess(env, tmp_path / "w.log")
+        engine = make_engine(database)
+        sessions = make_sessions(engine)
+
+        def state():
+            from mentalsim.storage import Worker
+
+            with sessions() as session:
+                row = session.scalars(select(Worker)).first()
+                return row.state if row else None
+
+        burners = []
+        try:
+            wait_for(lambda: state() == "working", 60, "the worker to report working")
+            burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2)]
+            wait_for(lambda: state() == "paused_load", 30, "the worker to pause for load")
+            for b in burners:
+                b.kill()
+            wait_for(lambda: state() == "working", 30, "the worker to resume")
+        finally:
+            for b in burners:
+                b.kill()
+            worker.stop()
+            engine.dispose()
+
+
+def test_load_gate_pauses_and_resumes_with_hysteresis():
+    gate = LoadGate(threshold=50)
+    now = datetime(2026, 1, 1, 12, 0)
+    assert gate.update(80, now) == "working"  # one busy sample is not enough
+    assert gate.update(80, now) == "paused_load"
+    assert gate.update(45, now) == "paused_load"  # below the threshold, not below it - 15
+    assert gate.update(30, now) == "paused_load"
+    assert gate.update(30, now) == "working"
+
+
+def test_time_window_wraps_past_midnight():
+    window = (clock(22, 0), clock(6, 0))
+    assert in_window(clock(23, 30), window) and in_window(clock(5, 59), window)
+    assert not in_window(clock(12, 0), window)
+    gate = LoadGate(threshold=50, window=window)
+    assert gate.update(0, datetime(2026, 1, 1, 12, 0)) == "outside_window"
+    assert gate.update(0, datetime(2026, 1, 1, 23, 0)) == "working"
+
+
+def test_scenes_of_a_campaign_keep_their_variants_and_splits(tmp_path):
+    with fresh_database("sqlite", tmp_path) as database:
+        engine = make_engine(database)
+        sessions = make_sessions(engine)
+        scene = load_scene(os.path.join(EXAMPLES, "supermarket_scene.json"))
+        with sessions.begin() as session:
+            campaign = get_or_create_campaign(
+                session, CampaignSpec(name="c", scenario="supermarket", object_set=[])
+            )
+            enqueue_scenes(session, campaign, [[scene, scene]], splits=["test"])
+            enqueue_scenes(session, campaign, [[scene]])
+        with sessions() as session:
+            scenes = session.scalars(select(Scene).order_by(Scene.index)).all()
+            assert [(s.index, s.split, len(s.variants)) for s in scenes] == [
+                (0, "test", 2),
+                (1, "train", 1),
+            ]
+        engine.dispose()

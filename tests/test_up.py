@@ -1,0 +1,73 @@
+"""`mentalsim up`: the whole factory on one machine, started and stopped like a user would."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from factory_support import all_finished, free_port, wait_for
+from mentalsim.broker import RedisServer
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "mentalsim.cli"]
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    for key in ("DATABASE_URL", "REDIS_URL"):
+        env.pop(key, None)
+    env.update(
+        MENTALSIM_VAR=str(tmp_path / "var"),
+        REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
+        MENTALSIM_HEARTBEAT="0.5",
+        MENTALSIM_LOAD_THRESHOLD="100",
+    )
+    return env
+
+
+def _enqueue(env, campaign: str) -> subprocess.CompletedProcess:
+    scene = str(ROOT / "examples" / "logistics_scene.json")
+    return subprocess.run(
+        [*CLI, "enqueue", "--campaign", campaign, "--scene", scene, scene, "--repetitions", "2"],
+        env=env, capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+
+
+def test_up_serves_queued_work_and_stops_everything_on_ctrl_c(tmp_path):
+    env = _env(tmp_path)
+    database = f"sqlite:///{tmp_path / 'var' / 'mentalsim.db'}"
+    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115
+    up = subprocess.Popen([*CLI, "up", "--workers", "1"], env=env, stdout=log, stderr=log)
+    try:
+        redis = RedisServer(env["REDIS_URL"], tmp_path / "unused")
+        wait_for(redis.ping, 60, "the embedded Redis to answer")
+        assert "stay queued" not in _enqueue(env, "first").stdout  # sent to the broker at once
+        wait_for(lambda: all_finished(database), 180, "the factory to plan both scenes")
+    finally:
+        up.send_signal(signal.SIGINT)
+        up.wait(timeout=60)
+        log.close()
+    assert up.returncode == 0
+    assert not redis.ping()  # the embedded Redis was stopped too
+    output = (tmp_path / "up.log").read_text()
+    assert "mentalsim factory: database" in output and "stopping the factory" in output
+    assert (tmp_path / "var" / "redis" / "appendonly.aof").exists() or any(
+        (tmp_path / "var" / "redis").glob("appendonlydir*")
+    )
+
+
+def test_work_queued_while_the_factory_is_down_is_done_when_it_starts(tmp_path):
+    env = _env(tmp_path)
+    database = f"sqlite:///{tmp_path / 'var' / 'mentalsim.db'}"
+    queued = _enqueue(env, "offline")
+    assert "stay queued" in queued.stdout
+    run = subprocess.run(
+        [*CLI, "up", "--workers", "1", "--until-done"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert all_finished(database)
+    assert "done 2/2" in run.stdout
