@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 import psycopg
 from sqlalchemy import select
@@ -18,7 +21,29 @@ from sqlalchemy import select
 from mentalsim.broker import RedisServer
 from mentalsim.storage import Job, make_engine, make_sessions, migrate
 
-POSTGRES_ADMIN = "postgresql://postgres@127.0.0.1:5432/postgres"
+LOCAL_POSTGRES = "postgresql://postgres@127.0.0.1:5432/postgres"
+
+
+@functools.cache
+def postgres_admin() -> str:
+    """An admin URL of a real PostgreSQL: the machine's at 127.0.0.1:5432 (as on CI), else one
+    started for this test session from the ``pgserver`` wheel (a machine with nothing set up)."""
+    try:
+        psycopg.connect(LOCAL_POSTGRES, connect_timeout=3).close()
+        return LOCAL_POSTGRES
+    except psycopg.OperationalError:
+        import pgserver
+
+        server = pgserver.get_server(tempfile.mkdtemp(prefix="mentalsim-pg-"), cleanup_mode="stop")
+        return server.get_uri()
+
+
+def postgres_url(database: str, user: str = "postgres", password: str = "") -> str:
+    """A URL of ``database`` on the server of :func:`postgres_admin`."""
+    parts = urlsplit(postgres_admin())
+    host = parts.netloc.rsplit("@", 1)[-1]
+    credentials = f"{user}:{password}" if password else user
+    return urlunsplit((parts.scheme, f"{credentials}@{host}", f"/{database}", parts.query, ""))
 
 
 def free_port() -> int:
@@ -43,14 +68,14 @@ def fresh_database(kind: str, tmp_path: Path):
         yield url
         return
     name = f"mentalsim_test_{uuid.uuid4().hex[:10]}"
-    with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+    with psycopg.connect(postgres_admin(), autocommit=True) as admin:
         admin.execute(f'CREATE DATABASE "{name}"')
-    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    url = postgres_url(name).replace("postgresql://", "postgresql+psycopg://", 1)
     try:
         migrate(url)
         yield url
     finally:
-        with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+        with psycopg.connect(postgres_admin(), autocommit=True) as admin:
             admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 

@@ -2,8 +2,9 @@
 
 No Docker engine runs here, so the compose file is read, hosts are mapped to 127.0.0.1, and
 each of our services runs with its own command and environment against the machine's real
-Redis (127.0.0.1:6379) and PostgreSQL (127.0.0.1:5432). The redis and postgres services are
-those real servers.
+Redis (127.0.0.1:6379) and PostgreSQL (127.0.0.1:5432): those stand in for the redis and
+postgres services. On a machine without them the test starts a real Redis and PostgreSQL of
+its own and maps the service hosts to those instead.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import pytest
 import redis
 import yaml
 
-from factory_support import POSTGRES_ADMIN, all_finished, wait_for
+from factory_support import all_finished, postgres_admin, postgres_url, redis_server, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,18 +30,32 @@ def _compose() -> dict:
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
-def _resolve(value: str) -> str:
-    """Compose's ${VAR:-default} substitution, then service hosts mapped to 127.0.0.1."""
+def _resolve(value: str, redis_address: str) -> str:
+    """Compose's ${VAR:-default} substitution, then the service hosts mapped to real servers."""
     value = re.sub(
         r"\$\{(\w+):-([^}]*)\}", lambda m: os.environ.get(m.group(1), m.group(2)), str(value)
     )
-    return value.replace("@postgres:", "@127.0.0.1:").replace("//redis:", "//127.0.0.1:")
+    value = value.replace("//redis:6379", f"//{redis_address}")
+    if value.startswith("postgresql://mentalsim:mentalsim@postgres:5432/mentalsim"):
+        return postgres_url("mentalsim", "mentalsim", "mentalsim")
+    return value
 
 
-def _service(name: str, tmp_path: Path) -> tuple[list[str], dict[str, str]]:
+@pytest.fixture
+def redis_address(tmp_path):
+    """host:port of the Redis standing in for the compose file's ``redis`` service."""
+    try:
+        redis.Redis(host="127.0.0.1", port=6379, socket_timeout=1).ping()
+        yield "127.0.0.1:6379"
+    except redis.RedisError:
+        with redis_server(tmp_path / "redis") as server:
+            yield f"127.0.0.1:{server.port}"
+
+
+def _service(name: str, tmp_path: Path, redis_address: str) -> tuple[list[str], dict[str, str]]:
     service = _compose()["services"][name]
     env = dict(os.environ, MENTALSIM_VAR=str(tmp_path / "var"), MENTALSIM_HEARTBEAT="0.5")
-    env.update({k: _resolve(v) for k, v in service["environment"].items()})
+    env.update({k: _resolve(v, redis_address) for k, v in service["environment"].items()})
     env["MENTALSIM_LOAD_THRESHOLD"] = "100"  # the test machine is busy with the test itself
     command = shlex.split(service["command"])
     assert command[0] == "mentalsim"
@@ -62,23 +77,23 @@ def test_compose_file_defines_the_factory_services_with_health_checks_and_grace(
 @pytest.fixture
 def compose_database():
     """The compose file's PostgreSQL role and database, created fresh on the real server."""
-    with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+    with psycopg.connect(postgres_admin(), autocommit=True) as admin:
         admin.execute("DROP DATABASE IF EXISTS mentalsim WITH (FORCE)")
         if not admin.execute("SELECT 1 FROM pg_roles WHERE rolname = 'mentalsim'").fetchone():
             admin.execute("CREATE ROLE mentalsim LOGIN PASSWORD 'mentalsim'")
         admin.execute("CREATE DATABASE mentalsim OWNER mentalsim")
     yield
-    with psycopg.connect(POSTGRES_ADMIN, autocommit=True) as admin:
+    with psycopg.connect(postgres_admin(), autocommit=True) as admin:
         admin.execute("DROP DATABASE IF EXISTS mentalsim WITH (FORCE)")
 
 
 def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
-    tmp_path, compose_database
+    tmp_path, compose_database, redis_address
 ):
-    migrate, env = _service("migrate", tmp_path)
+    migrate, env = _service("migrate", tmp_path, redis_address)
     redis.Redis.from_url(env["REDIS_URL"]).flushdb()  # nothing left from an earlier run
     subprocess.run(migrate, env=env, check=True, capture_output=True, timeout=120)
-    worker_command, worker_env = _service("worker", tmp_path)
+    worker_command, worker_env = _service("worker", tmp_path, redis_address)
     log = open(tmp_path / "worker.log", "wb")  # noqa: SIM115
     worker = subprocess.Popen(worker_command, env=worker_env, stdout=log, stderr=log)
     try:

@@ -71,3 +71,13 @@ def test_work_queued_while_the_factory_is_down_is_done_when_it_starts(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     assert all_finished(database)
     assert "done 2/2" in run.stdout
+
+
+def test_up_with_demo_plans_a_small_campaign_into_an_empty_database(tmp_path):
+    env = _env(tmp_path)
+    run = subprocess.run(
+        [*CLI, "up", "--demo", "--until-done"], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "campaign demo: stored 6 jobs (3 scenes)" in run.stdout
+    assert "done 6/6" in run.stdout

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -21,6 +22,16 @@ def _positive(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
 
 
@@ -163,6 +174,18 @@ def _cmd_bench_features(args) -> int:
     return 0
 
 
+def _cmd_bench_factory(args) -> int:
+    from mentalsim.factory_benchmark import run_benchmark
+
+    report = run_benchmark(jobs=args.jobs, repetitions=args.repetitions, progress=not args.json)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for key, value in report.items():
+            print(f"{key}: {value}")
+    return 0
+
+
 def _cmd_bench_planner(args) -> int:
     from mentalsim.planner_benchmark import run_benchmark
 
@@ -187,7 +210,7 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene JSON file")
     p.add_argument("--repetitions", "-r", type=_positive, default=1, help="noisy plans (R)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise")
-    p.add_argument("--noise", type=float, default=1.0, help="noise scale (0 = nominal plan)")
+    p.add_argument("--noise", type=_scale, default=1.0, help="noise scale (0 = nominal plan)")
     p.add_argument("--weights", type=_weights, help="pose weights wx,wy,wz,wroll,wpitch,wyaw")
     p.add_argument("--exhaustive", action="store_true", help="search without pruning")
     p.add_argument("--processes", type=_positive, help="parallel processes (default: cores)")
@@ -221,10 +244,15 @@ def _build_parser() -> argparse.ArgumentParser:
 
     from mentalsim import factory_cli
 
-    factory_cli.add_commands(commands)
+    factory_cli.add_commands(commands, positive=_positive, scale=_scale)
 
     bench = commands.add_parser("bench", help="speed and quality benchmarks")
     benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
+    factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")
+    factory.add_argument("--jobs", type=_positive, default=8, help="variants to plan")
+    factory.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")
+    factory.add_argument("--json", action="store_true")
+    factory.set_defaults(func=_cmd_bench_factory)
     planner = benches.add_parser("planner", help="planning speed, pruning and parallel speed-up")
     planner.add_argument("--scenes", type=_positive, default=6, help="scenes per scenario")
     planner.add_argument("--seed", type=int, default=0)
@@ -259,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mentalsim: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `mentalsim ... | head`: the reader left, nothing to report
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

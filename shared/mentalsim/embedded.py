@@ -94,8 +94,11 @@ class Factory:
         self.stop()
 
 
-def run_up(settings: Settings, *, workers: int, until_done: bool = False) -> int:
-    """Run the factory in the foreground until Ctrl-C (or, with ``until_done``, no work left)."""
+def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_start=None) -> int:
+    """Run the factory in the foreground until Ctrl-C (or, with ``until_done``, no work left).
+
+    ``on_start`` is called once the broker and database are up (e.g. to enqueue a demo).
+    """
     from tqdm import tqdm
 
     from mentalsim.factory import status_summary
@@ -112,6 +115,8 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False) -> int
 
     previous = signal.signal(signal.SIGTERM, _stop)
     with Factory(settings, workers=workers) as factory:
+        if on_start is not None:
+            on_start()
         bar = tqdm(desc="jobs", unit="job", dynamic_ncols=True, disable=not sys.stderr.isatty())
         last_line = 0.0
         try:

@@ -2,22 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 
 from mentalsim.errors import MentalsimError
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def _cmd_up(args) -> int:
@@ -26,7 +15,25 @@ def _cmd_up(args) -> int:
     from mentalsim.settings import load_settings
 
     settings = load_settings()
-    return run_up(settings, workers=args.workers or default_processes(), until_done=args.until_done)
+    return run_up(
+        settings,
+        workers=args.workers or default_processes(),
+        until_done=args.until_done,
+        on_start=_enqueue_demo if args.demo else None,
+    )
+
+
+def _enqueue_demo() -> None:
+    """A small logistics campaign, queued only into an empty database."""
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import Campaign, make_engine, make_sessions
+
+    engine = make_engine(load_settings().database_url)
+    with make_sessions(engine)() as session:
+        empty = session.query(Campaign).count() == 0
+    engine.dispose()
+    if empty:
+        enqueue_campaign("demo", scenario_name="logistics", scenes=3, variants=2, repetitions=10)
 
 
 def _cmd_worker(args) -> int:
@@ -52,6 +59,33 @@ def _cmd_migrate(args) -> int:
 
 
 def _cmd_enqueue(args) -> int:
+    enqueue_campaign(
+        args.campaign,
+        scenario_name=args.scenario,
+        scenes=args.scenes,
+        variants=args.variants,
+        repetitions=args.repetitions,
+        seed=args.seed,
+        noise=args.noise,
+        types=args.types.split(",") if args.types else None,
+        scene_files=args.scene,
+    )
+    return 0
+
+
+def enqueue_campaign(
+    name: str,
+    *,
+    scenario_name: str,
+    scenes: int,
+    variants: int,
+    repetitions: int,
+    seed: int = 0,
+    noise: float = 1.0,
+    types: list[str] | None = None,
+    scene_files: list[str] | None = None,
+) -> list[int]:
+    """Generate (or read) scenes, store them with their jobs, and send the job ids."""
     from mentalsim.factory import (
         CampaignSpec,
         enqueue_scenes,
@@ -68,48 +102,50 @@ def _cmd_enqueue(args) -> int:
 
     settings = load_settings()
     migrate(settings.database_url)
-    sessions = make_sessions(make_engine(settings.database_url))
-    scenario = load_scenario(args.scenario)
+    engine = make_engine(settings.database_url)
+    sessions = make_sessions(engine)
     with sessions.begin() as session:
-        first = next_scene_index(session, args.campaign)
-    if args.scene:
-        groups = [[load_scene(path)] for path in args.scene]
+        first = next_scene_index(session, name)
+    if scene_files:
+        groups = [[load_scene(path)] for path in scene_files]
         scenario = groups[0][0].scenario
     else:
+        scenario = load_scenario(scenario_name)
         groups = generate_scenes(
             scenario,
-            args.scenes,
-            seed=args.seed,
-            variants=args.variants,
-            types=args.types.split(",") if args.types else None,
+            scenes,
+            seed=seed,
+            variants=variants,
+            types=types,
             first=first,
             progress=sys.stderr.isatty(),
         )
     object_set = sorted(o.type.name for o in groups[0][0].objects)
     spec = CampaignSpec(
-        name=args.campaign,
+        name=name,
         scenario=scenario.name,
         object_set=object_set,
-        variants=args.variants,
-        repetitions=args.repetitions,
-        seed=args.seed,
-        noise=args.noise,
+        variants=variants,
+        repetitions=repetitions,
+        seed=seed,
+        noise=noise,
     )
     with sessions.begin() as session:
         campaign = get_or_create_campaign(session, spec)
         if campaign.scenario != scenario.name or campaign.object_set != object_set:
             raise MentalsimError(
-                f"campaign {args.campaign!r} plans {campaign.scenario} scenes of "
+                f"campaign {name!r} plans {campaign.scenario} scenes of "
                 f"{campaign.object_set}, not {scenario.name} scenes of {object_set}"
             )
         job_ids = enqueue_scenes(session, campaign, groups)
-    print(f"campaign {args.campaign}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
+    print(f"campaign {name}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
     try:
         mark_sent(sessions, send_jobs(producer(settings), job_ids))
     except BrokerUnavailable as error:
         mark_sent(sessions, error.sent)
         print(f"{error}; the jobs stay queued and are sent when a worker runs (mentalsim up)")
-    return 0
+    engine.dispose()
+    return job_ids
 
 
 def _cmd_status(args) -> int:
@@ -134,25 +170,27 @@ def _cmd_status(args) -> int:
     return 0
 
 
-def add_commands(commands) -> None:
-    """Register the factory subcommands on the ``mentalsim`` parser."""
+def add_commands(commands, *, positive, scale) -> None:
+    """Register the factory subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
+    the argument types of the main parser for positive integers and noise scales)."""
     up = commands.add_parser("up", help="run the whole factory on this machine (Ctrl-C stops)")
-    up.add_argument("--workers", type=_positive, help="worker processes (default: cores)")
+    up.add_argument("--workers", type=positive, help="worker processes (default: cores)")
     up.add_argument("--until-done", action="store_true", help="stop when no work is left")
+    up.add_argument("--demo", action="store_true", help="queue a small demo campaign if empty")
     up.set_defaults(func=_cmd_up)
 
     worker = commands.add_parser("worker", help="run a worker that joins REDIS_URL's pool")
-    worker.add_argument("--concurrency", type=_positive, help="processes (default: cores)")
+    worker.add_argument("--concurrency", type=positive, help="processes (default: cores)")
     worker.set_defaults(func=_cmd_worker)
 
     enqueue = commands.add_parser("enqueue", help="generate and queue a campaign's scenes")
     enqueue.add_argument("--campaign", required=True, help="campaign name (created if new)")
     enqueue.add_argument("--scenario", default="logistics", help="scenario of generated scenes")
-    enqueue.add_argument("--scenes", type=_positive, default=10, help="base scenes to generate")
-    enqueue.add_argument("--variants", type=_positive, default=5, help="variants per scene")
-    enqueue.add_argument("--repetitions", type=_positive, default=100, help="plans per variant")
+    enqueue.add_argument("--scenes", type=positive, default=10, help="base scenes to generate")
+    enqueue.add_argument("--variants", type=positive, default=5, help="variants per scene")
+    enqueue.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
     enqueue.add_argument("--seed", type=int, default=0)
-    enqueue.add_argument("--noise", type=float, default=1.0, help="noise scale of the plans")
+    enqueue.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
     enqueue.add_argument("--types", help="comma-separated object types of generated scenes")
     enqueue.add_argument("--scene", nargs="+", help="queue these scene files instead")
     enqueue.set_defaults(func=_cmd_enqueue)

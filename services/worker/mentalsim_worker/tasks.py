@@ -7,6 +7,8 @@ import socket
 
 from celery.signals import worker_process_init
 
+import mentalsim.features  # noqa: F401  (imported before the pool forks: no per-child cost)
+import mentalsim.repetitions  # noqa: F401
 from mentalsim.factory import execute_job
 from mentalsim.queue import PLAN_TASK
 from mentalsim.storage import make_engine, make_sessions
