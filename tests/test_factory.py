@@ -258,3 +258,12 @@ def test_scenes_of_a_campaign_keep_their_variants_and_splits(tmp_path):
                 (1, "train", 1),
             ]
         engine.dispose()
+
+
+def test_factory_benchmark_compares_the_factory_with_direct_planning():
+    from mentalsim.factory_benchmark import run_benchmark
+
+    report = run_benchmark(jobs=2, repetitions=2, progress=False)
+    assert report["jobs"] == 2
+    assert report["plans_per_hour_1_worker"] > 0 and report["plans_per_hour_2_workers"] > 0
+    assert report["overhead_1_worker"] > -0.5  # the factory cannot be much faster than direct

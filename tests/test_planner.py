@@ -156,3 +156,13 @@ def test_scene_without_a_strictly_feasible_order_still_gets_a_full_sequence():
     assert result.relaxed
     assert sorted(result.sequence) == sorted(scene.ids)
     assert result.pruned["active_moved"] > 0
+
+
+def test_planner_benchmark_reports_the_figures_the_issue_names():
+    from mentalsim.planner_benchmark import run_benchmark
+
+    report = run_benchmark(scenes_per_scenario=1, progress=False)
+    for key in ("seconds_per_plan", "pruned_fraction", "speedup_2_processes", "physics_fraction"):
+        assert report[key] > 0
+    assert report["scenes"] == 2
+    assert report["optimum_unchanged"] == 1.0

@@ -161,42 +161,36 @@ def _cmd_calibrate_visibility(args) -> int:
     return 0
 
 
+def _print_report(report: dict, as_json: bool) -> int:
+    """A benchmark's report: all of it as JSON, or its summary figures one per line."""
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for key, value in report.items():
+        if not isinstance(value, list | dict):
+            print(f"{key}: {value}")
+    return 0
+
+
 def _cmd_bench_features(args) -> int:
     from mentalsim.features_benchmark import run_benchmark
 
     report = run_benchmark(scenes_per_scenario=args.scenes, seed=args.seed, repeats=args.repeats)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        for key, value in report.items():
-            if key != "per_scene":
-                print(f"{key}: {value}")
-    return 0
+    return _print_report(report, args.json)
 
 
 def _cmd_bench_factory(args) -> int:
     from mentalsim.factory_benchmark import run_benchmark
 
     report = run_benchmark(jobs=args.jobs, repetitions=args.repetitions, progress=not args.json)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        for key, value in report.items():
-            print(f"{key}: {value}")
-    return 0
+    return _print_report(report, args.json)
 
 
 def _cmd_bench_planner(args) -> int:
     from mentalsim.planner_benchmark import run_benchmark
 
     report = run_benchmark(scenes_per_scenario=args.scenes, seed=args.seed, progress=not args.json)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        for key, value in report.items():
-            if key != "per_scene":
-                print(f"{key}: {value}")
-    return 0
+    return _print_report(report, args.json)
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -40,9 +40,10 @@ def _local(url: str) -> bool:
 class Factory:
     """The processes of the embedded factory (use as a context manager)."""
 
-    def __init__(self, settings: Settings, *, workers: int):
+    def __init__(self, settings: Settings, *, workers: int, env: dict[str, str] | None = None):
         self.settings = settings
         self.workers = workers
+        self.env = dict(os.environ) if env is None else env  # of the worker processes
         self.redis: RedisServer | None = None
         self.processes: list[subprocess.Popen] = []
         self.logs = settings.var_dir / "logs"
@@ -61,7 +62,7 @@ class Factory:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,  # its own process group: stopped as a whole
-                env=os.environ.copy(),
+                env=self.env,
             )
         )
         return self

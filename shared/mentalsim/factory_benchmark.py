@@ -67,16 +67,17 @@ def run_benchmark(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, progre
 
     results = {}
     with tempfile.TemporaryDirectory(prefix="mentalsim-bench-") as tmp:
-        os.environ.update(
+        env = dict(
+            os.environ,
             MENTALSIM_VAR=str(Path(tmp) / "var"),
             REDIS_URL=f"redis://127.0.0.1:{_free_port()}/0",
             DATABASE_URL=f"sqlite:///{Path(tmp) / 'bench.db'}",
             MENTALSIM_LOAD_THRESHOLD="100",
             MENTALSIM_HEARTBEAT="1",
         )
-        settings = load_settings()
+        settings = load_settings(env)
         for workers in (1, 2):
-            with Factory(settings, workers=workers):
+            with Factory(settings, workers=workers, env=env):
                 engine = make_engine(settings.database_url)
                 sessions = make_sessions(engine)
 

@@ -19,6 +19,7 @@ pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import time
 from pathlib import Path
@@ -30,8 +31,8 @@ class SettingsError(MentalsimError):
     """A setting from the environment is malformed."""
 
 
-def _number(name: str, default: float) -> float:
-    text = os.environ.get(name)
+def _number(environ, name: str, default: float) -> float:
+    text = environ.get(name)
     if text is None or text == "":
         return default
     try:
@@ -79,24 +80,25 @@ class Settings:
         return self.hard_time_limit * 2
 
 
-def load_settings() -> Settings:
-    """Read the settings from the environment (see the module docstring)."""
-    var_dir = Path(os.environ.get("MENTALSIM_VAR", "var")).absolute()
-    soft = _number("MENTALSIM_TASK_SOFT_LIMIT", 3000)
-    hard = _number("MENTALSIM_TASK_HARD_LIMIT", 3600)
+def load_settings(environ: Mapping[str, str] | None = None) -> Settings:
+    """Read the settings from ``environ`` (default: the process environment)."""
+    environ = os.environ if environ is None else environ
+    var_dir = Path(environ.get("MENTALSIM_VAR", "var")).absolute()
+    soft = _number(environ, "MENTALSIM_TASK_SOFT_LIMIT", 3000)
+    hard = _number(environ, "MENTALSIM_TASK_HARD_LIMIT", 3600)
     if soft >= hard:
         raise SettingsError("MENTALSIM_TASK_SOFT_LIMIT must be below MENTALSIM_TASK_HARD_LIMIT")
     return Settings(
         var_dir=var_dir,
         database_url=_database_url(
-            os.environ.get("DATABASE_URL") or f"sqlite:///{var_dir / 'mentalsim.db'}"
+            environ.get("DATABASE_URL") or f"sqlite:///{var_dir / 'mentalsim.db'}"
         ),
-        redis_url=os.environ.get("REDIS_URL") or "redis://127.0.0.1:6390/0",
+        redis_url=environ.get("REDIS_URL") or "redis://127.0.0.1:6390/0",
         soft_time_limit=soft,
         hard_time_limit=hard,
-        max_attempts=int(_number("MENTALSIM_MAX_ATTEMPTS", 3)),
-        heartbeat=_number("MENTALSIM_HEARTBEAT", 10),
-        stale_after=_number("MENTALSIM_STALE_AFTER", 120),
-        load_threshold=_number("MENTALSIM_LOAD_THRESHOLD", 50),
-        window=parse_window(os.environ.get("MENTALSIM_WINDOW")),
+        max_attempts=int(_number(environ, "MENTALSIM_MAX_ATTEMPTS", 3)),
+        heartbeat=_number(environ, "MENTALSIM_HEARTBEAT", 10),
+        stale_after=_number(environ, "MENTALSIM_STALE_AFTER", 120),
+        load_threshold=_number(environ, "MENTALSIM_LOAD_THRESHOLD", 50),
+        window=parse_window(environ.get("MENTALSIM_WINDOW")),
     )
