@@ -125,3 +125,29 @@ def test_cli_reports_a_bad_scene_file_in_one_line_without_traceback(tmp_path):
     assert run.returncode == 2
     assert "is not valid JSON" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+def test_mesh_object_is_loaded_with_trimesh_and_planned(tmp_path):
+    import trimesh
+
+    trimesh.creation.box(extents=[0.2, 0.15, 0.1]).export(tmp_path / "brick.obj")
+    data = {
+        "scenario": "logistics",
+        "objects": [
+            {"id": "brick", "shape": "mesh", "mesh": "brick.obj", "mass": 0.5,
+             "position": [2.8, 0.0, 0.21]},
+            {"id": "box", "type": "dhl_box", "position": [3.3, 0.5, 0.309]},
+        ],
+    }  # fmt: skip
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    scene = load_scene(tmp_path / "scene.json")
+    brick = scene.object("brick").type.shape
+    assert brick.kind == "mesh"
+    assert brick.volume == pytest.approx(0.2 * 0.15 * 0.1, rel=1e-6)
+    assert sorted(plan(scene).sequence) == ["box", "brick"]
+
+
+def test_missing_mesh_file_is_refused_with_its_path(tmp_path):
+    data = _scene(shape="mesh", mesh="nowhere.obj", mass=1.0)
+    with pytest.raises(SceneError, match="mesh file .*nowhere.obj.* not found"):
+        parse_scene(data, base_dir=tmp_path)
