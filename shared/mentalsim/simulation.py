@@ -18,6 +18,7 @@ first time, whatever ran in between (``../shared/notes/pybullet-facts.md``).
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import sys
 import time
@@ -31,22 +32,28 @@ from mentalsim.errors import SceneError
 from mentalsim.grasping import Grasp
 from mentalsim.scene import Scene, SceneObject
 
+_LIBC = ctypes.CDLL(None)
+
 
 @contextlib.contextmanager
-def _quiet_stdout():
+def _quiet_output(fds=(1,)):
     """Silence what pybullet's C code prints on import and connect: stdout may carry JSON."""
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
     try:
         with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 1)
+            for fd in fds:
+                os.dup2(devnull.fileno(), fd)
             yield
     finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        _LIBC.fflush(None)  # C's stdio buffers still hold the text: drop it into /dev/null
+        for fd, copy in zip(fds, saved, strict=True):
+            os.dup2(copy, fd)
+            os.close(copy)
 
 
-with _quiet_stdout():
+with _quiet_output(fds=(1, 2)):  # the import prints its build time
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
@@ -143,7 +150,7 @@ class Physics:
         self.scene = scene
         self.scenario = scene.scenario
         self.timer = PhysicsTimer()
-        with _quiet_stdout():
+        with _quiet_output():
             self._client = BulletClient(connection_mode=pybullet.DIRECT)
         client = self._client
         cid = client._client
