@@ -166,3 +166,15 @@ def test_planner_benchmark_reports_the_figures_the_issue_names():
         assert report[key] > 0
     assert report["scenes"] == 2
     assert report["optimum_unchanged"] == 1.0
+
+
+def test_a_reused_physics_client_plans_exactly_like_a_new_one(stacked_boxes):
+    from mentalsim import simulation
+
+    simulation._SPARE_CLIENTS.clear()
+    fresh = plan(stacked_boxes, exhaustive=True)
+    assert simulation._SPARE_CLIENTS  # the closed Physics left its emptied client behind
+    reused = plan(stacked_boxes, exhaustive=True)
+    assert reused.sequence == fresh.sequence
+    assert reused.node_costs == fresh.node_costs
+    assert reused.simulated_nodes == fresh.simulated_nodes

@@ -12,7 +12,9 @@ pose is recorded at every step. Free-space stretches of a motion, where the swep
 touches nothing, are skipped by teleporting: they cannot change the outcome.
 
 Determinism: ``deterministicOverlappingPairs`` makes a restored state simulate exactly as the
-first time, whatever ran in between (``../shared/notes/pybullet-facts.md``).
+first time, whatever ran in between (``../shared/notes/pybullet-facts.md``). A closed
+``Physics`` empties its client (``resetSimulation``) and keeps it for the next one in the same
+process: connecting costs about 11 ms, and an emptied client simulates exactly as a new one.
 """
 
 from __future__ import annotations
@@ -85,6 +87,26 @@ _PARKING_Z = -10.0  # metres: removed objects rest on a platform far below the w
 _PARKING_SPACING = 2.0  # metres between parked objects
 
 
+_SPARE_CLIENTS: list[BulletClient] = []  # connecting costs ~11 ms, emptying one ~0.1 ms
+_MAX_SPARE_CLIENTS = 2
+os.register_at_fork(after_in_child=_SPARE_CLIENTS.clear)  # a child starts its own clients
+
+
+def _take_client() -> BulletClient:
+    if _SPARE_CLIENTS:
+        return _SPARE_CLIENTS.pop()
+    with _quiet_output():
+        return BulletClient(connection_mode=pybullet.DIRECT)
+
+
+def _return_client(client: BulletClient) -> None:
+    if len(_SPARE_CLIENTS) >= _MAX_SPARE_CLIENTS:
+        client.disconnect()
+        return
+    client.resetSimulation()
+    _SPARE_CLIENTS.append(client)
+
+
 @dataclass
 class Removal:
     """What happened when one object was removed."""
@@ -150,8 +172,7 @@ class Physics:
         self.scene = scene
         self.scenario = scene.scenario
         self.timer = PhysicsTimer()
-        with _quiet_output():
-            self._client = BulletClient(connection_mode=pybullet.DIRECT)
+        self._client = _take_client()
         client = self._client
         cid = client._client
         # hot-path calls bound once: BulletClient's per-call attribute lookup costs ~1 µs
@@ -249,9 +270,9 @@ class Physics:
                 )
 
     def close(self) -> None:
-        """Disconnect the client."""
+        """Give the client back: emptied, it serves the next ``Physics`` of this process."""
         if self._client is not None:
-            self._client.disconnect()
+            _return_client(self._client)
             self._client = None
 
     def __enter__(self) -> Physics:
