@@ -1,4 +1,4 @@
-# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, and workers.
+# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, workers and a trainer.
 #   docker compose up -d                      # one worker
 #   docker compose up -d --scale worker=8     # eight workers (one core each)
 # Workers on other machines join the same pool with `mentalsim worker` and the same
@@ -67,6 +67,15 @@ services:
       retries: 3
     # longer than the hard time limit of a task: a stopped worker finishes its job first
     stop_grace_period: 65m
+
+  trainer:  # one per cluster: retrains after each batch of the trained campaigns (Algorithm 4)
+    <<: *mentalsim
+    command: mentalsim trainer
+    depends_on:
+      redis:
+        condition: service_healthy
+      migrate:
+        condition: service_completed_successfully
 
 volumes:
   redis-data:

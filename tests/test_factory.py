@@ -267,3 +267,39 @@ def test_factory_benchmark_compares_the_factory_with_direct_planning():
     assert report["jobs"] == 2
     assert report["plans_per_hour_1_worker"] > 0 and report["plans_per_hour_2_workers"] > 0
     assert report["overhead_1_worker"] > -0.5  # the factory cannot be much faster than direct
+
+
+def test_a_queued_job_whose_message_was_lost_is_sent_again_once_the_queue_is_empty(
+    tmp_path, monkeypatch
+):
+    from datetime import timedelta
+
+    from sqlalchemy import update
+
+    from mentalsim.factory import dispatch
+    from mentalsim.storage import utcnow
+
+    with fresh_database("sqlite", tmp_path) as database:
+        engine = make_engine(database)
+        sessions = make_sessions(engine)
+        scene = load_scene(os.path.join(EXAMPLES, "logistics_scene.json"))
+        with sessions.begin() as session:
+            campaign = get_or_create_campaign(
+                session, CampaignSpec(name="c", scenario="logistics", object_set=[])
+            )
+            lost, fresh, unsent = enqueue_scenes(session, campaign, [[scene]] * 3)
+            session.execute(
+                update(Job).where(Job.id == lost).values(sent_at=utcnow() - timedelta(hours=1))
+            )
+            session.execute(update(Job).where(Job.id == fresh).values(sent_at=utcnow()))
+        sent = []
+
+        def send(ids):
+            sent.extend(ids)
+            return ids
+
+        assert dispatch(sessions, send, queue_empty=False, resend_after=60) == 1
+        assert sent == [unsent]  # messages may still be waiting in a busy queue
+        assert dispatch(sessions, send, queue_empty=True, resend_after=60) == 1
+        assert sent == [unsent, lost]  # the queue is empty: the old message is gone
+        engine.dispose()

@@ -239,6 +239,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from mentalsim import factory_cli
 
     factory_cli.add_commands(commands, positive=_positive, scale=_scale)
+    from mentalsim import trainer_cli
+
+    trainer_cli.add_commands(commands, positive=_positive, scale=_scale)
 
     bench = commands.add_parser("bench", help="speed and quality benchmarks")
     benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
@@ -259,6 +262,8 @@ def _build_parser() -> argparse.ArgumentParser:
     features.add_argument("--seed", type=int, default=0)
     features.add_argument("--json", action="store_true")
     features.set_defaults(func=_cmd_bench_features)
+
+    trainer_cli.add_bench(benches, positive=_positive)
 
     from mentalsim import ranking_benchmark
 

@@ -33,6 +33,11 @@ def worker_command(concurrency: int, name: str = "worker") -> list[str]:
     ]  # fmt: skip
 
 
+def trainer_command() -> list[str]:
+    """The command of the trainer service process (what ``mentalsim trainer`` runs)."""
+    return [sys.executable, "-m", "mentalsim_trainer"]
+
+
 def _local(url: str) -> bool:
     return urlparse(url).hostname in ("127.0.0.1", "localhost")
 
@@ -40,9 +45,17 @@ def _local(url: str) -> bool:
 class Factory:
     """The processes of the embedded factory (use as a context manager)."""
 
-    def __init__(self, settings: Settings, *, workers: int, env: dict[str, str] | None = None):
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        workers: int,
+        env: dict[str, str] | None = None,
+        trainer: bool = True,
+    ):
         self.settings = settings
         self.workers = workers
+        self.trainer = trainer  # also run the trainer service (trained campaigns, Algorithm 4)
         self.env = dict(os.environ) if env is None else env  # of the worker processes
         self.redis: RedisServer | None = None
         self.processes: list[subprocess.Popen] = []
@@ -65,6 +78,17 @@ class Factory:
                 env=self.env,
             )
         )
+        if self.trainer:
+            self._trainer_log = open(self.logs / "trainer.log", "ab")  # noqa: SIM115
+            self.processes.append(
+                subprocess.Popen(
+                    trainer_command(),
+                    stdout=self._trainer_log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                    env=self.env,
+                )
+            )
         return self
 
     def stop(self) -> None:
@@ -82,8 +106,9 @@ class Factory:
         if self.redis is not None:
             self.redis.stop()
             self.redis = None
-        if getattr(self, "_log", None):
-            self._log.close()
+        for log in (getattr(self, "_log", None), getattr(self, "_trainer_log", None)):
+            if log is not None:
+                log.close()
 
     def alive(self) -> bool:
         return all(p.poll() is None for p in self.processes)
@@ -102,6 +127,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     """
     from tqdm import tqdm
 
+    from mentalsim.campaigns import pending_work
     from mentalsim.factory import status_summary
 
     print(f"mentalsim factory: database {settings.database_url}")
@@ -124,6 +150,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
             while not stop["now"]:
                 with sessions() as session:
                     summary = status_summary(session)
+                    training = until_done and pending_work(session)
                 jobs = summary["jobs"]
                 total = sum(jobs.values())
                 states = ",".join(w["state"] for w in summary["workers"] if w["state"] != "stopped")
@@ -137,9 +164,13 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
                 bar.total, bar.n = total, jobs["done"] + jobs["failed"]
                 bar.set_postfix_str(line.split(" ", 2)[2])
                 if not factory.alive():
-                    print("\nmentalsim: the worker stopped; see its log", file=sys.stderr)
+                    print(
+                        "\nmentalsim: a worker or the trainer stopped; see var/logs",
+                        file=sys.stderr,
+                    )
                     return 1
-                if until_done and total and jobs["queued"] == jobs["running"] == 0:
+                idle = jobs["queued"] == jobs["running"] == 0
+                if until_done and total and idle and not training:
                     print(line, flush=True)
                     break
                 time.sleep(1.0)

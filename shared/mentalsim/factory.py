@@ -23,7 +23,7 @@ from datetime import timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, update
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import MentalsimError
@@ -48,6 +48,12 @@ class CampaignSpec:
     repetitions: int = 100
     seed: int = 0
     noise: float = 1.0
+    #: A trained campaign (Algorithm 4, ``mentalsim campaign create``): the trainer plans it
+    #: batch by batch. ``None`` for a campaign that is only planned (``mentalsim enqueue``).
+    initial: int | None = None
+    batch: int = 5
+    max_scenes: int = 80
+    types: list[str] | None = None
 
 
 def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
@@ -64,7 +70,17 @@ def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
             "repetitions": spec.repetitions,
             "seed": spec.seed,
             "noise": spec.noise,
-        },
+        }
+        | (
+            {}
+            if spec.initial is None
+            else {
+                "initial": spec.initial,
+                "batch": spec.batch,
+                "max_scenes": spec.max_scenes,
+                "types": list(spec.types) if spec.types else None,
+            }
+        ),
     )
     session.add(campaign)
     session.flush()
@@ -262,14 +278,26 @@ def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
         )
 
 
-def dispatch(sessions: sessionmaker, send: Callable[[list[int]], list[int]]) -> int:
-    """Send the queued jobs that have no message yet (broker was down, or reaped); returns
-    how many were sent. ``send`` is :func:`mentalsim.queue.send_jobs` bound to a producer."""
+def dispatch(
+    sessions: sessionmaker,
+    send: Callable[[list[int]], list[int]],
+    *,
+    queue_empty: bool = False,
+    resend_after: float = 120.0,
+) -> int:
+    """Send the queued jobs that have no message; returns how many were sent.
+
+    A job has no message when it was enqueued while the broker was down or was requeued. With
+    ``queue_empty`` (the broker's queue holds nothing), a job still queued ``resend_after``
+    seconds after its message was sent lost that message (a broker restart while a worker was
+    taking it): it is sent again; a duplicate would be harmless. ``send`` is
+    :func:`mentalsim.queue.send_jobs` bound to a producer.
+    """
+    lost = Job.sent_at < utcnow() - timedelta(seconds=resend_after)
+    waiting = or_(Job.sent_at.is_(None), lost) if queue_empty else Job.sent_at.is_(None)
     with sessions() as session:
         unsent = list(
-            session.scalars(
-                select(Job.id).where(Job.status == "queued", Job.sent_at.is_(None)).order_by(Job.id)
-            )
+            session.scalars(select(Job.id).where(Job.status == "queued", waiting).order_by(Job.id))
         )
     if not unsent:
         return 0

@@ -149,6 +149,65 @@ class Worker(Base):
     concurrency: Mapped[int] = mapped_column(Integer, default=1)
 
 
+MODEL_STATES = ("champion", "rejected", "retired")
+
+
+class Model(Base):
+    """A trained label ranker of an object set (the registry): its JSON, metrics and fate.
+
+    At most one model per object set is the ``champion``; the trainer and ``mentalsim model
+    rollback`` flip statuses in one transaction, so readers always find exactly one.
+    """
+
+    __tablename__ = "models"
+    version: Mapped[int] = mapped_column(primary_key=True)
+    object_set: Mapped[str] = mapped_column(String(400), index=True)  # training.object_set_key
+    campaign_id: Mapped[int | None] = mapped_column(ForeignKey("campaigns.id"), index=True)
+    status: Mapped[str] = mapped_column(String(10), index=True)  # champion | rejected | retired
+    reason: Mapped[str] = mapped_column(Text, default="")
+    parent_version: Mapped[int | None] = mapped_column(Integer)  # the champion it challenged
+    training_scenes: Mapped[int] = mapped_column(Integer)
+    metrics: Mapped[dict] = mapped_column(JSON)
+    model: Mapped[dict] = mapped_column(JSON)  # RPCRanker.to_dict()
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Evaluation(Base):
+    """One retrain + evaluation after a batch: a point of the learning curve (Section 6.2.7)."""
+
+    __tablename__ = "evaluations"
+    __table_args__ = (UniqueConstraint("campaign_id", "batch"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
+    batch: Mapped[int] = mapped_column(Integer)
+    model_version: Mapped[int | None] = mapped_column(ForeignKey("models.version"))
+    training_scenes: Mapped[int] = mapped_column(Integer)
+    test_scenes: Mapped[int] = mapped_column(Integer)
+    median: Mapped[float | None] = mapped_column(Float)  # tau_w over the test scenes
+    q1: Mapped[float | None] = mapped_column(Float)
+    q3: Mapped[float | None] = mapped_column(Float)
+    champion_median: Mapped[float | None] = mapped_column(Float)  # the old champion, same tests
+    per_scene: Mapped[list] = mapped_column(JSON)  # [{"scene": index, "tau_w": value}, ...]
+    promoted: Mapped[bool] = mapped_column(Boolean)
+    seconds: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Training(Base):
+    """A training run as it happens: written when it starts, finished in the transaction that
+    records its evaluation. A row left ``running`` is a trainer that died mid-training."""
+
+    __tablename__ = "trainings"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
+    batch: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(10), default="running")  # running|done|failed
+    trainer: Mapped[str] = mapped_column(String(200))  # host:pid
+    error: Mapped[str | None] = mapped_column(Text)
+    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+
+
 def _sqlite_pragmas(engine: Engine) -> None:
     @event.listens_for(engine, "connect")
     def _connect(dbapi_connection, _record):

@@ -4,7 +4,7 @@ Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU, lets the :class:`
 whether the worker may take new work (cancelling or re-adding the queue consumer), stores the
 worker's state with its heartbeat, and, holding a short Redis lock so that one worker of the
 pool does it at a time, requeues jobs whose heartbeat went stale and sends the queued jobs that
-have no message yet (enqueued while the broker was down, or requeued).
+have no message (enqueued while the broker was down, requeued, or lost in a broker restart).
 """
 
 from __future__ import annotations
@@ -90,6 +90,11 @@ class FactoryStep(bootsteps.StartStopStep):
             return
         for job_id in reap_stale_jobs(self.sessions, stale_after=self.settings.stale_after):
             log.warning("job %s: heartbeat went stale, requeued", job_id)
-        sent = dispatch(self.sessions, partial(send_jobs, self.consumer.app))
+        sent = dispatch(
+            self.sessions,
+            partial(send_jobs, self.consumer.app),
+            queue_empty=broker.llen(self.queue) == 0,
+            resend_after=self.settings.stale_after,
+        )
         if sent:
             log.info("sent %d queued job(s) to the broker", sent)

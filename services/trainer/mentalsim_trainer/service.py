@@ -1,0 +1,55 @@
+"""The trainer's loop: every ``MENTALSIM_HEARTBEAT`` seconds one :func:`mentalsim.campaigns.tick`.
+
+SIGTERM or SIGINT stop it after the current step; a SIGKILL mid-training loses only that
+training run (its ``trainings`` row stays ``running``) and the next start redoes it.
+``MENTALSIM_TRAIN_PAUSE`` (seconds, default 0) waits between fitting and storing a model: a
+test hook that widens the window in which a kill hits a training run.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+from functools import partial
+
+from mentalsim.campaigns import tick
+from mentalsim.errors import MentalsimError
+from mentalsim.queue import producer, send_jobs
+from mentalsim.settings import load_settings
+from mentalsim.storage import make_engine, make_sessions, migrate
+
+log = logging.getLogger("mentalsim.trainer")
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    settings = load_settings()
+    pause = float(os.environ.get("MENTALSIM_TRAIN_PAUSE") or 0)
+    migrate(settings.database_url)
+    engine = make_engine(settings.database_url)
+    sessions = make_sessions(engine)
+    send = partial(send_jobs, producer(settings))
+    stop = threading.Event()
+    for number in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(number, lambda *_: stop.set())
+    log.info("trainer %d: database %s, every %.1f s", os.getpid(), settings.database_url,
+             settings.heartbeat)  # fmt: skip
+
+    def training(campaign, batch):
+        log.info("campaign %s: training batch %d", campaign.name, batch)
+
+    while not stop.is_set():
+        try:
+            for event in tick(sessions, send=send, pause=pause, on_training=training):
+                log.info("%s", event)
+        except MentalsimError as error:
+            log.error("trainer: %s", error)
+        except Exception:  # a database hiccup must not end the loop
+            log.exception("trainer step failed; retrying")
+        stop.wait(settings.heartbeat)
+    log.info("trainer %d: stopped", os.getpid())
+    engine.dispose()
+    return 0

@@ -1,0 +1,268 @@
+"""Trained campaigns: the self-supervised optimisation loop of Algorithm 4 (Section 5).
+
+A trained campaign plans ``initial`` base scenes first (batch 0, paper: 10), then batches of
+``batch`` scenes up to ``max_scenes`` (paper: 80), each with ``variants`` variants (5) planned
+``repetitions`` times (100); every base scene is a training or a test scene, 2:1
+(:func:`mentalsim.training.scene_split`). The trainer calls :func:`tick` periodically:
+
+- **feed**: when no job of the campaign is left queued (the workers have taken them all), the
+  next batch is generated and enqueued, so the workers never run dry (lines 9-12);
+- **update**: when every job of the lowest batch not evaluated yet is done or failed, the
+  classifier is retrained on the batches up to it, evaluated and gated (lines 6-8,
+  :func:`mentalsim.training.retrain`); batches are evaluated in order.
+
+Everything the loop needs is in the database (which batches exist, which jobs are finished,
+which batches have an evaluation), so a restarted trainer resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+from sqlalchemy import case, func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from mentalsim.errors import MentalsimError
+from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, mark_sent
+from mentalsim.storage import Campaign, Evaluation, Job, Scene, Training, Variant
+from mentalsim.training import Outcome, retrain, scene_split
+
+log = logging.getLogger("mentalsim.trainer")
+
+#: Sends job ids to the broker and returns those sent (:func:`mentalsim.queue.send_jobs`
+#: bound to a producer); may raise :class:`mentalsim.queue.BrokerUnavailable`.
+Send = Callable[[list[int]], list[int]]
+
+
+class CampaignError(MentalsimError):
+    """A trained campaign cannot be created as asked."""
+
+
+def check_spec(spec: CampaignSpec) -> None:
+    if spec.initial is None:
+        raise CampaignError("a trained campaign needs its number of initial scenes")
+    if spec.initial < 3:
+        raise CampaignError(
+            f"--initial must be at least 3 (two training scenes and one test scene), "
+            f"got {spec.initial}"
+        )
+    if spec.max_scenes < spec.initial:
+        raise CampaignError(
+            f"--max-scenes ({spec.max_scenes}) must not be below --initial ({spec.initial})"
+        )
+    if spec.batch < 1 or spec.variants < 1 or spec.repetitions < 1:
+        raise CampaignError("--batch, --variants and --repetitions must be positive")
+
+
+def batch_range(params: dict[str, Any], batch: int) -> range:
+    """Indices of the base scenes of ``batch`` (0 = the initial scenes)."""
+    initial, size, top = int(params["initial"]), int(params["batch"]), int(params["max_scenes"])
+    if batch == 0:
+        return range(0, initial)
+    first = initial + (batch - 1) * size
+    return range(min(first, top), min(first + size, top))
+
+
+def batch_count(params: dict[str, Any]) -> int:
+    """Number of batches of a trained campaign."""
+    extra = int(params["max_scenes"]) - int(params["initial"])
+    return 1 + -(-extra // int(params["batch"]))
+
+
+def create_campaign(
+    sessions: sessionmaker, spec: CampaignSpec, *, send: Send | None, progress: bool = False
+) -> Campaign:
+    """Create a trained campaign and enqueue its initial scenes (batch 0)."""
+    check_spec(spec)
+    with sessions() as session:
+        if session.scalar(select(Campaign.id).where(Campaign.name == spec.name)) is not None:
+            raise CampaignError(f"campaign {spec.name!r} exists already")
+    groups, object_set = _generate(spec.scenario, spec, batch_range(_params(spec), 0), progress)
+    spec = replace(spec, object_set=object_set)
+    with sessions.begin() as session:
+        campaign = get_or_create_campaign(session, spec)
+        job_ids = _store_batch(session, campaign, 0, groups)
+    _send(sessions, send, job_ids)
+    return campaign
+
+
+def _params(spec: CampaignSpec) -> dict[str, Any]:
+    return {"initial": spec.initial, "batch": spec.batch, "max_scenes": spec.max_scenes}
+
+
+def _generate(scenario_name, params, indices: range, progress: bool):
+    from mentalsim.generation import generate_scenes
+    from mentalsim.scenarios import load_scenario
+
+    get = params.get if isinstance(params, dict) else lambda k: getattr(params, k)
+    groups = generate_scenes(
+        load_scenario(scenario_name),
+        len(indices),
+        seed=int(get("seed")),
+        variants=int(get("variants")),
+        types=get("types"),
+        first=indices.start,
+        progress=progress,
+    )
+    return groups, sorted(o.type.name for o in groups[0][0].objects)
+
+
+def _store_batch(session: Session, campaign: Campaign, batch: int, groups) -> list[int]:
+    seed = int(campaign.params["seed"])
+    first = batch_range(campaign.params, batch).start
+    splits = [scene_split(seed, first + k) for k in range(len(groups))]
+    return enqueue_scenes(session, campaign, groups, splits=splits, batch=batch)
+
+
+def _send(sessions: sessionmaker, send: Send | None, job_ids: list[int]) -> None:
+    from mentalsim.queue import BrokerUnavailable
+
+    if send is None or not job_ids:
+        return
+    try:
+        mark_sent(sessions, send(job_ids))
+    except BrokerUnavailable as error:
+        mark_sent(sessions, error.sent)
+        log.warning("%s; the jobs stay queued and the workers send them", error)
+
+
+def trained_campaigns(session: Session) -> list[Campaign]:
+    campaigns = session.scalars(select(Campaign).order_by(Campaign.id)).all()
+    return [c for c in campaigns if "initial" in (c.params or {})]
+
+
+def campaign_state(session: Session, campaign: Campaign) -> dict[str, Any]:
+    """Per batch: its jobs by state and whether it is evaluated; the campaign's progress."""
+    unfinished = case((Job.status.in_(("queued", "running")), 1), else_=0)
+    queued = case((Job.status == "queued", 1), else_=0)
+    rows = session.execute(
+        select(Scene.batch, func.count(Job.id), func.sum(unfinished), func.sum(queued))
+        .join(Variant, Variant.scene_id == Scene.id)
+        .join(Job, Job.variant_id == Variant.id)
+        .where(Scene.campaign_id == campaign.id)
+        .group_by(Scene.batch)
+    ).all()
+    evaluated = set(
+        session.scalars(select(Evaluation.batch).where(Evaluation.campaign_id == campaign.id))
+    )
+    batches = {
+        b: {
+            "jobs": n,
+            "unfinished": int(u or 0),
+            "queued": int(q or 0),
+            "evaluated": b in evaluated,
+        }
+        for b, n, u, q in rows
+    }
+    total = batch_count(campaign.params)
+    return {
+        "batches": batches,
+        "total_batches": total,
+        "finished": len(evaluated) >= total,
+    }
+
+
+def tick(
+    sessions: sessionmaker,
+    *,
+    send: Send | None,
+    pause: float = 0.0,
+    on_training: Callable[[Campaign, int], None] | None = None,
+) -> list[str]:
+    """One step of the loop over every trained campaign; returns what it did, one line each."""
+    events = []
+    with sessions() as session:
+        campaigns = trained_campaigns(session)
+        states = {c.id: campaign_state(session, c) for c in campaigns}
+    for campaign in campaigns:
+        state = states[campaign.id]
+        if state["finished"]:
+            continue
+        batches = state["batches"]
+        pending = [b for b in sorted(batches) if not batches[b]["evaluated"]]
+        if pending and batches[pending[0]]["unfinished"] == 0:
+            batch = pending[0]
+            if on_training is not None:
+                on_training(campaign, batch)
+            outcome = retrain(sessions, campaign.id, batch, pause=pause)
+            if outcome is not None:
+                events.append(_describe(campaign, outcome))
+        upcoming = max(batches, default=-1) + 1
+        if upcoming < state["total_batches"] and not any(b["queued"] for b in batches.values()):
+            events.append(_feed(sessions, campaign, upcoming, send))
+    return events
+
+
+def _feed(sessions: sessionmaker, campaign: Campaign, batch: int, send: Send | None) -> str:
+    indices = batch_range(campaign.params, batch)
+    groups, object_set = _generate(campaign.scenario, campaign.params, indices, False)
+    with sessions.begin() as session:
+        fresh = session.get(Campaign, campaign.id)
+        known = session.scalar(
+            select(func.count()).where(Scene.campaign_id == campaign.id, Scene.batch == batch)
+        )
+        if known:
+            return f"campaign {campaign.name}: batch {batch} was enqueued meanwhile"
+        if object_set != sorted(fresh.object_set):
+            raise CampaignError(f"campaign {campaign.name}: generated {object_set}")
+        job_ids = _store_batch(session, fresh, batch, groups)
+    _send(sessions, send, job_ids)
+    return (
+        f"campaign {campaign.name}: enqueued batch {batch} "
+        f"(scenes {indices.start}-{indices.stop - 1}, {len(job_ids)} jobs)"
+    )
+
+
+def _describe(campaign: Campaign, o: Outcome) -> str:
+    verdict = f"promoted v{o.version}" if o.promoted else "rejected, champion kept"
+    median = "-" if o.median is None else f"{o.median:.3f}"
+    return (
+        f"campaign {campaign.name}: batch {o.batch} trained on {o.training_scenes} scenes in "
+        f"{o.seconds:.2f} s, tau_w median {median}: {verdict} ({o.reason})"
+    )
+
+
+def pending_work(session: Session) -> bool:
+    """Whether a trained campaign still has batches to plan or to evaluate."""
+    return any(not campaign_state(session, c)["finished"] for c in trained_campaigns(session))
+
+
+def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
+    """The campaign's evaluations in batch order: tau_w against the number of training scenes."""
+    campaign = session.scalar(select(Campaign).where(Campaign.name == campaign_name))
+    if campaign is None:
+        raise CampaignError(f"no campaign {campaign_name!r}")
+    rows = session.scalars(
+        select(Evaluation).where(Evaluation.campaign_id == campaign.id).order_by(Evaluation.batch)
+    )
+    running = session.scalars(
+        select(Training.batch).where(
+            Training.campaign_id == campaign.id, Training.status == "running"
+        )
+    ).all()
+    return {
+        "campaign": campaign.name,
+        "scenario": campaign.scenario,
+        "object_set": campaign.object_set,
+        "params": campaign.params,
+        "state": campaign_state(session, campaign) if "initial" in campaign.params else None,
+        "trainings_not_finished": list(running),
+        "evaluations": [
+            {
+                "batch": e.batch,
+                "training_scenes": e.training_scenes,
+                "test_scenes": e.test_scenes,
+                "tau_w_median": e.median,
+                "tau_w_q1": e.q1,
+                "tau_w_q3": e.q3,
+                "champion_tau_w_median": e.champion_median,
+                "promoted": e.promoted,
+                "model_version": e.model_version,
+                "seconds": e.seconds,
+            }
+            for e in rows
+        ],
+    }

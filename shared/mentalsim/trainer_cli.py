@@ -1,0 +1,178 @@
+"""Trainer commands of ``mentalsim``: ``campaign create|show``, ``trainer``,
+``model list|rollback`` and ``bench trainer``."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+
+def _sessions():
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import make_engine, make_sessions, migrate
+
+    settings = load_settings()
+    migrate(settings.database_url)
+    return settings, make_sessions(make_engine(settings.database_url))
+
+
+def _cmd_campaign_create(args) -> int:
+    from functools import partial
+
+    from mentalsim.campaigns import create_campaign
+    from mentalsim.factory import CampaignSpec
+    from mentalsim.queue import producer, send_jobs
+    from mentalsim.scenarios import load_scenario
+
+    settings, sessions = _sessions()
+    scenario = load_scenario(args.scenario)
+    spec = CampaignSpec(
+        name=args.name,
+        scenario=scenario.name,
+        object_set=[],  # filled from the generated scenes
+        variants=args.variants,
+        repetitions=args.repetitions,
+        seed=args.seed,
+        noise=args.noise,
+        initial=args.initial,
+        batch=args.batch,
+        max_scenes=args.max_scenes,
+        types=args.types.split(",") if args.types else None,
+    )
+    campaign = create_campaign(
+        sessions, spec, send=partial(send_jobs, producer(settings)), progress=sys.stderr.isatty()
+    )
+    print(
+        f"campaign {campaign.name}: {args.initial} initial scenes of {campaign.object_set} queued "
+        f"({args.initial * args.variants} jobs); the trainer plans up to {args.max_scenes} "
+        f"scenes in batches of {args.batch}"
+    )
+    return 0
+
+
+def _cmd_campaign_show(args) -> int:
+    from mentalsim.campaigns import learning_curve
+
+    _, sessions = _sessions()
+    with sessions() as session:
+        curve = learning_curve(session, args.name)
+    if args.json:
+        print(json.dumps(curve, indent=2))
+        return 0
+    print(f"campaign {curve['campaign']}: {curve['scenario']} scenes of {curve['object_set']}")
+    if curve["state"]:
+        evaluated = sum(b["evaluated"] for b in curve["state"]["batches"].values())
+        print(f"batches: {len(curve['state']['batches'])} enqueued, {evaluated} evaluated "
+              f"of {curve['state']['total_batches']}")  # fmt: skip
+    print("batch  train  test  tau_w median [Q1, Q3]   champion  verdict")
+    for e in curve["evaluations"]:
+        median = _number(e["tau_w_median"])
+        quartiles = f"[{_number(e['tau_w_q1'])}, {_number(e['tau_w_q3'])}]"
+        verdict = f"promoted v{e['model_version']}" if e["promoted"] else "rejected"
+        print(f"{e['batch']:5d}  {e['training_scenes']:5d}  {e['test_scenes']:4d}  {median:>12} "
+              f"{quartiles:<16} {_number(e['champion_tau_w_median']):>8}  {verdict}")  # fmt: skip
+    return 0
+
+
+def _number(value) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def _cmd_trainer(args) -> int:
+    from mentalsim.embedded import trainer_command
+
+    command = trainer_command()
+    os.execv(command[0], command)  # becomes the trainer service: signals go straight to it
+    return 0  # pragma: no cover
+
+
+def _cmd_model_list(args) -> int:
+    from mentalsim.training import list_models
+
+    _, sessions = _sessions()
+    with sessions() as session:
+        models = list_models(session, args.object_set)
+    if args.json:
+        print(json.dumps(models, indent=2))
+        return 0
+    if not models:
+        print("no models yet (a trained campaign gets its first after its initial scenes)")
+    for m in models:
+        median = _number(m["metrics"].get("tau_w_median"))
+        print(f"v{m['version']:<4} {m['status']:<9} {m['object_set']}  {m['training_scenes']} "
+              f"training scenes, tau_w {median}  {m['reason']}")  # fmt: skip
+    return 0
+
+
+def _cmd_model_rollback(args) -> int:
+    from mentalsim.training import rollback
+
+    _, sessions = _sessions()
+    with sessions.begin() as session:
+        row = rollback(session, args.version)
+        print(f"model v{row.version} is the champion of {row.object_set} again ({row.reason})")
+    return 0
+
+
+def _cmd_bench_trainer(args) -> int:
+    from mentalsim.training_benchmark import run_benchmark
+
+    report = run_benchmark(
+        scenes=args.scenes, variants=args.variants, repetitions=args.repetitions, seed=args.seed
+    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for key, value in report.items():
+            if not isinstance(value, list | dict):
+                print(f"{key}: {value}")
+    return 0
+
+
+def add_bench(benches, *, positive) -> None:
+    """Register ``mentalsim bench trainer`` on the ``bench`` subparsers."""
+    bench = benches.add_parser("trainer", help="one retrain + evaluation at 80 x 5 x 100")
+    bench.add_argument("--scenes", type=positive, default=80, help="base scenes")
+    bench.add_argument("--variants", type=positive, default=5, help="variants per scene")
+    bench.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--json", action="store_true")
+    bench.set_defaults(func=_cmd_bench_trainer)
+
+
+def add_commands(commands, *, positive, scale) -> None:
+    """Register the trainer subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
+    the main parser's argument types). ``bench trainer`` is added by :func:`add_bench`."""
+
+    campaign = commands.add_parser("campaign", help="trained campaigns (Algorithm 4)")
+    actions = campaign.add_subparsers(dest="action", required=True, metavar="ACTION")
+    create = actions.add_parser("create", help="create a trained campaign, queue its first scenes")
+    create.add_argument("name", help="campaign name")
+    create.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
+    create.add_argument("--initial", type=positive, default=10, help="initial scenes (batch 0)")
+    create.add_argument("--batch", type=positive, default=5, help="scenes per later batch")
+    create.add_argument("--max-scenes", type=positive, default=80, help="scenes in all")
+    create.add_argument("--variants", type=positive, default=5, help="variants per scene")
+    create.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
+    create.add_argument("--seed", type=int, default=0)
+    create.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
+    create.add_argument("--types", help="comma-separated object types (default: the scenario's)")
+    create.set_defaults(func=_cmd_campaign_create)
+    show = actions.add_parser("show", help="a campaign's learning curve (tau_w per batch)")
+    show.add_argument("name", help="campaign name")
+    show.add_argument("--json", action="store_true")
+    show.set_defaults(func=_cmd_campaign_show)
+
+    trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
+    trainer.set_defaults(func=_cmd_trainer)
+
+    model = commands.add_parser("model", help="the model registry")
+    models = model.add_subparsers(dest="action", required=True, metavar="ACTION")
+    listing = models.add_parser("list", help="model versions, newest first")
+    listing.add_argument("--object-set", help="only this object set (e.g. barrel,dhl_box)")
+    listing.add_argument("--json", action="store_true")
+    listing.set_defaults(func=_cmd_model_list)
+    back = models.add_parser("rollback", help="make an earlier version the champion again")
+    back.add_argument("version", type=positive, help="model version (see model list)")
+    back.set_defaults(func=_cmd_model_rollback)

@@ -1,0 +1,421 @@
+"""Retraining, evaluation and the promotion gate of the learned strategy (Section 5, Algorithm 4
+lines 6-8; Sections 6.2.6-6.2.7), and the model registry.
+
+After a batch of a campaign is planned, :func:`retrain` fits an :class:`RPCRanker` (soft voting,
+no preference weights, the configuration chosen in Section 6.2.6) on the features of the
+campaign's training variants and the sequences of their samples, and evaluates it on the test
+scenes: each test base scene has its **first-ranked sequence** (the most frequent over all its
+samples) as reference and its own preference weights ``w_ij`` (Eq. 4.5, from all its samples);
+the model's prediction on each variant's features gives a ``tau_w`` (Eq. 4.8-4.10), averaged
+per scene; the evaluation keeps the median and quartiles over the test scenes. The current
+champion of the object set is evaluated on the same test scenes; the new model is promoted if
+``tau_w`` did not drop (new median >= champion median), otherwise it is stored as rejected and
+the batch's samples are marked rejected (kept for audit, excluded from training and tests).
+
+Crash safety: fitting and evaluating happen outside any transaction; one transaction then
+stores the model, the evaluation, the status flips and the rejections. A trainer killed before
+that commit leaves only a ``trainings`` row in state ``running`` and the old champion intact.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from mentalsim.errors import MentalsimError
+from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
+from mentalsim.ranking import RPCRanker
+from mentalsim.storage import (
+    Campaign,
+    Evaluation,
+    Features,
+    Model,
+    Sample,
+    Scene,
+    Training,
+    Variant,
+    utcnow,
+)
+
+#: The 2:1 training/testing split (Algorithm 4 line 3): every block of three consecutive base
+#: scenes holds two training scenes and one test scene, shuffled per block by the seed.
+_SPLIT_BLOCK = ("train", "train", "test")
+_SPLIT_STREAM = 2024  # keeps the split's random stream apart from scene generation's
+
+
+class ModelError(MentalsimError):
+    """A model version does not exist or cannot take the requested status."""
+
+
+def object_set_key(types: Iterable[str]) -> str:
+    """The registry key of an object set: its type names, sorted, comma-separated."""
+    return ",".join(sorted(types))
+
+
+def scene_split(seed: int, index: int) -> str:
+    """``train`` or ``test`` for base scene ``index``: deterministic for ``seed``, 2:1 in
+    every block of three scenes, independent of how the scenes are batched."""
+    block, slot = divmod(index, len(_SPLIT_BLOCK))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, _SPLIT_STREAM, block]))
+    return _SPLIT_BLOCK[int(rng.permutation(len(_SPLIT_BLOCK))[slot])]
+
+
+@dataclass
+class SceneData:
+    """One base scene's variants: features and, per variant, its samples' sequences."""
+
+    index: int
+    split: str
+    batch: int
+    features: list[np.ndarray] = field(default_factory=list)  # per variant, (n_features,)
+    sequences: list[np.ndarray] = field(default_factory=list)  # per variant, (m, n_labels)
+
+
+@dataclass
+class CampaignData:
+    labels: list[str]
+    feature_names: list[str]
+    scenes: list[SceneData]
+
+    def split(self, name: str) -> list[SceneData]:
+        return [s for s in self.scenes if s.split == name and s.sequences]
+
+
+def load_campaign_data(session: Session, campaign_id: int, *, up_to_batch: int) -> CampaignData:
+    """Features and non-rejected sample sequences of a campaign's batches ``<= up_to_batch``,
+    as label indices in the features' label order (``Features.labels``)."""
+    rows = session.execute(
+        select(Scene.index, Scene.split, Scene.batch, Features.variant_id, Features.labels)
+        .join(Variant, Variant.scene_id == Scene.id)
+        .join(Features, Features.variant_id == Variant.id)
+        .where(Scene.campaign_id == campaign_id, Scene.batch <= up_to_batch)
+        .order_by(Scene.index, Variant.variant)
+    ).all()
+    if not rows:
+        return CampaignData([], [], [])
+    variant_ids = [r.variant_id for r in rows]
+    values = dict(
+        session.execute(
+            select(Features.variant_id, Features.values).where(Features.variant_id.in_(variant_ids))
+        ).all()
+    )
+    names = session.scalar(select(Features.names).where(Features.variant_id == variant_ids[0]))
+    sequences: dict[int, list[list[str]]] = {}
+    for variant_id, sequence in session.execute(
+        select(Sample.variant_id, Sample.sequence)
+        .join(Variant, Variant.id == Sample.variant_id)
+        .join(Scene, Scene.id == Variant.scene_id)
+        .where(
+            Scene.campaign_id == campaign_id,
+            Scene.batch <= up_to_batch,
+            Sample.rejected.is_(False),
+        )
+    ):
+        if sequence:
+            sequences.setdefault(variant_id, []).append(sequence)
+    labels = list(rows[0].labels)
+    position = {label: k for k, label in enumerate(labels)}
+    scenes: dict[int, SceneData] = {}
+    for r in rows:
+        scene = scenes.setdefault(r.index, SceneData(r.index, r.split, r.batch))
+        found = sequences.get(r.variant_id)
+        if not found or list(r.labels) != labels:
+            continue  # no feasible plan stored (or other objects): nothing to learn from
+        scene.features.append(np.asarray(values[r.variant_id], dtype=float))
+        scene.sequences.append(np.array([[position[o] for o in s] for s in found], dtype=np.int64))
+    return CampaignData(labels, list(names), list(scenes.values()))
+
+
+def fit_ranker(data: CampaignData) -> RPCRanker:
+    """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6).
+
+    Each distinct (variant, sequence) pair is one row weighted by how often it was planned,
+    which is the same objective as one row per sample.
+    """
+    X, Y, weight = [], [], []
+    for scene in data.split("train"):
+        for features, sequences in zip(scene.features, scene.sequences, strict=True):
+            for sequence, count in Counter(map(tuple, sequences)).items():
+                X.append(features)
+                Y.append(order_to_ranks(np.array(sequence)))
+                weight.append(count)
+    if not X:
+        raise ModelError("no training scene has planned samples yet")
+    return RPCRanker(voting="soft", preference_weights=None).fit(
+        np.array(X), np.array(Y), np.array(weight, dtype=float),
+        label_names=data.labels, feature_names=data.feature_names,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Score:
+    """``tau_w`` of a model on the test scenes: median, quartiles and the value per scene."""
+
+    median: float | None
+    q1: float | None
+    q3: float | None
+    per_scene: list[dict[str, Any]]
+
+
+def reference_rankings(data: CampaignData) -> list[tuple[SceneData, np.ndarray, np.ndarray]]:
+    """Per test scene: its first-ranked sequence as rank vector and its ``w_ij``.
+
+    The first-ranked sequence is the most frequent one over all the scene's samples (ties: the
+    lexicographically smallest sequence of label indices).
+    """
+    references = []
+    for scene in data.split("test"):
+        everything = np.concatenate(scene.sequences)
+        counts = Counter(map(tuple, everything))
+        best = max(sorted(counts), key=lambda s: counts[s])  # max keeps the first of a tie
+        w = preference_weights(everything, len(data.labels))
+        references.append((scene, order_to_ranks(np.array(best)), w))
+    return references
+
+
+def score(model: RPCRanker, references) -> Score:
+    """``tau_w`` of ``model`` per test scene (mean over its variants) and over the scenes."""
+    if not references:
+        return Score(None, None, None, [])
+    features = np.array([f for scene, _, _ in references for f in scene.features])
+    predicted = model.predict(features)
+    per_scene, start = [], 0
+    for scene, ranks, w in references:
+        stop = start + len(scene.features)
+        tau = weighted_kendall_tau(predicted[start:stop], ranks, w)
+        per_scene.append({"scene": scene.index, "tau_w": float(np.mean(tau))})
+        start = stop
+    values = np.array([entry["tau_w"] for entry in per_scene])
+    q1, median, q3 = (float(v) for v in np.percentile(values, [25, 50, 75]))
+    return Score(median, q1, q3, per_scene)
+
+
+def _compatible(model: RPCRanker, data: CampaignData) -> bool:
+    return model.label_names_ == data.labels and model.n_features_in_ == len(data.feature_names)
+
+
+def champion_row(session: Session, object_set: str | Iterable[str], *, lock: bool = False):
+    key = object_set if isinstance(object_set, str) else object_set_key(object_set)
+    query = select(Model).where(Model.object_set == key, Model.status == "champion")
+    if lock:
+        query = query.with_for_update()
+    return session.scalars(query.order_by(Model.version.desc())).first()
+
+
+def current_champion(session: Session, object_set: str | Iterable[str]) -> RPCRanker | None:
+    """The champion of an object set (a key or a list of type names), loaded; None if the
+    object set has no model yet. What every service uses to predict."""
+    row = champion_row(session, object_set)
+    return None if row is None else RPCRanker.from_dict(row.model)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What :func:`retrain` recorded for a batch (or found already recorded)."""
+
+    batch: int
+    version: int | None
+    promoted: bool
+    median: float | None
+    champion_median: float | None
+    training_scenes: int
+    seconds: float
+    reason: str
+
+
+def gate(new: Score, old: Score | None, champion: int | None) -> tuple[bool, str]:
+    """Promote the new model? Algorithm 4 line 8: yes unless tau_w decreased on the test scenes.
+
+    ``old`` is the champion's score on the same test scenes (None if there is no champion, or
+    one that cannot rank this campaign's labels and features); ``champion`` its version.
+    """
+    if champion is None:
+        return True, "first model of the object set"
+    if old is None:
+        return True, f"champion v{champion} ranks other labels or features"
+    if new.median is None or old.median is None:
+        return False, "no test scene to compare on: the champion stays"
+    verdict = ">=" if new.median >= old.median else "<"
+    reason = f"tau_w {new.median:.3f} {verdict} champion v{champion} {old.median:.3f}"
+    return new.median >= old.median, reason
+
+
+def _trainer_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def retrain(
+    sessions: sessionmaker, campaign_id: int, batch: int, *, pause: float = 0.0
+) -> Outcome | None:
+    """Retrain on the campaign's batches ``<= batch``, evaluate, gate, record (atomically).
+
+    Returns None when another trainer recorded this batch first or the champion changed while
+    training (the caller tries again). ``pause`` waits between fitting and the commit (a test
+    hook that makes the "killed mid-training" window wide).
+    """
+    start = time.perf_counter()
+    with sessions.begin() as session:
+        if _evaluation(session, campaign_id, batch) is not None:
+            return None
+        campaign = session.get(Campaign, campaign_id)
+        key = object_set_key(campaign.object_set)
+        training = Training(campaign_id=campaign_id, batch=batch, trainer=_trainer_name())
+        session.add(training)
+        session.flush()
+        training_id = training.id
+    try:
+        return _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause)
+    except Exception as error:  # a failed run is marked; a killed one stays "running"
+        with sessions.begin() as session:
+            session.execute(
+                update(Training)
+                .where(Training.id == training_id)
+                .values(status="failed", finished_at=utcnow(), error=str(error)[:2000])
+            )
+        raise
+
+
+def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause):
+    with sessions() as session:
+        data = load_campaign_data(session, campaign_id, up_to_batch=batch)
+        champion = champion_row(session, key)
+        champion_version = None if champion is None else champion.version
+        champion_model = None if champion is None else RPCRanker.from_dict(champion.model)
+    references = reference_rankings(data)
+    n_train = len(data.split("train"))
+    try:
+        model = fit_ranker(data)
+    except ModelError as error:
+        model, reason = None, str(error)
+    new = score(model, references) if model is not None else Score(None, None, None, [])
+    old = (
+        score(champion_model, references)
+        if champion_model is not None and data.labels and _compatible(champion_model, data)
+        else None
+    )
+    if model is not None:
+        promoted, reason = gate(new, old, champion_version)
+    else:
+        promoted = False
+    if pause:
+        time.sleep(pause)
+    seconds = time.perf_counter() - start
+    with sessions.begin() as session:
+        if _evaluation(session, campaign_id, batch) is not None:
+            return None
+        current = champion_row(session, key, lock=True)
+        if (None if current is None else current.version) != champion_version:
+            return None  # rolled back or promoted meanwhile: compare again
+        version = None
+        if model is not None:
+            row = Model(
+                object_set=key,
+                campaign_id=campaign_id,
+                status="champion" if promoted else "rejected",
+                reason=reason,
+                parent_version=champion_version,
+                training_scenes=n_train,
+                metrics={
+                    "batch": batch,
+                    "tau_w_median": new.median,
+                    "tau_w_q1": new.q1,
+                    "tau_w_q3": new.q3,
+                    "test_scenes": len(references),
+                    "champion_tau_w_median": None if old is None else old.median,
+                },
+                model=model.to_dict(),
+            )
+            session.add(row)
+            session.flush()
+            version = row.version
+        if promoted and current is not None:
+            current.status, current.reason = "retired", f"replaced by v{version}"
+        if not promoted and model is not None:
+            session.execute(
+                update(Sample)
+                .where(
+                    Sample.variant_id.in_(
+                        select(Variant.id)
+                        .join(Scene, Scene.id == Variant.scene_id)
+                        .where(Scene.campaign_id == campaign_id, Scene.batch == batch)
+                    )
+                )
+                .values(rejected=True)
+            )
+        session.add(
+            Evaluation(
+                campaign_id=campaign_id,
+                batch=batch,
+                model_version=version,
+                training_scenes=n_train,
+                test_scenes=len(references),
+                median=new.median,
+                q1=new.q1,
+                q3=new.q3,
+                champion_median=None if old is None else old.median,
+                per_scene=new.per_scene,
+                promoted=promoted,
+                seconds=seconds,
+            )
+        )
+        session.execute(
+            update(Training)
+            .where(Training.id == training_id)
+            .values(status="done", finished_at=utcnow())
+        )
+    return Outcome(
+        batch, version, promoted, new.median, None if old is None else old.median,
+        n_train, seconds, reason,
+    )  # fmt: skip
+
+
+def _evaluation(session: Session, campaign_id: int, batch: int) -> Evaluation | None:
+    return session.scalar(
+        select(Evaluation).where(Evaluation.campaign_id == campaign_id, Evaluation.batch == batch)
+    )
+
+
+def rollback(session: Session, version: int) -> Model:
+    """Make model ``version`` the champion of its object set again; the current champion is
+    retired. Call inside one transaction (``sessions.begin()``): the flip is atomic."""
+    row = session.get(Model, version, with_for_update=True)
+    if row is None:
+        raise ModelError(f"no model version {version} (see mentalsim model list)")
+    if row.status == "champion":
+        raise ModelError(f"model v{version} is already the champion of {row.object_set}")
+    current = champion_row(session, row.object_set, lock=True)
+    if current is not None:
+        current.status, current.reason = "retired", f"rolled back to v{version}"
+    previous = "" if current is None else f" from v{current.version}"
+    row.status, row.reason = "champion", f"rolled back{previous} ({row.status} before)"
+    return row
+
+
+def list_models(session: Session, object_set: str | None = None) -> list[dict[str, Any]]:
+    """The registry, newest first, without the model coefficients."""
+    query = select(Model).order_by(Model.version.desc())
+    if object_set:
+        query = query.where(Model.object_set == object_set)
+    return [
+        {
+            "version": m.version,
+            "object_set": m.object_set,
+            "campaign_id": m.campaign_id,
+            "status": m.status,
+            "reason": m.reason,
+            "parent_version": m.parent_version,
+            "training_scenes": m.training_scenes,
+            "metrics": m.metrics,
+            "created_at": m.created_at.isoformat(timespec="seconds"),
+        }
+        for m in session.scalars(query)
+    ]

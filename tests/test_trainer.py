@@ -1,0 +1,282 @@
+"""The trainer: Algorithm 4's loop, the tau_w gate and the model registry, against a real Redis,
+real databases and real worker and trainer processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select, update
+
+from factory_support import factory_env, free_port, fresh_database, wait_for
+from mentalsim.cli import main
+from mentalsim.storage import (
+    Evaluation,
+    Features,
+    Model,
+    Sample,
+    Scene,
+    Training,
+    Variant,
+    make_engine,
+    make_sessions,
+)
+from mentalsim.training import current_champion, retrain, rollback, scene_split
+from mentalsim.training_benchmark import synthetic_campaign
+
+CLI = [sys.executable, "-m", "mentalsim.cli"]
+
+
+@pytest.fixture
+def sessions(tmp_path):
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        yield make_sessions(engine)
+        engine.dispose()
+
+
+def _two_batches(sessions, **extra) -> int:
+    """A synthetic campaign whose two batches of twelve scenes are planned (all jobs done),
+    16 features per variant so that a few scenes teach the rule."""
+    return synthetic_campaign(
+        sessions, "synthetic", scenes=24, variants=3, repetitions=10, initial=12, batch=12,
+        n_features=16, **extra,
+    )  # fmt: skip
+
+
+def _shuffle_training_labels(sessions, campaign_id: int, batch: int) -> None:
+    """Permute the labels of every sample of the batch's training scenes (reverse them)."""
+    with sessions.begin() as session:
+        rows = session.execute(
+            select(Sample.id, Sample.sequence)
+            .join(Variant, Variant.id == Sample.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(Scene.campaign_id == campaign_id, Scene.batch == batch, Scene.split == "train")
+        ).all()
+        for sample_id, sequence in rows:
+            session.execute(
+                update(Sample).where(Sample.id == sample_id).values(sequence=sequence[::-1])
+            )
+
+
+def _champions(sessions) -> list[int]:
+    with sessions() as session:
+        return list(session.scalars(select(Model.version).where(Model.status == "champion")))
+
+
+def test_the_split_is_two_to_one_by_base_scene_and_deterministic_for_the_seed():
+    splits = [scene_split(0, i) for i in range(30)]
+    assert splits.count("train") == 20 and splits.count("test") == 10
+    assert splits == [scene_split(0, i) for i in range(30)]
+    assert splits != [scene_split(1, i) for i in range(30)]
+
+
+def test_the_gate_promotes_unless_tau_w_dropped():
+    from mentalsim.training import Score, gate
+
+    def at(median):
+        return Score(median, median, median, [])
+
+    assert gate(at(0.5), at(0.5), 1)[0]  # equal is "did not drop"
+    assert gate(at(0.6), at(0.5), 1)[0]
+    promoted, reason = gate(at(0.4), at(0.5), 1)
+    assert not promoted and reason == "tau_w 0.400 < champion v1 0.500"
+    assert gate(at(0.1), None, None) == (True, "first model of the object set")
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_a_batch_with_shuffled_labels_lowers_tau_w_and_is_rejected(kind, tmp_path):
+    with fresh_database(kind, tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        campaign = _two_batches(sessions)
+        first = retrain(sessions, campaign, 0)
+        assert first.promoted and first.version is not None
+        _shuffle_training_labels(sessions, campaign, 1)
+        second = retrain(sessions, campaign, 1)
+        assert not second.promoted
+        assert second.median < second.champion_median
+        assert _champions(sessions) == [first.version]
+        with sessions() as session:
+            assert session.get(Model, second.version).status == "rejected"
+            rejected = session.execute(
+                select(Scene.batch, Sample.rejected)
+                .join(Variant, Variant.id == Sample.variant_id)
+                .join(Scene, Scene.id == Variant.scene_id)
+            ).all()
+            curve = session.scalars(select(Evaluation).order_by(Evaluation.batch)).all()
+        assert {r for b, r in rejected if b == 1} == {True}  # kept for audit, flagged
+        assert {r for b, r in rejected if b == 0} == {False}
+        assert [(e.batch, e.promoted) for e in curve] == [(0, True), (1, False)]
+        assert curve[1].training_scenes > curve[0].training_scenes
+        engine.dispose()
+
+
+def test_a_retrain_after_a_rejected_batch_trains_without_its_samples(sessions):
+    from mentalsim.training import load_campaign_data
+
+    campaign = _two_batches(sessions)
+    retrain(sessions, campaign, 0)
+    _shuffle_training_labels(sessions, campaign, 1)
+    retrain(sessions, campaign, 1)
+    with sessions() as session:
+        data = load_campaign_data(session, campaign, up_to_batch=1)
+    assert all(s.batch == 0 for s in data.scenes if s.sequences)
+
+
+def test_rollback_makes_an_earlier_model_the_champion_again(sessions, monkeypatch, capsys):
+    campaign = _two_batches(sessions)
+    v1 = retrain(sessions, campaign, 0).version
+    _shuffle_training_labels(sessions, campaign, 1)
+    v2 = retrain(sessions, campaign, 1).version
+    with sessions.begin() as session:
+        rollback(session, v2)
+    assert _champions(sessions) == [v2]
+    monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
+    assert main(["model", "rollback", str(v1)]) == 0
+    assert f"model v{v1} is the champion" in capsys.readouterr().out
+    with sessions() as session:
+        assert session.get(Model, v2).status == "retired"
+        champion = current_champion(session, session.get(Model, v1).object_set)
+        features = session.scalars(select(Features.values)).first()
+    assert _champions(sessions) == [v1]
+    assert sorted(champion.predict([features])[0]) == [1, 2, 3, 4]
+    assert main(["model", "rollback", "99"]) == 2
+    assert "no model version 99" in capsys.readouterr().err
+    assert main(["model", "rollback", str(v1)]) == 2
+    assert "already the champion" in capsys.readouterr().err
+
+
+def test_campaign_create_names_a_bad_option_in_one_line(sessions, monkeypatch, capsys):
+    monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
+    assert main(["campaign", "create", "c", "--scenario", "logistics", "--initial", "2"]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "--initial must be at least 3" in error
+    args = ["campaign", "create", "c", "--scenario", "logistics", "--max-scenes", "5"]
+    assert main(args) == 2
+    assert "--max-scenes (5) must not be below --initial (10)" in capsys.readouterr().err
+    assert main(["campaign", "show", "nothing"]) == 2
+    assert "no campaign 'nothing'" in capsys.readouterr().err
+
+
+def _trainer(env, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [*CLI, "trainer"], env=env, stdout=open(log, "ab"), stderr=subprocess.STDOUT,  # noqa: SIM115
+        start_new_session=True,
+    )  # fmt: skip
+
+
+def test_a_trainer_killed_mid_training_resumes_and_the_champion_stays_loadable(tmp_path):
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        campaign = _two_batches(sessions)
+        champion = retrain(sessions, campaign, 0).version
+        env = factory_env(url, f"redis://127.0.0.1:{free_port()}/0", tmp_path / "var")
+
+        def training_batch_1():
+            with sessions() as session:
+                return session.scalars(
+                    select(Training).where(Training.batch == 1, Training.status == "running")
+                ).first()
+
+        trainer = _trainer(dict(env, MENTALSIM_TRAIN_PAUSE="60"), tmp_path / "t1.log")
+        try:
+            wait_for(training_batch_1, 60, "the trainer to start training batch 1")
+        finally:
+            os.killpg(trainer.pid, signal.SIGKILL)
+            trainer.wait()
+        with sessions() as session:
+            assert session.scalar(select(Evaluation).where(Evaluation.batch == 1)) is None
+            assert current_champion(session, session.get(Model, champion).object_set) is not None
+        assert _champions(sessions) == [champion]
+
+        trainer = _trainer(env, tmp_path / "t2.log")
+        try:
+            evaluated = wait_for(
+                lambda: _evaluation(sessions, 1), 60, "the restarted trainer to evaluate batch 1"
+            )
+        finally:
+            os.killpg(trainer.pid, signal.SIGTERM)
+            trainer.wait(timeout=30)
+        assert trainer.returncode == 0
+        with sessions() as session:
+            states = session.scalars(
+                select(Training.status).where(Training.batch == 1).order_by(Training.id)
+            ).all()
+            object_set = session.get(Model, champion).object_set
+            assert current_champion(session, object_set) is not None
+        assert states == ["running", "done"]  # the killed run stays visible
+        assert len(_champions(sessions)) == 1
+        assert evaluated.training_scenes > 0
+        engine.dispose()
+
+
+def _evaluation(sessions, batch):
+    with sessions() as session:
+        return session.scalar(select(Evaluation).where(Evaluation.batch == batch))
+
+
+def test_up_runs_a_trained_campaign_and_its_tau_w_curve_is_in_the_database(tmp_path):
+    env = dict(os.environ)
+    for key in ("DATABASE_URL", "REDIS_URL"):
+        env.pop(key, None)
+    env.update(
+        MENTALSIM_VAR=str(tmp_path / "var"),
+        REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
+        MENTALSIM_HEARTBEAT="0.5",
+        MENTALSIM_LOAD_THRESHOLD="100",
+    )
+    create = subprocess.run(
+        [*CLI, "campaign", "create", "small", "--scenario", "logistics",
+         "--types", "dhl_box,barrel,detergent_bottle", "--initial", "3", "--batch", "3",
+         "--max-scenes", "6", "--variants", "2", "--repetitions", "3"],
+        env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert create.returncode == 0, create.stderr[-2000:]
+    assert "3 initial scenes" in create.stdout
+    up = subprocess.run(
+        [*CLI, "up", "--workers", "2", "--until-done"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert up.returncode == 0, up.stderr[-2000:]
+    assert "done 12/12" in up.stdout  # both batches planned: 6 scenes x 2 variants
+    show = subprocess.run(
+        [*CLI, "campaign", "show", "small", "--json"], env=env, capture_output=True, text=True
+    )
+    import json
+
+    curve = json.loads(show.stdout)["evaluations"]
+    assert [e["batch"] for e in curve] == [0, 1]
+    assert curve[0]["promoted"] and curve[0]["training_scenes"] == 2
+    assert curve[1]["training_scenes"] == 4
+    assert all(np.isfinite(e["tau_w_median"]) for e in curve)
+    models = subprocess.run(
+        [*CLI, "model", "list"], env=env, capture_output=True, text=True, check=True
+    ).stdout
+    assert "champion  barrel,detergent_bottle,dhl_box" in models
+    assert (tmp_path / "var" / "logs" / "trainer.log").exists()
+
+
+def test_compose_runs_one_trainer_after_the_migration():
+    import yaml
+
+    trainer = yaml.safe_load((Path(__file__).parents[1] / "docker-compose.yml").read_text())[
+        "services"
+    ]["trainer"]
+    assert trainer["command"] == "mentalsim trainer"
+    assert trainer["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
+
+
+def test_trainer_benchmark_retrains_and_evaluates_synthetic_rows():
+    from mentalsim.training_benchmark import run_benchmark
+
+    report = run_benchmark(scenes=12, variants=2, repetitions=5)
+    assert report["samples"] == 120
+    assert report["training_scenes"] + report["test_scenes"] == 12
+    assert report["retrain_and_evaluate_seconds"] > 0
