@@ -280,3 +280,54 @@ def test_trainer_benchmark_retrains_and_evaluates_synthetic_rows():
     assert report["samples"] == 120
     assert report["training_scenes"] + report["test_scenes"] == 12
     assert report["retrain_and_evaluate_seconds"] > 0
+
+
+def test_scenes_that_name_their_identical_objects_in_another_order_are_all_trained_on(tmp_path):
+    from mentalsim.storage import (
+        Campaign,
+        Features,
+        Job,
+        Sample,
+        Scene,
+        Variant,
+        make_engine,
+        make_sessions,
+    )
+    from mentalsim.training import load_campaign_data
+
+    with fresh_database("sqlite", tmp_path) as database:
+        engine = make_engine(database)
+        sessions = make_sessions(engine)
+        with sessions.begin() as session:
+            campaign = Campaign(name="c", scenario="logistics", object_set=[], params={})
+            session.add(campaign)
+            session.flush()
+            # the label order puts the nearer box first: here box_1, there box_2
+            for index, labels in enumerate((["box_1", "box_2"], ["box_2", "box_1"])):
+                scene = Scene(campaign_id=campaign.id, index=index, split="train", batch=0)
+                session.add(scene)
+                session.flush()
+                variant = Variant(scene_id=scene.id, variant=0, scene_json={})
+                session.add(variant)
+                session.flush()
+                job = Job(variant_id=variant.id, campaign_id=campaign.id, status="done")
+                session.add(job)
+                session.flush()
+                session.add(
+                    Features(variant_id=variant.id, labels=labels, names=["f"], values=[1.0])
+                )
+                session.add(
+                    Sample(
+                        variant_id=variant.id, job_id=job.id, repetition=0,
+                        sequence=["box_2", "box_1"], node_costs=[1.0], second_node_costs=[],
+                        pruned={}, total_nodes=2, simulated_nodes=2, significant_nodes=0,
+                        seconds=0.1,
+                    )
+                )  # fmt: skip
+        with sessions() as session:
+            data = load_campaign_data(session, campaign.id, up_to_batch=0)
+        engine.dispose()
+    assert data.labels == ["obj0", "obj1"]
+    assert [len(s.features) for s in data.scenes] == [1, 1]
+    # box_2 went first in both: slot 1 of the first scene, slot 0 of the second
+    assert [s.sequences[0].tolist() for s in data.scenes] == [[[1, 0]], [[0, 1]]]

@@ -73,11 +73,16 @@ def test_work_queued_while_the_factory_is_down_is_done_when_it_starts(tmp_path):
     assert "done 2/2" in run.stdout
 
 
-def test_up_with_demo_plans_a_small_campaign_into_an_empty_database(tmp_path):
+def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_path):
     env = _env(tmp_path)
     run = subprocess.run(
-        [*CLI, "up", "--demo", "--until-done"], env=env, capture_output=True, text=True, timeout=600
+        [*CLI, "up", "--demo", "--until-done"], env=env, capture_output=True, text=True, timeout=900
     )
     assert run.returncode == 0, run.stderr[-2000:]
-    assert "campaign demo: stored 6 jobs (3 scenes)" in run.stdout
-    assert "done 6/6" in run.stdout
+    assert "campaign demo: 9 logistics scenes" in run.stdout
+    assert "done 18/18" in run.stdout
+    show = subprocess.run(
+        [*CLI, "campaign", "show", "demo", "--json"], env=env, capture_output=True, text=True,
+        timeout=120, check=True,
+    )  # fmt: skip
+    assert show.stdout.count('"batch"') >= 3  # three evaluations: the learning curve

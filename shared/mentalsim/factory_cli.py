@@ -24,16 +24,29 @@ def _cmd_up(args) -> int:
 
 
 def _enqueue_demo() -> None:
-    """A small logistics campaign, queued only into an empty database."""
+    """A small trained logistics campaign (Algorithm 4), created only in an empty database:
+    9 scenes in batches of 3, so the learning curve gets three points within minutes."""
+    from functools import partial
+
+    from mentalsim.campaigns import create_campaign
+    from mentalsim.factory import CampaignSpec
+    from mentalsim.queue import producer, send_jobs
     from mentalsim.settings import load_settings
     from mentalsim.storage import Campaign, make_engine, make_sessions
 
-    engine = make_engine(load_settings().database_url)
-    with make_sessions(engine)() as session:
+    settings = load_settings()
+    engine = make_engine(settings.database_url)
+    sessions = make_sessions(engine)
+    with sessions() as session:
         empty = session.query(Campaign).count() == 0
-    engine.dispose()
     if empty:
-        enqueue_campaign("demo", scenario_name="logistics", scenes=3, variants=2, repetitions=10)
+        spec = CampaignSpec(
+            name="demo", scenario="logistics", object_set=[], variants=2, repetitions=10,
+            initial=3, batch=3, max_scenes=9,
+        )  # fmt: skip
+        create_campaign(sessions, spec, send=partial(send_jobs, producer(settings)))
+        print("campaign demo: 9 logistics scenes in batches of 3; `mentalsim campaign show demo`")
+    engine.dispose()
 
 
 def _cmd_worker(args) -> int:
@@ -176,7 +189,7 @@ def add_commands(commands, *, positive, scale) -> None:
     up = commands.add_parser("up", help="run the whole factory on this machine (Ctrl-C stops)")
     up.add_argument("--workers", type=positive, help="worker processes (default: cores)")
     up.add_argument("--until-done", action="store_true", help="stop when no work is left")
-    up.add_argument("--demo", action="store_true", help="queue a small demo campaign if empty")
+    up.add_argument("--demo", action="store_true", help="a small trained campaign if empty")
     up.set_defaults(func=_cmd_up)
 
     worker = commands.add_parser("worker", help="run a worker that joins REDIS_URL's pool")

@@ -32,6 +32,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import MentalsimError
+from mentalsim.features import slot_names
 from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
 from mentalsim.ranking import RPCRanker
 from mentalsim.storage import (
@@ -92,7 +93,8 @@ class CampaignData:
 
 def load_campaign_data(session: Session, campaign_id: int, *, up_to_batch: int) -> CampaignData:
     """Features and non-rejected sample sequences of a campaign's batches ``<= up_to_batch``,
-    as label indices in the features' label order (``Features.labels``)."""
+    as label slots: index k is the k-th object of the variant's label order
+    (``Features.labels``)."""
     rows = session.execute(
         select(Scene.index, Scene.split, Scene.batch, Features.variant_id, Features.labels)
         .join(Variant, Variant.scene_id == Scene.id)
@@ -122,14 +124,16 @@ def load_campaign_data(session: Session, campaign_id: int, *, up_to_batch: int) 
     ):
         if sequence:
             sequences.setdefault(variant_id, []).append(sequence)
-    labels = list(rows[0].labels)
-    position = {label: k for k, label in enumerate(labels)}
+    # labels are the label slots obj0, obj1, ... of the canonical order, not object ids: two
+    # scenes name their two DHL boxes in either order, slot k is always the k-th in label order
+    labels = slot_names(len(rows[0].labels))
     scenes: dict[int, SceneData] = {}
     for r in rows:
         scene = scenes.setdefault(r.index, SceneData(r.index, r.split, r.batch))
         found = sequences.get(r.variant_id)
-        if not found or list(r.labels) != labels:
-            continue  # no feasible plan stored (or other objects): nothing to learn from
+        if not found or len(r.labels) != len(labels):
+            continue  # no feasible plan stored (or another object count): nothing to learn
+        position = {object_id: k for k, object_id in enumerate(r.labels)}
         scene.features.append(np.asarray(values[r.variant_id], dtype=float))
         scene.sequences.append(np.array([[position[o] for o in s] for s in found], dtype=np.int64))
     return CampaignData(labels, list(names), list(scenes.values()))
