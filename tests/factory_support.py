@@ -90,6 +90,7 @@ def factory_env(database_url: str, redis_url: str, var: Path, **extra: str) -> d
         MENTALSIM_STALE_AFTER="4",
         MENTALSIM_LOAD_THRESHOLD="100",  # never pause for load unless a test asks for it
         MENTALSIM_MAX_ATTEMPTS="3",
+        MENTALSIM_API_PORT=str(free_port()),  # `mentalsim up` serves the API on a free port
     )
     env.update(extra)
     return env

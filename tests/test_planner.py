@@ -178,3 +178,10 @@ def test_a_reused_physics_client_plans_exactly_like_a_new_one(stacked_boxes):
     assert reused.sequence == fresh.sequence
     assert reused.node_costs == fresh.node_costs
     assert reused.simulated_nodes == fresh.simulated_nodes
+
+
+def test_a_plan_out_of_time_returns_the_best_sequence_found_so_far(stacked_boxes):
+    result = plan(stacked_boxes, exhaustive=True, time_budget=0.0)
+    assert not result.complete
+    assert sorted(result.sequence) == sorted(stacked_boxes.ids)  # the first complete sequence
+    assert plan(stacked_boxes, exhaustive=True).complete

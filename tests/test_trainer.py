@@ -231,6 +231,7 @@ def test_up_runs_a_trained_campaign_and_its_tau_w_curve_is_in_the_database(tmp_p
         REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
         MENTALSIM_HEARTBEAT="0.5",
         MENTALSIM_LOAD_THRESHOLD="100",
+        MENTALSIM_API_PORT=str(free_port()),
     )
     create = subprocess.run(
         [*CLI, "campaign", "create", "small", "--scenario", "logistics",

@@ -24,8 +24,18 @@ def _env(tmp_path: Path) -> dict[str, str]:
         REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
         MENTALSIM_HEARTBEAT="0.5",
         MENTALSIM_LOAD_THRESHOLD="100",
+        MENTALSIM_API_PORT=str(free_port()),
     )
     return env
+
+
+def _get(url: str) -> int | None:
+    import httpx
+
+    try:
+        return httpx.get(url, timeout=2).status_code
+    except httpx.HTTPError:
+        return None
 
 
 def _enqueue(env, campaign: str) -> subprocess.CompletedProcess:
@@ -36,7 +46,7 @@ def _enqueue(env, campaign: str) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
-def test_up_serves_queued_work_and_stops_everything_on_ctrl_c(tmp_path):
+def test_up_serves_queued_work_and_the_api_and_stops_everything_on_ctrl_c(tmp_path):
     env = _env(tmp_path)
     database = f"sqlite:///{tmp_path / 'var' / 'mentalsim.db'}"
     log = open(tmp_path / "up.log", "wb")  # noqa: SIM115
@@ -46,6 +56,9 @@ def test_up_serves_queued_work_and_stops_everything_on_ctrl_c(tmp_path):
         wait_for(redis.ping, 60, "the embedded Redis to answer")
         assert "stay queued" not in _enqueue(env, "first").stdout  # sent to the broker at once
         wait_for(lambda: all_finished(database), 180, "the factory to plan both scenes")
+        api = f"http://127.0.0.1:{env['MENTALSIM_API_PORT']}"
+        wait_for(lambda: _get(f"{api}/healthz") == 200, 60, "the API to answer")
+        assert _get(f"{api}/readyz") == 200
     finally:
         up.send_signal(signal.SIGINT)
         up.wait(timeout=60)

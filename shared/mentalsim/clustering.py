@@ -85,4 +85,7 @@ def plan_scene(scene: Scene, **options) -> PlanResult:
         seconds=sum(p.seconds for p in parts),
         physics_seconds=sum(p.physics_seconds for p in parts),
         final_poses={},
+        relaxed=any(p.relaxed for p in parts),
+        lost=[i for p in parts for i in p.lost],
+        complete=all(p.complete for p in parts),
     )

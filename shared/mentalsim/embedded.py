@@ -38,6 +38,11 @@ def trainer_command() -> list[str]:
     return [sys.executable, "-m", "mentalsim_trainer"]
 
 
+def api_command() -> list[str]:
+    """The command of the API service process (what ``mentalsim api`` runs)."""
+    return [sys.executable, "-m", "mentalsim_api"]
+
+
 def _local(url: str) -> bool:
     return urlparse(url).hostname in ("127.0.0.1", "localhost")
 
@@ -52,14 +57,30 @@ class Factory:
         workers: int,
         env: dict[str, str] | None = None,
         trainer: bool = True,
+        api: bool = False,
     ):
         self.settings = settings
         self.workers = workers
         self.trainer = trainer  # also run the trainer service (trained campaigns, Algorithm 4)
-        self.env = dict(os.environ) if env is None else env  # of the worker processes
+        self.api = api  # also serve the API
+        self.env = dict(os.environ) if env is None else env  # of the service processes
         self.redis: RedisServer | None = None
         self.processes: list[subprocess.Popen] = []
+        self._logs: list = []
         self.logs = settings.var_dir / "logs"
+
+    def _spawn(self, name: str, command: list[str]) -> None:
+        log = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop()
+        self._logs.append(log)
+        self.processes.append(
+            subprocess.Popen(
+                command,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,  # its own process group: stopped as a whole
+                env=self.env,
+            )
+        )
 
     def start(self) -> Factory:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -67,28 +88,11 @@ class Factory:
         if _local(self.settings.redis_url) and not redis.ping():
             self.redis = redis.start()
         migrate(self.settings.database_url)
-        log = open(self.logs / "worker.log", "ab")  # noqa: SIM115 - closed in stop()
-        self._log = log
-        self.processes.append(
-            subprocess.Popen(
-                worker_command(self.workers),
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,  # its own process group: stopped as a whole
-                env=self.env,
-            )
-        )
+        self._spawn("worker", worker_command(self.workers))
         if self.trainer:
-            self._trainer_log = open(self.logs / "trainer.log", "ab")  # noqa: SIM115
-            self.processes.append(
-                subprocess.Popen(
-                    trainer_command(),
-                    stdout=self._trainer_log,
-                    stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                    env=self.env,
-                )
-            )
+            self._spawn("trainer", trainer_command())
+        if self.api:
+            self._spawn("api", api_command())
         return self
 
     def stop(self) -> None:
@@ -106,9 +110,9 @@ class Factory:
         if self.redis is not None:
             self.redis.stop()
             self.redis = None
-        for log in (getattr(self, "_log", None), getattr(self, "_trainer_log", None)):
-            if log is not None:
-                log.close()
+        for log in self._logs:
+            log.close()
+        self._logs.clear()
 
     def alive(self) -> bool:
         return all(p.poll() is None for p in self.processes)
@@ -133,7 +137,12 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     print(f"mentalsim factory: database {settings.database_url}")
     print(f"                   broker   {settings.redis_url}")
     print(f"                   logs     {settings.var_dir / 'logs'}")
-    print(f"                   {workers} worker process(es); Ctrl-C stops everything")
+    host = os.environ.get("MENTALSIM_API_HOST", "127.0.0.1")
+    port = os.environ.get("MENTALSIM_API_PORT", "8000")
+    print(f"                   API      http://{host}:{port} (docs /docs, key in var/api-key)")
+    print(
+        f"                   {workers} worker process(es) and the trainer; Ctrl-C stops everything"
+    )
     sessions = make_sessions(make_engine(settings.database_url))
     stop = {"now": False}
 
@@ -141,7 +150,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
         stop["now"] = True
 
     previous = signal.signal(signal.SIGTERM, _stop)
-    with Factory(settings, workers=workers) as factory:
+    with Factory(settings, workers=workers, api=True) as factory:
         if on_start is not None:
             on_start()
         bar = tqdm(desc="jobs", unit="job", dynamic_ncols=True, disable=not sys.stderr.isatty())

@@ -1,4 +1,5 @@
-"""Factory commands of ``mentalsim``: ``up``, ``worker``, ``enqueue``, ``status``, ``migrate``."""
+"""Factory commands of ``mentalsim``: ``up``, ``api``, ``worker``, ``enqueue``, ``status`` and
+``migrate``."""
 
 from __future__ import annotations
 
@@ -47,6 +48,14 @@ def _enqueue_demo() -> None:
         create_campaign(sessions, spec, send=partial(send_jobs, producer(settings)))
         print("campaign demo: 9 logistics scenes in batches of 3; `mentalsim campaign show demo`")
     engine.dispose()
+
+
+def _cmd_api(args) -> int:
+    from mentalsim.embedded import api_command
+
+    command = api_command()
+    os.execv(command[0], command)  # becomes the uvicorn server
+    return 0  # pragma: no cover
 
 
 def _cmd_worker(args) -> int:
@@ -191,6 +200,9 @@ def add_commands(commands, *, positive, scale) -> None:
     up.add_argument("--until-done", action="store_true", help="stop when no work is left")
     up.add_argument("--demo", action="store_true", help="a small trained campaign if empty")
     up.set_defaults(func=_cmd_up)
+
+    api = commands.add_parser("api", help="serve the API (MENTALSIM_API_HOST, _PORT, _WORKERS)")
+    api.set_defaults(func=_cmd_api)
 
     worker = commands.add_parser("worker", help="run a worker that joins REDIS_URL's pool")
     worker.add_argument("--concurrency", type=positive, help="processes (default: cores)")

@@ -84,6 +84,7 @@ class PlanResult:
     final_poses: dict[str, list[float]] = field(default_factory=dict)  # extra passive objects
     relaxed: bool = False  # no strictly feasible sequence existed: the relaxed search decided
     lost: list[str] = field(default_factory=list)  # relaxed: objects that fell out, listed last
+    complete: bool = True  # False: the time budget ended the search early (anytime result)
 
     @property
     def pruned_nodes(self) -> int:
@@ -116,9 +117,13 @@ class _Subtree:
 
 
 class _Search:
-    def __init__(self, physics, scene, active, *, rng, noise, weights, exhaustive, relaxed):
+    def __init__(
+        self, physics, scene, active, *, rng, noise, weights, exhaustive, relaxed, deadline
+    ):
         self.physics, self.scene, self.rng, self.noise = physics, scene, rng, noise
         self.weights, self.exhaustive, self.relaxed = weights, exhaustive, relaxed
+        self.deadline = deadline  # perf_counter time after which the best sequence so far wins
+        self.interrupted = False
         self.extra = [i for i in scene.ids if i not in active]
         self.pruned = dict.fromkeys(PRUNE_CATEGORIES, 0)
         self.simulated = self.significant = 0
@@ -191,6 +196,9 @@ class _Search:
         if self.noise.shuffle:
             self.rng.shuffle(order)
         for active in order:
+            if math.isfinite(self.best[0]) and time.perf_counter() > self.deadline:
+                self.interrupted = True  # anytime: out of time, keep the best sequence found
+                break
             rest = tuple(r for r in remaining if r != active)
             if not self.exhaustive and acc + 1 + min_rest >= self.best[0]:
                 self.pruned["cost_exceeded"] += 1 + below
@@ -265,6 +273,7 @@ def plan(
     weights=DEFAULT_WEIGHTS,
     exhaustive: bool = False,
     active: list[str] | None = None,
+    time_budget: float = math.inf,
 ) -> PlanResult:
     """Plan the cheapest removal sequence of a scene by mental simulation (Algorithm 3).
 
@@ -283,6 +292,10 @@ def plan(
     active : list of str, optional
         The objects to remove (a cluster, Section 6.1.3); the others stay in the scene as
         passive objects throughout. All objects by default.
+    time_budget : float
+        Seconds after which the search stops and returns the best complete sequence found so
+        far (``PlanResult.complete`` is then false); the first complete sequence is always
+        finished.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     active = scene.ids if active is None else [i for i in scene.ids if i in set(active)]
@@ -308,6 +321,7 @@ def plan(
                 weights=weights,
                 exhaustive=exhaustive,
                 relaxed=relaxed,
+                deadline=start + time_budget,
             )
             result = search.expand(root, tuple(active), 0.0, (), (), ())
             if math.isfinite(search.best[0]):
@@ -332,4 +346,5 @@ def plan(
         final_poses={k: v.tolist() for k, v in result.final_poses.items()},
         relaxed=search.relaxed,
         lost=list(lost),
+        complete=not search.interrupted,
     )

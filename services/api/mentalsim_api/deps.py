@@ -1,0 +1,55 @@
+"""Injected dependencies as ``Annotated`` aliases (the FastAPI template's ``deps.py``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated
+
+from fastapi import Depends, Header, HTTPException, Request
+from sqlalchemy.orm import Session, sessionmaker
+
+from mentalsim.settings import Settings
+from mentalsim.visibility import VisibilityCalibration, load_calibration
+from mentalsim_api.champions import Champions
+from mentalsim_api.security import key_matches
+
+
+@dataclass
+class State:
+    settings: Settings
+    sessions: sessionmaker
+    champions: Champions
+    api_key: str
+    _visibility: dict[tuple, VisibilityCalibration] = field(default_factory=dict)
+
+    def visibility(self, scene) -> VisibilityCalibration:
+        """The visibility calibration of a scene's scenario and types, loaded once."""
+        types = tuple(sorted({o.type.name for o in scene.objects}))
+        key = (scene.scenario.name, types)
+        if key not in self._visibility:
+            self._visibility[key] = load_calibration(
+                scene.scenario, [o.type for o in scene.objects], cache_dir=self.settings.var_dir
+            )
+        return self._visibility[key]
+
+
+def _state(request: Request) -> State:
+    return request.app.state.mentalsim
+
+
+def _session(state: Annotated[State, Depends(_state)]):
+    with state.sessions() as session:
+        yield session
+
+
+def _require_key(
+    state: Annotated[State, Depends(_state)],
+    x_api_key: Annotated[str | None, Header()] = None,
+) -> None:
+    if not key_matches(x_api_key, state.api_key):
+        raise HTTPException(401, "missing or wrong X-API-Key: this route changes state")
+
+
+StateDep = Annotated[State, Depends(_state)]
+SessionDep = Annotated[Session, Depends(_session)]
+KeyDep = Depends(_require_key)

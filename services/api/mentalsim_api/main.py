@@ -1,0 +1,118 @@
+"""The API application: built here, routes in ``routes/``, dependencies in ``deps.py``."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from prometheus_client import Counter, Histogram
+
+from mentalsim.errors import MentalsimError
+from mentalsim.sequencing import NoModelError
+from mentalsim.settings import load_settings
+from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim_api.champions import Champions
+from mentalsim_api.deps import State
+from mentalsim_api.routes import campaigns, health, models, sequence
+from mentalsim_api.security import load_or_create_key
+
+MAX_BODY = 256 * 1024  # bytes: a 12-object scene is about 3 kB
+
+REQUESTS = Counter("mentalsim_api_requests_total", "HTTP requests", ["route", "status"])
+LATENCY = Histogram("mentalsim_api_request_seconds", "HTTP request latency", ["route"])
+
+
+class BodyLimit:
+    """Refuse bodies over ``MAX_BODY`` with 413, counting bytes even without Content-Length."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers", [])).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > MAX_BODY:
+            return await _too_large(send)
+        seen = 0
+
+        async def counted():
+            nonlocal seen
+            message = await receive()
+            seen += len(message.get("body", b""))
+            if seen > MAX_BODY:
+                raise _TooLarge
+            return message
+
+        try:
+            await self.app(scope, counted, send)
+        except _TooLarge:
+            await _too_large(send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _too_large(send) -> None:
+    body = b'{"detail":"request body larger than 262144 bytes"}'
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": 413, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _field(loc) -> str:
+    return ".".join(str(part) for part in loc if part != "body") or "body"
+
+
+def create_app() -> FastAPI:
+    settings = load_settings()
+    migrate(settings.database_url)
+    sessions = make_sessions(make_engine(settings.database_url))
+    app = FastAPI(
+        title="mentalsim",
+        summary="Damage-avoiding removal sequences by mental simulation and learned strategies",
+        version="0.1.0",
+    )
+    app.state.mentalsim = State(
+        settings=settings,
+        sessions=sessions,
+        champions=Champions(sessions),
+        api_key=load_or_create_key(settings.var_dir),
+    )
+    for router in (sequence.router, campaigns.router, models.router, health.router):
+        app.include_router(router)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, error: RequestValidationError):
+        # never echo the input: it may hold a NaN, which is not JSON (a 500 otherwise)
+        errors = error.errors()
+        broken = [e for e in errors if e["type"] == "json_invalid"]
+        if broken:
+            reason = broken[0].get("ctx", {}).get("error", "cannot be parsed")
+            return JSONResponse({"detail": f"malformed JSON body: {reason}"}, status_code=400)
+        problems = [f"{_field(e['loc'])}: {e['msg']}" for e in errors]
+        return JSONResponse({"detail": "; ".join(problems)}, status_code=422)
+
+    @app.exception_handler(NoModelError)
+    async def _no_model(request: Request, error: NoModelError):
+        return JSONResponse({"detail": str(error)}, status_code=404)
+
+    @app.exception_handler(MentalsimError)
+    async def _domain(request: Request, error: MentalsimError):
+        return JSONResponse({"detail": str(error)}, status_code=422)
+
+    @app.middleware("http")
+    async def _measure(request: Request, call_next):
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        name = route.path if route is not None else "unmatched"
+        REQUESTS.labels(name, str(response.status_code)).inc()
+        LATENCY.labels(name).observe(time.perf_counter() - start)
+        return response
+
+    app.add_middleware(BodyLimit)
+    return app

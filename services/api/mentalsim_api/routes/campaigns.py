@@ -1,0 +1,103 @@
+"""Campaigns and jobs: create a trained campaign, read its progress, enqueue scenes, list jobs."""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, HTTPException, Query
+from sqlalchemy import select
+
+from mentalsim.campaigns import create_campaign, learning_curve
+from mentalsim.factory import enqueue_scenes, mark_sent
+from mentalsim.queue import BrokerUnavailable, producer, send_jobs
+from mentalsim.scene import parse_scene
+from mentalsim.storage import Campaign, Job
+from mentalsim_api.deps import KeyDep, SessionDep, StateDep
+from mentalsim_api.schemas import CampaignCreate, Message, ScenesEnqueue
+
+router = APIRouter(tags=["campaigns"])
+ERRORS = {
+    401: {"model": Message, "description": "missing or wrong X-API-Key"},
+    404: {"model": Message, "description": "no such campaign"},
+    422: {"model": Message, "description": "invalid request"},
+}
+
+
+def _send(state, job_ids: list[int]) -> bool:
+    """Send job ids; if the broker is down they stay queued and a worker sends them later."""
+    try:
+        mark_sent(state.sessions, send_jobs(producer(state.settings), job_ids))
+        return True
+    except BrokerUnavailable as error:
+        mark_sent(state.sessions, error.sent)
+        return False
+
+
+@router.post("/v1/campaigns", status_code=201, dependencies=[KeyDep], responses=ERRORS)
+def post_campaign(body: CampaignCreate, state: StateDep) -> dict[str, Any]:
+    """Create a trained campaign (Algorithm 4) and queue its initial scenes."""
+    from mentalsim.factory import CampaignSpec
+
+    spec = CampaignSpec(
+        name=body.name, scenario=body.scenario, object_set=[], variants=body.variants,
+        repetitions=body.repetitions, seed=body.seed, initial=body.initial, batch=body.batch,
+        max_scenes=body.max_scenes,
+    )  # fmt: skip
+    campaign = create_campaign(
+        state.sessions, spec, send=partial(send_jobs, producer(state.settings))
+    )
+    return {"name": campaign.name, "object_set": campaign.object_set, "params": campaign.params}
+
+
+@router.get("/v1/campaigns", responses=ERRORS)
+def get_campaigns(session: SessionDep) -> list[dict[str, Any]]:
+    """All campaigns, newest first."""
+    rows = session.scalars(select(Campaign).order_by(Campaign.id.desc()))
+    return [{"name": c.name, "scenario": c.scenario, "object_set": c.object_set} for c in rows]
+
+
+@router.get("/v1/campaigns/{name}", responses=ERRORS)
+def get_campaign(name: str, session: SessionDep) -> dict[str, Any]:
+    """A campaign's progress per batch and its learning curve (τ_w per evaluation)."""
+    if session.scalar(select(Campaign.id).where(Campaign.name == name)) is None:
+        raise HTTPException(404, f"no campaign {name!r}")
+    return learning_curve(session, name)
+
+
+@router.post(
+    "/v1/campaigns/{name}/scenes", status_code=202, dependencies=[KeyDep], responses=ERRORS
+)
+def post_scenes(name: str, body: ScenesEnqueue, state: StateDep) -> dict[str, Any]:
+    """Queue scenes of a campaign for planning (one variant each)."""
+    scenes = [parse_scene(s.to_scene_json()) for s in body.scenes]
+    with state.sessions.begin() as session:
+        campaign = session.scalar(select(Campaign).where(Campaign.name == name))
+        if campaign is None:
+            raise HTTPException(404, f"no campaign {name!r}")
+        job_ids = enqueue_scenes(session, campaign, [[s] for s in scenes])
+    return {"jobs": job_ids, "sent": _send(state, job_ids)}
+
+
+@router.get("/v1/jobs", responses=ERRORS)
+def get_jobs(
+    session: SessionDep,
+    campaign: str | None = None,
+    status: Literal["queued", "running", "done", "failed"] | None = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> list[dict[str, Any]]:
+    """Jobs, newest first, optionally of one campaign and in one state."""
+    query = select(Job).order_by(Job.id.desc()).limit(limit)
+    if campaign is not None:
+        query = query.join(Campaign, Campaign.id == Job.campaign_id).where(
+            Campaign.name == campaign
+        )
+    if status is not None:
+        query = query.where(Job.status == status)
+    return [
+        {
+            "id": j.id, "status": j.status, "attempts": j.attempts, "worker": j.worker,
+            "seconds": j.seconds, "error": j.error,
+        }
+        for j in session.scalars(query)
+    ]  # fmt: skip

@@ -1,0 +1,35 @@
+"""The model registry: versions with their metrics; promote (roll back to) a version."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, HTTPException
+
+from mentalsim.storage import Model
+from mentalsim.training import list_models, rollback
+from mentalsim_api.deps import KeyDep, SessionDep, StateDep
+from mentalsim_api.schemas import Message
+
+router = APIRouter(tags=["models"])
+ERRORS = {
+    401: {"model": Message, "description": "missing or wrong X-API-Key"},
+    404: {"model": Message, "description": "no such model version"},
+    422: {"model": Message, "description": "invalid request"},
+}
+
+
+@router.get("/v1/models", responses=ERRORS)
+def get_models(session: SessionDep, object_set: str | None = None) -> list[dict[str, Any]]:
+    """Model versions, newest first, with metrics, status and the reason for it."""
+    return list_models(session, object_set)
+
+
+@router.post("/v1/models/{version}/promote", dependencies=[KeyDep], responses=ERRORS)
+def promote(version: int, state: StateDep) -> dict[str, Any]:
+    """Make ``version`` the champion of its object set (a rollback); the API serves it at once."""
+    with state.sessions.begin() as session:
+        if session.get(Model, version) is None:
+            raise HTTPException(404, f"no model version {version}")
+        row = rollback(session, version)
+        return {"version": row.version, "object_set": row.object_set, "status": row.status}

@@ -1,0 +1,96 @@
+"""Request and response schemas (the FastAPI template's ``XCreate`` / ``XPublic`` family).
+
+Numbers are strict (a JSON ``false`` or ``"1"`` is not a number) and must be finite; unknown
+fields are refused, so a typo is an error, not a silently ignored value. Everything else about
+a scene (known types, the workspace, duplicate ids, interpenetration) is checked by
+:func:`mentalsim.scene.parse_scene` and the physics, with the same messages as on the CLI.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+
+MAX_OBJECTS = 12
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError("must be a finite number")
+    return value
+
+
+Number = Annotated[StrictFloat | StrictInt, AfterValidator(_finite)]
+Vector3 = Annotated[list[Number], Field(min_length=3, max_length=3)]
+Quaternion = Annotated[list[Number], Field(min_length=4, max_length=4)]
+Name = Annotated[str, Field(min_length=1, max_length=200)]
+
+
+class ObjectIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: Annotated[str, Field(min_length=1, max_length=64)]
+    type: Name | None = None
+    position: Vector3
+    orientation: Quaternion = [0, 0, 0, 1]
+    shape: Literal["box", "cylinder"] | None = None  # meshes are files: CLI and workers only
+    size: Vector3 | None = None
+    radius: Number | None = None
+    height: Number | None = None
+    mass: Number | None = None
+    friction: Number | None = None
+
+
+class SceneIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scenario: Literal["logistics", "supermarket"]
+    objects: Annotated[list[ObjectIn], Field(min_length=1, max_length=MAX_OBJECTS)]
+
+    def to_scene_json(self) -> dict:
+        return self.model_dump(exclude_none=True)
+
+
+class ClusterPublic(BaseModel):
+    objects: list[str]
+    object_set: str
+    method: Literal["model", "plan"]
+    sequence: list[str]
+    confidences: list[list[float]]
+    model_version: int | None
+    plan_complete: bool | None
+
+
+class SequencePublic(BaseModel):
+    sequence: list[str]
+    method: Literal["model", "plan", "mixed"]
+    model_version: int | None  # of the first cluster decided by a model
+    object_set: str  # of the whole scene
+    clusters: list[ClusterPublic]
+    fallback: str | None
+    seconds: float
+
+
+class CampaignCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[\w.-]+$")]
+    scenario: Literal["logistics", "supermarket"]
+    initial: Annotated[StrictInt, Field(ge=3, le=1000)] = 10
+    batch: Annotated[StrictInt, Field(ge=1, le=1000)] = 5
+    max_scenes: Annotated[StrictInt, Field(ge=3, le=10000)] = 80
+    variants: Annotated[StrictInt, Field(ge=1, le=100)] = 5
+    repetitions: Annotated[StrictInt, Field(ge=1, le=1000)] = 100
+    seed: Annotated[StrictInt, Field(ge=0, le=2**31)] = 0
+
+
+class ScenesEnqueue(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scenes: Annotated[list[SceneIn], Field(min_length=1, max_length=1000)]
+
+
+class Message(BaseModel):
+    detail: str

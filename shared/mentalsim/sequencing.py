@@ -1,0 +1,153 @@
+"""Anytime deployment (Section 5): the removal sequence of a perceived scene, now.
+
+With a champion model for the scene's object set, the sequence is predicted from the scene
+features in milliseconds (Section 4); without one, mental simulation plans it within a time
+budget (Sections 2-3). Scenes of more than four objects are split into clusters (Section 6.1.3)
+and each cluster is decided on its own: a cluster with a model is predicted from the features
+of its own objects, one without is planned with every object still in the scene.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from mentalsim.clustering import MAX_CLUSTER, clusters
+from mentalsim.errors import MentalsimError
+from mentalsim.features import scene_features
+from mentalsim.metrics import ranks_to_order
+from mentalsim.planner import plan
+from mentalsim.ranking import RPCRanker
+from mentalsim.scene import Scene
+from mentalsim.training import object_set_key
+
+MODES = ("auto", "plan", "model")
+
+#: object set key -> (model version, model) of its champion, or None
+Champions = Callable[[str], tuple[int, RPCRanker] | None]
+
+
+class NoModelError(MentalsimError):
+    """``mode=model`` and no champion exists for an object set."""
+
+
+@dataclass
+class ClusterDecision:
+    objects: list[str]  # in canonical label order
+    object_set: str
+    method: str  # "model" | "plan"
+    sequence: list[str]
+    confidences: list[list[float]]  # P(row removed before column), objects x objects
+    model_version: int | None = None
+    plan_complete: bool | None = None  # plan: whether the search finished in its budget
+
+
+@dataclass
+class Decision:
+    sequence: list[str]
+    method: str  # "model", "plan" or "mixed"
+    clusters: list[ClusterDecision] = field(default_factory=list)
+    fallback: str | None = None  # why planning was used in auto mode
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _predict(scene: Scene, model: RPCRanker, visibility) -> tuple[list[str], np.ndarray]:
+    features = scene_features(scene, visibility=visibility(scene) if visibility else None)
+    x = features.values[None, :]
+    order = ranks_to_order(model.predict(x)[0])
+    return [scene.ids[i] for i in order], model.predict_proba_pairs(x)[0]
+
+
+def _plan_matrix(sequence: list[str], objects: list[str]) -> np.ndarray:
+    """Confidences of a single plan: 1 where the row comes first, 0 otherwise."""
+    position = {o: k for k, o in enumerate(sequence)}
+    n = len(objects)
+    return np.array(
+        [[float(i != j and position[a] < position[b]) for j, b in enumerate(objects)]
+         for i, a in enumerate(objects)]
+    ).reshape(n, n)  # fmt: skip
+
+
+def decide(
+    scene: Scene,
+    *,
+    mode: str = "auto",
+    champions: Champions,
+    time_budget: float = 10.0,
+    seed: int = 0,
+    visibility=None,
+) -> Decision:
+    """The removal sequence of ``scene`` and how it was decided.
+
+    Parameters
+    ----------
+    mode : {"auto", "plan", "model"}
+        ``auto`` predicts where a champion exists and plans elsewhere; ``plan`` always plans;
+        ``model`` never plans and raises :class:`NoModelError` without a champion.
+    champions : callable
+        Object set key -> ``(version, model)`` of its champion, or ``None``.
+    time_budget : float
+        Seconds each planned cluster may search before its best sequence so far is taken.
+    visibility : callable, optional
+        Scene -> visibility calibration, to reuse calibrations between calls.
+    """
+    if mode not in MODES:
+        raise MentalsimError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    start = time.perf_counter()
+    groups = clusters(scene) if len(scene.objects) > MAX_CLUSTER else [scene.ids]
+    current = scene
+    decisions: list[ClusterDecision] = []
+    missing: list[str] = []
+    rng = np.random.default_rng(seed)
+    for group in groups:
+        sub = scene.with_objects(scene.object(i) for i in group)
+        key = object_set_key(o.type.name for o in sub.objects)
+        champion = None if mode == "plan" else champions(key)
+        if champion is None and mode == "model":
+            raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
+        if champion is not None:
+            version, model = champion
+            sequence, matrix = _predict(sub, model, visibility)
+            decisions.append(
+                ClusterDecision(sub.ids, key, "model", sequence, matrix.tolist(), version)
+            )
+            final = {}  # predicted, not simulated: the other objects keep their poses
+        else:
+            if mode == "auto":
+                missing.append(key)
+            result = plan(current, rng=rng, active=sub.ids, time_budget=time_budget)
+            if result.sequence is None:
+                raise MentalsimError(f"no removal sequence exists for objects {sub.ids}")
+            sequence = [i for i in result.sequence if i in set(sub.ids)]
+            decisions.append(
+                ClusterDecision(
+                    sub.ids, key, "plan", sequence, _plan_matrix(sequence, sub.ids).tolist(),
+                    plan_complete=result.complete,
+                )
+            )  # fmt: skip
+            final = result.final_poses
+        removed = set(group)
+        left = [o for o in current.objects if o.id not in removed]
+        if left:
+            current = current.with_objects(
+                o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o for o in left
+            )
+    methods = {d.method for d in decisions}
+    return Decision(
+        sequence=[i for d in decisions for i in d.sequence],
+        method=methods.pop() if len(methods) == 1 else "mixed",
+        clusters=decisions,
+        fallback=(
+            f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental "
+            "simulation"
+            if missing
+            else None
+        ),
+        seconds=time.perf_counter() - start,
+    )

@@ -1,0 +1,303 @@
+"""The API against a real database with a real trained model, real physics and features."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from hypothesis import given
+
+from factory_support import fresh_database
+from mentalsim.factory import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.generation import generate_scenes
+from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.storage import Model, make_engine, make_sessions
+from mentalsim.training import retrain, scene_split
+
+ROOT = Path(__file__).resolve().parents[1]
+KEY = "test-key-0123456789"
+
+
+def _scene(name="logistics_scene.json"):
+    return json.loads((ROOT / "examples" / name).read_text())
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A database whose champion was trained on really planned logistics scenes."""
+    tmp = tmp_path_factory.mktemp("api")
+    with fresh_database("sqlite", tmp) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], 3, seed=4, variants=2)
+        object_set = sorted(o.type.name for o in scenes[0][0].objects)
+        spec = CampaignSpec(
+            name="api", scenario="logistics", object_set=object_set, variants=2, repetitions=3,
+            initial=3, batch=3, max_scenes=3,
+        )  # fmt: skip
+        with sessions.begin() as session:
+            campaign = get_or_create_campaign(session, spec)
+            ids = enqueue_scenes(
+                session, campaign, scenes, splits=[scene_split(0, i) for i in range(3)]
+            )
+        for job_id in ids:
+            assert execute_job(sessions, job_id, worker="t", max_attempts=1, heartbeat=60,
+                               stale_after=60) == "done"  # fmt: skip
+        assert retrain(sessions, campaign.id, 0).promoted
+        engine.dispose()
+        yield url, tmp
+
+
+@pytest.fixture
+def client(trained, monkeypatch):
+    url, tmp = trained
+    monkeypatch.setenv("DATABASE_URL", url)
+    monkeypatch.setenv("MENTALSIM_VAR", str(tmp / "var"))
+    monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+    monkeypatch.setenv("REDIS_URL", "redis://127.0.0.1:1/0")  # no broker: readiness says so
+    from mentalsim_api.main import create_app
+
+    with TestClient(create_app()) as test_client:
+        yield test_client
+
+
+def _example_in_the_trained_object_set():
+    (scene,) = generate_scenes(BUILTIN_SCENARIOS["logistics"], 1, seed=99, variants=1)[0]
+    return scene.to_dict()
+
+
+def test_auto_mode_predicts_with_the_champion_of_the_object_set(client):
+    response = client.post("/v1/sequence", json=_example_in_the_trained_object_set())
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["method"] == "model" and body["model_version"] == 1 and body["fallback"] is None
+    assert sorted(body["sequence"]) == sorted(
+        o["id"] for o in _example_in_the_trained_object_set()["objects"]
+    )
+    matrix = body["clusters"][0]["confidences"]
+    assert all(
+        abs(matrix[i][j] + matrix[j][i] - 1) < 1e-9 for i in range(4) for j in range(4) if i != j
+    )
+
+
+def test_plan_mode_always_plans(client):
+    body = client.post("/v1/sequence?mode=plan", json=_example_in_the_trained_object_set()).json()
+    assert body["method"] == "plan" and body["model_version"] is None
+    assert body["clusters"][0]["plan_complete"] is True
+
+
+def test_model_mode_uses_the_model_and_refuses_an_object_set_without_one(client):
+    body = client.post("/v1/sequence?mode=model", json=_example_in_the_trained_object_set()).json()
+    assert body["method"] == "model"
+    shelf = client.post("/v1/sequence?mode=model", json=_scene("supermarket_scene.json"))
+    assert shelf.status_code == 404
+    assert "no model for object set 'can,cornflakes_box,salt_box,tomato_sauce_box'" in shelf.text
+
+
+def test_auto_mode_without_a_model_falls_back_to_planning_and_says_so(client):
+    body = client.post("/v1/sequence", json=_scene("supermarket_scene.json")).json()
+    assert body["method"] == "plan"
+    assert body["fallback"].startswith("no model for object set")
+    assert body["sequence"].index("salt") < body["sequence"].index("cornflakes")
+
+
+def test_eight_objects_are_split_into_clusters_each_decided_alone(client):
+    scene = _scene()
+    far = copy.deepcopy(scene["objects"])
+    for o in far:
+        o["id"] += "_far"
+        o["position"][1] -= 0.75
+    scene["objects"] += far
+    body = client.post("/v1/sequence", json=scene).json()
+    assert len(body["clusters"]) == 2 and all(len(c["objects"]) == 4 for c in body["clusters"])
+    assert sorted(body["sequence"]) == sorted(o["id"] for o in scene["objects"])
+    assert body["sequence"].index("box_top") < body["sequence"].index("box_bottom")
+
+
+def _with(path, value, scene=None):
+    scene = copy.deepcopy(scene or _scene())
+    target = scene
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = value
+    return scene
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "message"),
+    [
+        (_with(["objects", 0, "type"], "piano"), 422, "unknown object type 'piano'"),
+        (_with(["objects", 0, "position", 0], 1e9), 422, "is absurd"),
+        (_with(["objects", 0, "position", 1], False), 422, "objects.0.position.1"),
+        (_with(["objects", 0, "position", 1], "0.0"), 422, "objects.0.position.1"),
+        (_with(["objects", 0, "orientation"], [0, 0, 0]), 422, "objects.0.orientation"),
+        (_with(["objects", 1, "id"], "box_bottom"), 422, "duplicate object id 'box_bottom'"),
+        (
+            _with(["objects", 0, "position"], [1.0, 0.0, 0.3]),
+            422,
+            "outside the logistics workspace",
+        ),
+        (_with(["objects", 0, "colour"], "red"), 422, "objects.0.colour"),
+        (_with(["scenario"], "moon"), 422, "scenario"),
+        (_with(["objects"], [_scene()["objects"][0]] * 13), 422, "at most 12"),
+    ],
+)
+def test_invalid_scenes_get_a_4xx_naming_the_field(client, body, status, message):
+    response = client.post("/v1/sequence", json=body)
+    assert response.status_code == status, response.text
+    assert message in response.json()["detail"]
+
+
+def test_non_finite_numbers_are_a_422_not_a_500(client):
+    text = json.dumps(_scene()).replace("3.0", "NaN", 1)
+    response = client.post(
+        "/v1/sequence", content=text, headers={"content-type": "application/json"}
+    )
+    assert response.status_code == 422
+    assert "finite" in response.json()["detail"]
+
+
+def test_interpenetrating_objects_are_a_422(client):
+    scene = _with(["objects", 1, "position"], [3.0, 0.0, 0.309])
+    response = client.post("/v1/sequence", json=scene)
+    assert response.status_code == 422 and "interpenetrates" in response.json()["detail"]
+
+
+def test_malformed_json_is_a_400_and_an_oversized_body_a_413(client):
+    broken = client.post(
+        "/v1/sequence", content=b'{"scenario": ', headers={"content-type": "application/json"}
+    )
+    assert broken.status_code == 400 and "malformed JSON" in broken.json()["detail"]
+    huge = client.post(
+        "/v1/sequence", content=b" " * 300_000, headers={"content-type": "application/json"}
+    )
+    assert huge.status_code == 413
+
+
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("post", "/v1/campaigns"),
+        ("post", "/v1/campaigns/api/scenes"),
+        ("post", "/v1/models/1/promote"),
+    ],
+)
+def test_routes_that_change_state_need_the_api_key(client, method, path):
+    assert getattr(client, method)(path, json={}).status_code == 401
+    assert getattr(client, method)(path, json={}, headers={"X-API-Key": "wrong"}).status_code == 401
+
+
+def test_models_are_listed_and_a_promotion_is_served_without_a_restart(client, trained):
+    models = client.get("/v1/models").json()
+    assert models[0]["version"] == 1 and models[0]["status"] == "champion"
+    engine = make_engine(trained[0])
+    with make_sessions(engine).begin() as session:  # the trainer promotes a new champion
+        old = session.get(Model, 1)
+        old.status = "retired"
+        session.add(Model(
+            version=2, object_set=old.object_set, campaign_id=old.campaign_id,
+            status="champion", reason="test", parent_version=1, training_scenes=2,
+            metrics=old.metrics, model=old.model,
+        ))  # fmt: skip
+    body = client.post("/v1/sequence", json=_example_in_the_trained_object_set()).json()
+    assert body["model_version"] == 2
+    promoted = client.post("/v1/models/1/promote", headers={"X-API-Key": KEY})
+    assert promoted.status_code == 200 and promoted.json()["status"] == "champion"
+    assert (
+        client.post("/v1/sequence", json=_example_in_the_trained_object_set()).json()[
+            "model_version"
+        ]
+        == 1
+    )
+    engine.dispose()
+
+
+def test_campaign_progress_and_jobs_are_readable(client):
+    campaign = client.get("/v1/campaigns/api").json()
+    assert campaign["evaluations"][0]["training_scenes"] == 2
+    jobs = client.get("/v1/jobs", params={"campaign": "api", "status": "done"}).json()
+    assert len(jobs) == 6
+    assert client.get("/v1/campaigns/nothing").status_code == 404
+
+
+def test_health_readiness_and_metrics(client, tmp_path, monkeypatch):
+    assert client.get("/healthz").json() == {"status": "alive"}
+    ready = client.get("/readyz")
+    assert ready.status_code == 503 and ready.json()["broker"].startswith("unreachable")
+    assert "mentalsim_api_requests_total" in client.get("/metrics").text
+
+
+def test_readiness_turns_503_when_the_database_is_gone(tmp_path, monkeypatch):
+    from factory_support import redis_server
+
+    with fresh_database("postgresql", tmp_path) as url, redis_server(tmp_path / "r") as broker:
+        monkeypatch.setenv("DATABASE_URL", url)
+        monkeypatch.setenv("REDIS_URL", broker.url)
+        monkeypatch.setenv("MENTALSIM_VAR", str(tmp_path / "var"))
+        from mentalsim_api.main import create_app
+
+        app = create_app()
+        with TestClient(app) as client:
+            assert client.get("/readyz").status_code == 200
+            app.state.mentalsim.sessions.kw["bind"].dispose()
+            import psycopg
+
+            from factory_support import postgres_admin
+
+            name = url.rsplit("/", 1)[1].split("?")[0]
+            with psycopg.connect(postgres_admin(), autocommit=True) as admin:
+                admin.execute(f'DROP DATABASE "{name}" WITH (FORCE)')
+            gone = client.get("/readyz")
+            assert gone.status_code == 503 and gone.json()["database"].startswith("unreachable")
+            with psycopg.connect(postgres_admin(), autocommit=True) as admin:
+                admin.execute(f'CREATE DATABASE "{name}"')  # for the fixture's clean-up
+
+
+def test_the_generated_key_is_stored_with_mode_0600_and_reused(tmp_path, monkeypatch):
+    from mentalsim_api.security import load_or_create_key
+
+    monkeypatch.delenv("MENTALSIM_API_KEY", raising=False)
+    key = load_or_create_key(tmp_path)
+    assert oct(os.stat(tmp_path / "api-key").st_mode & 0o777) == "0o600"
+    assert load_or_create_key(tmp_path) == key
+
+
+def test_schemathesis_finds_no_server_error_and_no_response_outside_the_schema(
+    trained, monkeypatch, tmp_path
+):
+    import schemathesis
+    from hypothesis import HealthCheck, settings
+    from schemathesis.specs.openapi.checks import positive_data_acceptance
+
+    from factory_support import redis_server
+
+    url, tmp = trained
+    monkeypatch.setenv("DATABASE_URL", url)
+    monkeypatch.setenv("MENTALSIM_VAR", str(tmp / "var"))
+    monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+    from mentalsim_api.main import create_app
+
+    failures = []
+    with redis_server(tmp_path / "redis") as broker:
+        monkeypatch.setenv("REDIS_URL", broker.url)  # a real broker: /readyz answers 200
+        schema = schemathesis.openapi.from_asgi("/openapi.json", create_app())
+        for operation in schema.get_all_operations():
+            strategy = operation.ok().as_strategy()
+
+            @settings(max_examples=25, deadline=None, database=None,
+                      suppress_health_check=list(HealthCheck))  # fmt: skip
+            @given(case=strategy)
+            def check(case):
+                # a schema-valid scene may still be refused (an unknown type, outside the
+                # workspace): that is the domain's validation, the one check left out
+                case.call_and_validate(excluded_checks=[positive_data_acceptance])
+
+            try:
+                check()
+            except Exception as error:  # collect every operation's failure, then report all
+                failures.append(f"{operation.ok().label}: {error}")
+    assert not failures, "\n\n".join(failures)
