@@ -1,4 +1,5 @@
-# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, workers and a trainer.
+# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, workers, a trainer and
+# the API (MENTALSIM_API_KEY must be set: MENTALSIM_API_KEY=... docker compose up -d).
 #   docker compose up -d                      # one worker
 #   docker compose up -d --scale worker=8     # eight workers (one core each)
 # Workers on other machines join the same pool with `mentalsim worker` and the same
@@ -67,6 +68,26 @@ services:
       retries: 3
     # longer than the hard time limit of a task: a stopped worker finishes its job first
     stop_grace_period: 65m
+
+  api:
+    <<: *mentalsim
+    command: mentalsim api
+    environment:
+      <<: *environment
+      MENTALSIM_API_HOST: 0.0.0.0
+      MENTALSIM_API_PORT: "8000"
+      MENTALSIM_API_WORKERS: "2"
+      MENTALSIM_API_KEY: "${MENTALSIM_API_KEY:?set MENTALSIM_API_KEY for the API}"
+    ports:
+      - "127.0.0.1:8000:8000"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
 
   trainer:  # one per cluster: retrains after each batch of the trained campaigns (Algorithm 4)
     <<: *mentalsim

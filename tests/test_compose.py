@@ -16,12 +16,20 @@ import subprocess
 import sys
 from pathlib import Path
 
+import httpx
 import psycopg
 import pytest
 import redis
 import yaml
 
-from factory_support import all_finished, postgres_admin, postgres_url, redis_server, wait_for
+from factory_support import (
+    all_finished,
+    free_port,
+    postgres_admin,
+    postgres_url,
+    redis_server,
+    wait_for,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,6 +42,9 @@ def _resolve(value: str, redis_address: str) -> str:
     """Compose's ${VAR:-default} substitution, then the service hosts mapped to real servers."""
     value = re.sub(
         r"\$\{(\w+):-([^}]*)\}", lambda m: os.environ.get(m.group(1), m.group(2)), str(value)
+    )
+    value = re.sub(  # ${VAR:?message}: required; the test sets one
+        r"\$\{(\w+):\?[^}]*\}", lambda m: os.environ.get(m.group(1), "compose-test-key"), value
     )
     value = value.replace("//redis:6379", f"//{redis_address}")
     if value.startswith("postgresql://mentalsim:mentalsim@postgres:5432/mentalsim"):
@@ -62,11 +73,18 @@ def _service(name: str, tmp_path: Path, redis_address: str) -> tuple[list[str], 
     return [sys.executable, "-m", "mentalsim.cli", *command[1:]], env
 
 
+def _status(url: str) -> int | None:
+    try:
+        return httpx.get(url, timeout=2).status_code
+    except httpx.HTTPError:
+        return None
+
+
 def test_compose_file_defines_the_factory_services_with_health_checks_and_grace():
     services = _compose()["services"]
-    assert {"redis", "postgres", "migrate", "worker"} <= set(services)
+    assert {"redis", "postgres", "migrate", "worker", "trainer", "api"} <= set(services)
     assert "--appendonly yes" in services["redis"]["command"]
-    for name in ("redis", "postgres", "worker"):
+    for name in ("redis", "postgres", "worker", "api"):
         assert "healthcheck" in services[name]
     grace = services["worker"]["stop_grace_period"]
     hard_limit = int(services["worker"]["environment"]["MENTALSIM_TASK_HARD_LIMIT"])
@@ -110,6 +128,19 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
             env=env, check=True, capture_output=True, text=True, timeout=60,
         )  # fmt: skip
         assert '"done": 1' in status.stdout
+        api_command, api_env = _service("api", tmp_path, redis_address)
+        api_env["MENTALSIM_API_PORT"] = str(port := free_port())  # the host side of 8000:8000
+        api = subprocess.Popen(api_command, env=api_env, stdout=log, stderr=log)
+        try:
+            url = f"http://127.0.0.1:{port}"
+            wait_for(lambda: _status(f"{url}/readyz") == 200, 60, "the compose API to be ready")
+            with_key = {"X-API-Key": api_env["MENTALSIM_API_KEY"]}
+            assert httpx.get(f"{url}/v1/campaigns/compose", timeout=10).status_code == 200
+            assert httpx.post(f"{url}/v1/models/1/promote", timeout=10).status_code == 401
+            assert httpx.post(f"{url}/v1/models/9/promote", headers=with_key).status_code == 404
+        finally:
+            api.terminate()
+            api.wait(timeout=30)
     finally:
         worker.terminate()
         worker.wait(timeout=60)

@@ -186,6 +186,12 @@ def _cmd_bench_factory(args) -> int:
     return _print_report(report, args.json)
 
 
+def _cmd_bench_api(args) -> int:
+    from mentalsim.api_benchmark import run_benchmark
+
+    return _print_report(run_benchmark(requests=args.requests, workers=args.workers), args.json)
+
+
 def _cmd_bench_planner(args) -> int:
     from mentalsim.planner_benchmark import run_benchmark
 
@@ -245,6 +251,11 @@ def _build_parser() -> argparse.ArgumentParser:
 
     bench = commands.add_parser("bench", help="speed and quality benchmarks")
     benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
+    api = benches.add_parser("api", help="POST /v1/sequence latency, 1 and 16 clients")
+    api.add_argument("--requests", type=_positive, default=400, help="requests per run")
+    api.add_argument("--workers", type=_positive, default=1, help="uvicorn worker processes")
+    api.add_argument("--json", action="store_true")
+    api.set_defaults(func=_cmd_bench_api)
     factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")
     factory.add_argument("--jobs", type=_positive, default=8, help="variants to plan")
     factory.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")

@@ -1,0 +1,126 @@
+"""``mentalsim bench api``: latency of ``POST /v1/sequence`` with a trained model, over HTTP.
+
+A private SQLite database gets a champion trained on really planned logistics scenes (3 base
+scenes x 2 variants x 3 repetitions), the API runs as its own uvicorn process (as ``mentalsim
+api`` runs it), and a real HTTP client (httpx) posts 4-object scenes of the trained object set,
+features included, with 1 and then 16 concurrent clients. Each client posts scenes from a fixed
+set of generated scenes in turn.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from mentalsim.factory import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.generation import generate_scenes
+from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim.training import retrain, scene_split
+
+_SCENES = 8  # distinct request bodies
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train(database_url: str) -> None:
+    migrate(database_url)
+    engine = make_engine(database_url)
+    sessions = make_sessions(engine)
+    scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], 3, seed=4, variants=2)
+    spec = CampaignSpec(
+        name="bench", scenario="logistics",
+        object_set=sorted(o.type.name for o in scenes[0][0].objects),
+        variants=2, repetitions=3, initial=3, batch=3, max_scenes=3,
+    )  # fmt: skip
+    with sessions.begin() as session:
+        campaign = get_or_create_campaign(session, spec)
+        ids = enqueue_scenes(
+            session, campaign, scenes, splits=[scene_split(0, i) for i in range(3)]
+        )
+    for job_id in ids:
+        execute_job(sessions, job_id, worker="bench", max_attempts=1, heartbeat=60, stale_after=60)
+    retrain(sessions, campaign.id, 0)
+    engine.dispose()
+
+
+def _run(client: httpx.Client, bodies, count: int, offset: int) -> tuple[list[float], int]:
+    latencies, errors = [], 0
+    for k in range(count):
+        start = time.perf_counter()
+        response = client.post("/v1/sequence?mode=model", json=bodies[(offset + k) % len(bodies)])
+        latencies.append(time.perf_counter() - start)
+        errors += response.status_code != 200
+    return latencies, errors
+
+
+def _measure(url: str, bodies, clients: int, requests: int) -> dict:
+    per_client = max(1, requests // clients)
+    with ThreadPoolExecutor(clients) as pool:
+        sessions = [httpx.Client(base_url=url, timeout=30) for _ in range(clients)]
+        start = time.perf_counter()
+        results = list(pool.map(lambda k: _run(sessions[k], bodies, per_client, k), range(clients)))
+        wall = time.perf_counter() - start
+        for session in sessions:
+            session.close()
+    latencies = np.array([t for r, _ in results for t in r]) * 1000
+    return {
+        "clients": clients,
+        "requests": int(latencies.size),
+        "errors": int(sum(e for _, e in results)),
+        "p50_ms": float(np.percentile(latencies, 50)),
+        "p99_ms": float(np.percentile(latencies, 99)),
+        "requests_per_second": latencies.size / wall,
+    }
+
+
+def run_benchmark(*, requests: int = 400, workers: int = 1) -> dict:
+    bodies = [
+        group[0].to_dict()
+        for group in generate_scenes(BUILTIN_SCENARIOS["logistics"], _SCENES, seed=7, variants=1)
+    ]
+    with tempfile.TemporaryDirectory(prefix="mentalsim-api-bench-") as tmp:
+        database = f"sqlite:///{Path(tmp) / 'api.db'}"
+        _train(database)
+        port = _free_port()
+        env = dict(
+            os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(Path(tmp) / "var"),
+            MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS=str(workers),
+            MENTALSIM_API_KEY="bench",
+        )  # fmt: skip
+        from mentalsim.embedded import api_command
+
+        server = subprocess.Popen(
+            api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if time.monotonic() > deadline or server.poll() is not None:
+                    raise RuntimeError("the API did not start")
+                time.sleep(0.2)
+            _measure(url, bodies, 1, 20)  # warm-up: calibrations, model, pybullet clients
+            single = _measure(url, bodies, 1, requests)
+            concurrent = _measure(url, bodies, 16, requests)
+        finally:
+            server.terminate()
+            server.wait(timeout=30)
+    return {"uvicorn_workers": workers, "one_client": single, "sixteen_clients": concurrent}
