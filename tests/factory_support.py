@@ -96,6 +96,20 @@ def factory_env(database_url: str, redis_url: str, var: Path, **extra: str) -> d
     return env
 
 
+def up_env(tmp_path: Path) -> dict[str, str]:
+    """Environment of a `mentalsim up` on the embedded defaults, in ``tmp_path``: its own Redis
+    port, SQLite under ``var/``, an API on a free port, short heartbeats, no load pauses."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DATABASE_URL", "REDIS_URL")}
+    env.update(
+        MENTALSIM_VAR=str(tmp_path / "var"),
+        REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
+        MENTALSIM_HEARTBEAT="0.5",
+        MENTALSIM_LOAD_THRESHOLD="100",
+        MENTALSIM_API_PORT=str(free_port()),
+    )
+    return env
+
+
 class WorkerProcess:
     """A ``mentalsim worker`` (a Celery worker) in its own process group."""
 

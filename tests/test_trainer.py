@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select, update
 
-from factory_support import factory_env, free_port, fresh_database, wait_for
+from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
 from mentalsim.cli import main
 from mentalsim.storage import (
     Evaluation,
@@ -223,16 +223,7 @@ def _evaluation(sessions, batch):
 
 
 def test_up_runs_a_trained_campaign_and_its_tau_w_curve_is_in_the_database(tmp_path):
-    env = dict(os.environ)
-    for key in ("DATABASE_URL", "REDIS_URL"):
-        env.pop(key, None)
-    env.update(
-        MENTALSIM_VAR=str(tmp_path / "var"),
-        REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
-        MENTALSIM_HEARTBEAT="0.5",
-        MENTALSIM_LOAD_THRESHOLD="100",
-        MENTALSIM_API_PORT=str(free_port()),
-    )
+    env = up_env(tmp_path)
     create = subprocess.run(
         [*CLI, "campaign", "create", "small", "--scenario", "logistics",
          "--types", "dhl_box,barrel,detergent_bottle", "--initial", "3", "--batch", "3",

@@ -2,31 +2,16 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
-from factory_support import all_finished, free_port, wait_for
+from factory_support import all_finished, up_env, wait_for
 from mentalsim.broker import RedisServer
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "mentalsim.cli"]
-
-
-def _env(tmp_path: Path) -> dict[str, str]:
-    env = dict(os.environ)
-    for key in ("DATABASE_URL", "REDIS_URL"):
-        env.pop(key, None)
-    env.update(
-        MENTALSIM_VAR=str(tmp_path / "var"),
-        REDIS_URL=f"redis://127.0.0.1:{free_port()}/0",
-        MENTALSIM_HEARTBEAT="0.5",
-        MENTALSIM_LOAD_THRESHOLD="100",
-        MENTALSIM_API_PORT=str(free_port()),
-    )
-    return env
 
 
 def _get(url: str) -> int | None:
@@ -47,7 +32,7 @@ def _enqueue(env, campaign: str) -> subprocess.CompletedProcess:
 
 
 def test_up_serves_queued_work_and_the_api_and_stops_everything_on_ctrl_c(tmp_path):
-    env = _env(tmp_path)
+    env = up_env(tmp_path)
     database = f"sqlite:///{tmp_path / 'var' / 'mentalsim.db'}"
     log = open(tmp_path / "up.log", "wb")  # noqa: SIM115
     up = subprocess.Popen([*CLI, "up", "--workers", "1"], env=env, stdout=log, stderr=log)
@@ -73,7 +58,7 @@ def test_up_serves_queued_work_and_the_api_and_stops_everything_on_ctrl_c(tmp_pa
 
 
 def test_work_queued_while_the_factory_is_down_is_done_when_it_starts(tmp_path):
-    env = _env(tmp_path)
+    env = up_env(tmp_path)
     database = f"sqlite:///{tmp_path / 'var' / 'mentalsim.db'}"
     queued = _enqueue(env, "offline")
     assert "stay queued" in queued.stdout
@@ -87,7 +72,7 @@ def test_work_queued_while_the_factory_is_down_is_done_when_it_starts(tmp_path):
 
 
 def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_path):
-    env = _env(tmp_path)
+    env = up_env(tmp_path)
     run = subprocess.run(
         [*CLI, "up", "--demo", "--until-done"], env=env, capture_output=True, text=True, timeout=900
     )
