@@ -174,7 +174,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
                 bar.set_postfix_str(line.split(" ", 2)[2])
                 if not factory.alive():
                     print(
-                        "\nmentalsim: a worker or the trainer stopped; see var/logs",
+                        "\nmentalsim: the worker, trainer or API stopped; see var/logs",
                         file=sys.stderr,
                     )
                     return 1
