@@ -12,11 +12,10 @@ from fastapi.testclient import TestClient
 from hypothesis import given
 
 from factory_support import fresh_database
-from mentalsim.factory import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.api_benchmark import train_champion
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.storage import Model, make_engine, make_sessions
-from mentalsim.training import retrain, scene_split
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "test-key-0123456789"
@@ -31,24 +30,7 @@ def trained(tmp_path_factory):
     """A database whose champion was trained on really planned logistics scenes."""
     tmp = tmp_path_factory.mktemp("api")
     with fresh_database("sqlite", tmp) as url:
-        engine = make_engine(url)
-        sessions = make_sessions(engine)
-        scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], 3, seed=4, variants=2)
-        object_set = sorted(o.type.name for o in scenes[0][0].objects)
-        spec = CampaignSpec(
-            name="api", scenario="logistics", object_set=object_set, variants=2, repetitions=3,
-            initial=3, batch=3, max_scenes=3,
-        )  # fmt: skip
-        with sessions.begin() as session:
-            campaign = get_or_create_campaign(session, spec)
-            ids = enqueue_scenes(
-                session, campaign, scenes, splits=[scene_split(0, i) for i in range(3)]
-            )
-        for job_id in ids:
-            assert execute_job(sessions, job_id, worker="t", max_attempts=1, heartbeat=60,
-                               stale_after=60) == "done"  # fmt: skip
-        assert retrain(sessions, campaign.id, 0).promoted
-        engine.dispose()
+        assert train_champion(url, "api").promoted
         yield url, tmp
 
 

@@ -35,13 +35,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _train(database_url: str) -> None:
+def train_champion(database_url: str, name: str = "bench"):
+    """A champion trained on really planned logistics scenes (3 base scenes x 2 variants x 3
+    repetitions, planned in this process): the model the API benchmark and tests serve.
+    Returns the trainer's outcome."""
     migrate(database_url)
     engine = make_engine(database_url)
     sessions = make_sessions(engine)
     scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], 3, seed=4, variants=2)
     spec = CampaignSpec(
-        name="bench", scenario="logistics",
+        name=name, scenario="logistics",
         object_set=sorted(o.type.name for o in scenes[0][0].objects),
         variants=2, repetitions=3, initial=3, batch=3, max_scenes=3,
     )  # fmt: skip
@@ -51,9 +54,14 @@ def _train(database_url: str) -> None:
             session, campaign, scenes, splits=[scene_split(0, i) for i in range(3)]
         )
     for job_id in ids:
-        execute_job(sessions, job_id, worker="bench", max_attempts=1, heartbeat=60, stale_after=60)
-    retrain(sessions, campaign.id, 0)
+        status = execute_job(
+            sessions, job_id, worker="bench", max_attempts=1, heartbeat=60, stale_after=60
+        )
+        if status != "done":
+            raise RuntimeError(f"job {job_id} of the training campaign ended {status}")
+    outcome = retrain(sessions, campaign.id, 0)
     engine.dispose()
+    return outcome
 
 
 def _run(client: httpx.Client, bodies, count: int, offset: int) -> tuple[list[float], int]:
@@ -93,7 +101,7 @@ def run_benchmark(*, requests: int = 400, workers: int = 1) -> dict:
     ]
     with tempfile.TemporaryDirectory(prefix="mentalsim-api-bench-") as tmp:
         database = f"sqlite:///{Path(tmp) / 'api.db'}"
-        _train(database)
+        train_champion(database)
         port = _free_port()
         env = dict(
             os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(Path(tmp) / "var"),
