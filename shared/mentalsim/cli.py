@@ -167,7 +167,11 @@ def _print_report(report: dict, as_json: bool) -> int:
         print(json.dumps(report, indent=2))
         return 0
     for key, value in report.items():
-        if not isinstance(value, list | dict):
+        if isinstance(value, dict):  # a group of figures, e.g. one run of the API benchmark
+            for inner, figure in value.items():
+                if not isinstance(figure, list | dict):
+                    print(f"{key}.{inner}: {figure}")
+        elif not isinstance(value, list):
             print(f"{key}: {value}")
     return 0
 
