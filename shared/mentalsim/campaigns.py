@@ -230,11 +230,17 @@ def pending_work(session: Session) -> bool:
     return any(not campaign_state(session, c)["finished"] for c in trained_campaigns(session))
 
 
-def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
-    """The campaign's evaluations in batch order: tau_w against the number of training scenes."""
+def find_campaign(session: Session, campaign_name: str) -> Campaign:
+    """The campaign called ``campaign_name``; raises :class:`CampaignError` if there is none."""
     campaign = session.scalar(select(Campaign).where(Campaign.name == campaign_name))
     if campaign is None:
         raise CampaignError(f"no campaign {campaign_name!r}")
+    return campaign
+
+
+def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
+    """The campaign's evaluations in batch order: tau_w against the number of training scenes."""
+    campaign = find_campaign(session, campaign_name)
     rows = session.scalars(
         select(Evaluation).where(Evaluation.campaign_id == campaign.id).order_by(Evaluation.batch)
     )

@@ -137,31 +137,10 @@ class _Search:
         elif total < self.second[0] and order != self.best[1]:
             self.second = (total, order, costs, lost)
 
-    def _grasp(self, active):
-        pose = self.physics.pose(active)
-        shape = self.scene.object(active).type.shape
-        return plan_grasp(shape, pose[:3], pose[3:], self.scene.scenario, self.rng, self.noise)
-
     def _remove(self, active, passive):
-        """Simulate one removal (``None``: no plannable grasp).
-
-        In relaxed mode a pushed active object is looked at again and grasped once more from
-        where it lies; the passive objects' trajectories of both attempts are joined.
-        """
-        grasp = self._grasp(active)
-        if grasp is None:
-            return None
-        removal = self.physics.remove(active, grasp, passive)
-        if not (removal.active_moved and self.relaxed):
-            return removal
-        grasp = self._grasp(active)
-        if grasp is None:
-            return removal
-        again = self.physics.remove(active, grasp, passive)
-        again.trajectories = {
-            p: np.concatenate([removal.trajectories[p], again.trajectories[p][1:]]) for p in passive
-        }
-        return again
+        return remove_object(
+            self.physics, self.scene, active, passive, self.rng, self.noise, regrasp=self.relaxed
+        )
 
     def _lookup(self, remaining, poses):
         for known, result in self.cache.get(frozenset(remaining), ()):
@@ -243,6 +222,35 @@ class _Search:
             best.bound = min(best.bound, cost + sub.bound)
         self.cache.setdefault(frozenset(remaining), []).append((poses, best))
         return best
+
+
+def remove_object(physics, scene, active, passive, rng, noise, *, regrasp: bool):
+    """Simulate one removal of ``active`` (``None``: no plannable grasp).
+
+    With ``regrasp`` (the relaxed search), an active object pushed away during the approach is
+    looked at again and grasped once more from where it lies; the passive objects'
+    trajectories of both attempts are joined.
+    """
+
+    def grasp():
+        pose = physics.pose(active)
+        shape = scene.object(active).type.shape
+        return plan_grasp(shape, pose[:3], pose[3:], scene.scenario, rng, noise)
+
+    first = grasp()
+    if first is None:
+        return None
+    removal = physics.remove(active, first, passive)
+    if not (removal.active_moved and regrasp):
+        return removal
+    again = grasp()
+    if again is None:
+        return removal
+    second = physics.remove(active, again, passive)
+    second.trajectories = {
+        p: np.concatenate([removal.trajectories[p], second.trajectories[p][1:]]) for p in passive
+    }
+    return second
 
 
 def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:

@@ -1,0 +1,111 @@
+"""Mental simulation statistics: the numbers of Table 2 (Section 6.2.3).
+
+Per planning repetition: the mean cost per node of the first- and of the second-ranked
+sequence, the share of the tree's nodes pruned in each category of Section 6.1.4, and the share
+of nodes with significant movement (simulated nodes costing more than
+:data:`mentalsim.planner.SIGNIFICANT_COST`). Table 2 gives the mean (and for the costs the
+standard deviation) of these over all repetitions of a scene, and over all scenes in total.
+A repetition is any mapping with the fields of :class:`mentalsim.planner.PlanResult`
+(``PlanResult.to_dict()`` or a stored sample).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from mentalsim.campaigns import find_campaign
+from mentalsim.planner import PRUNE_CATEGORIES
+from mentalsim.storage import Sample, Scene, Variant
+
+# Table 2 of the paper: scenes 1-4 and the total (costs: mean, std; shares: fractions).
+PAPER_TABLE2: dict[str, dict[str, Any]] = {
+    column: {
+        "first_cost_per_node": {"mean": first[0], "std": first[1]},
+        "second_cost_per_node": {"mean": second[0], "std": second[1]},
+        "pruned": dict(zip(("total", *PRUNE_CATEGORIES), pruned, strict=True)),
+        "significant": significant,
+    }
+    for column, first, second, pruned, significant in (
+        ("1", (1.008, 0.008), (1.337, 0.868), (0.348, 0.075, 0.165, 0.058, 0.0, 0.05), 0.138),
+        ("2", (1.208, 0.074), (1.429, 0.326), (0.504, 0.026, 0.183, 0.252, 0.0, 0.043), 0.119),
+        ("3", (1.349, 0.359), (1.700, 1.728), (0.583, 0.012, 0.193, 0.042, 0.319, 0.017), 0.148),
+        ("4", (1.975, 0.321), (3.764, 7.393), (0.619, 0.0, 0.41, 0.081, 0.07, 0.058), 0.189),
+        ("total", (1.382, 0.435), (2.051, 3.878), (0.513, 0.028, 0.238, 0.109, 0.096, 0.042), 0.149),  # noqa: E501
+    )
+}  # fmt: skip
+
+
+def _mean_std(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "std": None}
+    return {"mean": float(np.mean(values)), "std": float(np.std(values))}
+
+
+def table2(plans: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """Table 2's column for a set of planning repetitions.
+
+    A repetition without a sequence (nothing feasible) counts for the pruning shares only; the
+    second-ranked cost per node only counts repetitions that found a second sequence.
+    """
+    first, second, significant = [], [], []
+    pruned = {key: [] for key in ("total", *PRUNE_CATEGORIES)}
+    count = 0
+    for p in plans:
+        count += 1
+        if p["node_costs"]:
+            first.append(float(np.mean(p["node_costs"])))
+        if p["second_node_costs"]:
+            second.append(float(np.mean(p["second_node_costs"])))
+        total = p["total_nodes"]
+        if not total:
+            continue
+        for key in PRUNE_CATEGORIES:
+            pruned[key].append(p["pruned"].get(key, 0) / total)
+        pruned["total"].append(sum(p["pruned"].values()) / total)
+        significant.append(p["significant_nodes"] / total)
+    return {
+        "repetitions": count,
+        "first_cost_per_node": _mean_std(first),
+        "second_cost_per_node": _mean_std(second),
+        "pruned": {key: float(np.mean(v)) if v else None for key, v in pruned.items()},
+        "significant": float(np.mean(significant)) if significant else None,
+    }
+
+
+def _sample_fields(sample: Sample) -> dict[str, Any]:
+    return {
+        "node_costs": sample.node_costs,
+        "second_node_costs": sample.second_node_costs,
+        "pruned": sample.pruned,
+        "total_nodes": sample.total_nodes,
+        "significant_nodes": sample.significant_nodes,
+    }
+
+
+def campaign_table2(session: Session, campaign_name: str) -> dict[str, Any]:
+    """Table 2 of a campaign from its stored samples: one column per scene and the total.
+
+    Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign.
+    """
+    campaign = find_campaign(session, campaign_name)
+    rows = session.execute(
+        select(Scene.index, Sample)
+        .join(Variant, Variant.scene_id == Scene.id)
+        .join(Sample, Sample.variant_id == Variant.id)
+        .where(Scene.campaign_id == campaign.id)
+        .order_by(Scene.index, Sample.id)
+    ).all()
+    by_scene: dict[int, list[dict[str, Any]]] = {}
+    for index, sample in rows:
+        by_scene.setdefault(index, []).append(_sample_fields(sample))
+    everything = [p for plans in by_scene.values() for p in plans]
+    return {
+        "campaign": campaign.name,
+        "scenes": [{"scene": index, **table2(plans)} for index, plans in by_scene.items()],
+        "total": table2(everything),
+    }
