@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -323,3 +324,33 @@ def test_scenes_that_name_their_identical_objects_in_another_order_are_all_train
     assert [len(s.features) for s in data.scenes] == [1, 1]
     # box_2 went first in both: slot 1 of the first scene, slot 0 of the second
     assert [s.sequences[0].tolist() for s in data.scenes] == [[[1, 0]], [[0, 1]]]
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_two_trainers_racing_for_a_new_object_sets_first_champion_promote_one(kind, tmp_path):
+    with fresh_database(kind, tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        campaigns = [  # two campaigns of one object set that has no model yet
+            synthetic_campaign(
+                sessions,
+                name,
+                scenes=12,
+                variants=2,
+                repetitions=5,
+                initial=12,
+                seed=seed,
+                n_features=16,
+            )  # fmt: skip
+            for seed, name in enumerate(("first", "second"))
+        ]
+        with ThreadPoolExecutor(2) as pool:  # both fit, wait, then store: a real race
+            outcomes = list(pool.map(lambda c: retrain(sessions, c, 0, pause=1.0), campaigns))
+        assert len(_champions(sessions)) == 1
+        winner = [o for o in outcomes if o is not None]
+        assert len(winner) == 1 and winner[0].promoted
+        loser = campaigns[outcomes.index(None)]
+        again = retrain(sessions, loser, 0)  # the caller's retry compares with the winner
+        assert again is not None and again.champion_median is not None
+        assert len(_champions(sessions)) == 1
+        engine.dispose()

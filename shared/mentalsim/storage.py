@@ -22,12 +22,14 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     String,
     Text,
     UniqueConstraint,
     create_engine,
     event,
+    text,
 )
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
@@ -155,11 +157,21 @@ MODEL_STATES = ("champion", "rejected", "retired")
 class Model(Base):
     """A trained label ranker of an object set (the registry): its JSON, metrics and fate.
 
-    At most one model per object set is the ``champion``; the trainer and ``mentalsim model
-    rollback`` flip statuses in one transaction, so readers always find exactly one.
+    At most one model per object set is the ``champion`` (a partial unique index holds two
+    trainers racing for a new object set to it); the trainer and ``mentalsim model rollback``
+    flip statuses in one transaction, so readers always find exactly one.
     """
 
     __tablename__ = "models"
+    __table_args__ = (
+        Index(
+            "uq_models_one_champion",
+            "object_set",
+            unique=True,
+            sqlite_where=text("status = 'champion'"),
+            postgresql_where=text("status = 'champion'"),
+        ),
+    )
     version: Mapped[int] = mapped_column(primary_key=True)
     object_set: Mapped[str] = mapped_column(String(400), index=True)  # training.object_set_key
     campaign_id: Mapped[int | None] = mapped_column(ForeignKey("campaigns.id"), index=True)

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import MentalsimError
@@ -91,10 +92,13 @@ class CampaignData:
         return [s for s in self.scenes if s.split == name and s.sequences]
 
 
-def load_campaign_data(session: Session, campaign_id: int, *, up_to_batch: int) -> CampaignData:
+def load_campaign_data(
+    session: Session, campaign_id: int, *, up_to_batch: int, include_rejected: bool = False
+) -> CampaignData:
     """Features and non-rejected sample sequences of a campaign's batches ``<= up_to_batch``,
     as label slots: index k is the k-th object of the variant's label order
-    (``Features.labels``)."""
+    (``Features.labels``). ``include_rejected`` also loads the samples the gate rejected (the
+    whole data set, as Section 6.2.6 trains on it)."""
     rows = session.execute(
         select(Scene.index, Scene.split, Scene.batch, Features.variant_id, Features.labels)
         .join(Variant, Variant.scene_id == Scene.id)
@@ -112,15 +116,15 @@ def load_campaign_data(session: Session, campaign_id: int, *, up_to_batch: int) 
     )
     names = session.scalar(select(Features.names).where(Features.variant_id == variant_ids[0]))
     sequences: dict[int, list[list[str]]] = {}
+    kept = [Scene.campaign_id == campaign_id, Scene.batch <= up_to_batch]
+    if not include_rejected:
+        kept.append(Sample.rejected.is_(False))
     for variant_id, sequence in session.execute(
         select(Sample.variant_id, Sample.sequence)
         .join(Variant, Variant.id == Sample.variant_id)
         .join(Scene, Scene.id == Variant.scene_id)
-        .where(
-            Scene.campaign_id == campaign_id,
-            Scene.batch <= up_to_batch,
-            Sample.rejected.is_(False),
-        )
+        .where(*kept)
+        .order_by(Sample.variant_id, Sample.repetition)
     ):
         if sequence:
             sequences.setdefault(variant_id, []).append(sequence)
@@ -263,7 +267,8 @@ def retrain(
     """Retrain on the campaign's batches ``<= batch``, evaluate, gate, record (atomically).
 
     Returns None when another trainer recorded this batch first or the champion changed while
-    training (the caller tries again). ``pause`` waits between fitting and the commit (a test
+    training, or another trainer promoted a new object set's first champion meanwhile (the
+    caller tries again). ``pause`` waits between fitting and the commit (a test
     hook that makes the "killed mid-training" window wide).
     """
     start = time.perf_counter()
@@ -278,14 +283,21 @@ def retrain(
         training_id = training.id
     try:
         return _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause)
+    except IntegrityError:  # another trainer stored the object set's first champion meanwhile
+        _mark_failed(sessions, training_id, "another trainer promoted a champion first; retried")
+        return None
     except Exception as error:  # a failed run is marked; a killed one stays "running"
-        with sessions.begin() as session:
-            session.execute(
-                update(Training)
-                .where(Training.id == training_id)
-                .values(status="failed", finished_at=utcnow(), error=str(error)[:2000])
-            )
+        _mark_failed(sessions, training_id, str(error)[:2000])
         raise
+
+
+def _mark_failed(sessions: sessionmaker, training_id: int, error: str) -> None:
+    with sessions.begin() as session:
+        session.execute(
+            update(Training)
+            .where(Training.id == training_id)
+            .values(status="failed", finished_at=utcnow(), error=error)
+        )
 
 
 def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause):
@@ -320,6 +332,9 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         if (None if current is None else current.version) != champion_version:
             return None  # rolled back or promoted meanwhile: compare again
         version = None
+        if promoted and current is not None:  # retired first: one champion per object set
+            current.status = "retired"
+            session.flush()
         if model is not None:
             row = Model(
                 object_set=key,
@@ -342,7 +357,7 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
             session.flush()
             version = row.version
         if promoted and current is not None:
-            current.status, current.reason = "retired", f"replaced by v{version}"
+            current.reason = f"replaced by v{version}"
         if not promoted and model is not None:
             session.execute(
                 update(Sample)
@@ -399,6 +414,7 @@ def rollback(session: Session, version: int) -> Model:
     current = champion_row(session, row.object_set, lock=True)
     if current is not None:
         current.status, current.reason = "retired", f"rolled back to v{version}"
+        session.flush()  # retired before the other is champion: one champion per object set
     previous = "" if current is None else f" from v{current.version}"
     row.status, row.reason = "champion", f"rolled back{previous} ({row.status} before)"
     return row
