@@ -1,5 +1,6 @@
-# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, workers, a trainer and
-# the API (MENTALSIM_API_KEY must be set: MENTALSIM_API_KEY=... docker compose up -d).
+# The mentalsim data factory on a cluster: PostgreSQL, a shared Redis, workers, a trainer, the
+# API (MENTALSIM_API_KEY must be set: MENTALSIM_API_KEY=... docker compose up -d) and the
+# dashboard at http://127.0.0.1:8001.
 #   docker compose up -d                      # one worker
 #   docker compose up -d --scale worker=8     # eight workers (one core each)
 # Workers on other machines join the same pool with `mentalsim worker` and the same
@@ -85,6 +86,24 @@ services:
         condition: service_completed_successfully
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+
+  dashboard:  # read only: learning curve, preferences, Table 2, factory, models (docs/dashboard.md)
+    <<: *mentalsim
+    command: mentalsim dashboard
+    environment:
+      <<: *environment
+      MENTALSIM_DASHBOARD_HOST: 0.0.0.0
+      MENTALSIM_DASHBOARD_PORT: "8001"
+    ports:
+      - "127.0.0.1:8001:8001"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/api/healthz')"]
       interval: 10s
       timeout: 5s
       retries: 3

@@ -91,6 +91,7 @@ def factory_env(database_url: str, redis_url: str, var: Path, **extra: str) -> d
         MENTALSIM_LOAD_THRESHOLD="100",  # never pause for load unless a test asks for it
         MENTALSIM_MAX_ATTEMPTS="3",
         MENTALSIM_API_PORT=str(free_port()),  # `mentalsim up` serves the API on a free port
+        MENTALSIM_DASHBOARD_PORT=str(free_port()),  # and the dashboard
     )
     env.update(extra)
     return env
@@ -98,7 +99,8 @@ def factory_env(database_url: str, redis_url: str, var: Path, **extra: str) -> d
 
 def up_env(tmp_path: Path) -> dict[str, str]:
     """Environment of a `mentalsim up` on the embedded defaults, in ``tmp_path``: its own Redis
-    port, SQLite under ``var/``, an API on a free port, short heartbeats, no load pauses."""
+    port, SQLite under ``var/``, an API and a dashboard on free ports, short heartbeats, no load
+    pauses."""
     env = {k: v for k, v in os.environ.items() if k not in ("DATABASE_URL", "REDIS_URL")}
     env.update(
         MENTALSIM_VAR=str(tmp_path / "var"),
@@ -106,6 +108,7 @@ def up_env(tmp_path: Path) -> dict[str, str]:
         MENTALSIM_HEARTBEAT="0.5",
         MENTALSIM_LOAD_THRESHOLD="100",
         MENTALSIM_API_PORT=str(free_port()),
+        MENTALSIM_DASHBOARD_PORT=str(free_port()),
     )
     return env
 

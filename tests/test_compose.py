@@ -82,9 +82,10 @@ def _status(url: str) -> int | None:
 
 def test_compose_file_defines_the_factory_services_with_health_checks_and_grace():
     services = _compose()["services"]
-    assert {"redis", "postgres", "migrate", "worker", "trainer", "api"} <= set(services)
+    factory = {"redis", "postgres", "migrate", "worker", "trainer", "api", "dashboard"}
+    assert factory <= set(services)
     assert "--appendonly yes" in services["redis"]["command"]
-    for name in ("redis", "postgres", "worker", "api"):
+    for name in ("redis", "postgres", "worker", "api", "dashboard"):
         assert "healthcheck" in services[name]
     grace = services["worker"]["stop_grace_period"]
     hard_limit = int(services["worker"]["environment"]["MENTALSIM_TASK_HARD_LIMIT"])
@@ -141,6 +142,19 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
         finally:
             api.terminate()
             api.wait(timeout=30)
+        dashboard_command, dashboard_env = _service("dashboard", tmp_path, redis_address)
+        dashboard_env["MENTALSIM_DASHBOARD_PORT"] = str(port := free_port())  # of 8001:8001
+        dashboard = subprocess.Popen(dashboard_command, env=dashboard_env, stdout=log, stderr=log)
+        try:
+            url = f"http://127.0.0.1:{port}"
+            wait_for(lambda: _status(f"{url}/api/healthz") == 200, 60, "the compose dashboard")
+            factory = httpx.get(f"{url}/api/factory", timeout=10).json()
+            assert factory["jobs"]["done"] == 1 and factory["queue_depth"] == 0
+            table = httpx.get(f"{url}/api/campaigns/compose/table2", timeout=10).json()
+            assert table["total"]["repetitions"] == 2
+        finally:
+            dashboard.terminate()
+            dashboard.wait(timeout=30)
     finally:
         worker.terminate()
         worker.wait(timeout=60)

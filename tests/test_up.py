@@ -31,7 +31,9 @@ def _enqueue(env, campaign: str) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
-def test_up_serves_queued_work_and_the_api_and_stops_everything_on_ctrl_c(tmp_path):
+def test_up_serves_queued_work_the_api_and_the_dashboard_and_stops_everything_on_ctrl_c(
+    tmp_path,
+):
     env = up_env(tmp_path)
     database = f"sqlite:///{tmp_path / 'var' / 'mentalsim.db'}"
     log = open(tmp_path / "up.log", "wb")  # noqa: SIM115
@@ -44,6 +46,9 @@ def test_up_serves_queued_work_and_the_api_and_stops_everything_on_ctrl_c(tmp_pa
         api = f"http://127.0.0.1:{env['MENTALSIM_API_PORT']}"
         wait_for(lambda: _get(f"{api}/healthz") == 200, 60, "the API to answer")
         assert _get(f"{api}/readyz") == 200
+        dashboard = f"http://127.0.0.1:{env['MENTALSIM_DASHBOARD_PORT']}"
+        wait_for(lambda: _get(f"{dashboard}/api/healthz") == 200, 60, "the dashboard to answer")
+        assert _get(f"{dashboard}/api/factory") == 200
     finally:
         up.send_signal(signal.SIGINT)
         up.wait(timeout=60)
@@ -52,6 +57,7 @@ def test_up_serves_queued_work_and_the_api_and_stops_everything_on_ctrl_c(tmp_pa
     assert not redis.ping()  # the embedded Redis was stopped too
     output = (tmp_path / "up.log").read_text()
     assert "mentalsim factory: database" in output and "stopping the factory" in output
+    assert f"dashboard http://127.0.0.1:{env['MENTALSIM_DASHBOARD_PORT']}" in output
     assert (tmp_path / "var" / "redis" / "appendonly.aof").exists() or any(
         (tmp_path / "var" / "redis").glob("appendonlydir*")
     )

@@ -43,6 +43,36 @@ def api_command() -> list[str]:
     return [sys.executable, "-m", "mentalsim_api"]
 
 
+def dashboard_command() -> list[str]:
+    """The command of the dashboard service process (what ``mentalsim dashboard`` runs)."""
+    return [sys.executable, "-m", "mentalsim_dashboard"]
+
+
+def dashboard_url() -> str:
+    """Where the dashboard answers (``MENTALSIM_DASHBOARD_HOST`` / ``_PORT``)."""
+    host = os.environ.get("MENTALSIM_DASHBOARD_HOST", "127.0.0.1")
+    port = os.environ.get("MENTALSIM_DASHBOARD_PORT", "8001")
+    return f"http://{'127.0.0.1' if host == '0.0.0.0' else host}:{port}"
+
+
+def open_browser(url: str) -> bool:
+    """Open ``url`` in a browser, only for a person at a terminal with a display: never in a
+    headless run (no TTY, or no DISPLAY / WAYLAND_DISPLAY on Linux) or a test."""
+    import webbrowser
+
+    if not sys.stdout.isatty():
+        return False
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        return False
+    try:
+        webbrowser.get()
+    except webbrowser.Error:
+        return False
+    return webbrowser.open(url)
+
+
 def _local(url: str) -> bool:
     return urlparse(url).hostname in ("127.0.0.1", "localhost")
 
@@ -58,11 +88,13 @@ class Factory:
         env: dict[str, str] | None = None,
         trainer: bool = True,
         api: bool = False,
+        dashboard: bool = False,
     ):
         self.settings = settings
         self.workers = workers
         self.trainer = trainer  # also run the trainer service (trained campaigns, Algorithm 4)
         self.api = api  # also serve the API
+        self.dashboard = dashboard  # also serve the dashboard
         self.env = dict(os.environ) if env is None else env  # of the service processes
         self.redis: RedisServer | None = None
         self.processes: list[subprocess.Popen] = []
@@ -93,6 +125,8 @@ class Factory:
             self._spawn("trainer", trainer_command())
         if self.api:
             self._spawn("api", api_command())
+        if self.dashboard:
+            self._spawn("dashboard", dashboard_command())
         return self
 
     def stop(self) -> None:
@@ -140,6 +174,8 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     host = os.environ.get("MENTALSIM_API_HOST", "127.0.0.1")
     port = os.environ.get("MENTALSIM_API_PORT", "8000")
     print(f"                   API      http://{host}:{port} (docs /docs, key in var/api-key)")
+    dashboard = dashboard_url()
+    print(f"                   dashboard {dashboard}  <- open this in a browser")
     print(
         f"                   {workers} worker process(es) and the trainer; Ctrl-C stops everything"
     )
@@ -150,9 +186,10 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
         stop["now"] = True
 
     previous = signal.signal(signal.SIGTERM, _stop)
-    with Factory(settings, workers=workers, api=True) as factory:
+    with Factory(settings, workers=workers, api=True, dashboard=True) as factory:
         if on_start is not None:
             on_start()
+        open_browser(dashboard)
         bar = tqdm(desc="jobs", unit="job", dynamic_ncols=True, disable=not sys.stderr.isatty())
         last_line = 0.0
         try:
@@ -174,7 +211,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
                 bar.set_postfix_str(line.split(" ", 2)[2])
                 if not factory.alive():
                     print(
-                        "\nmentalsim: the worker, trainer or API stopped; see var/logs",
+                        "\nmentalsim: the worker, trainer, API or dashboard stopped; see var/logs",
                         file=sys.stderr,
                     )
                     return 1

@@ -1,5 +1,5 @@
-"""Factory commands of ``mentalsim``: ``up``, ``api``, ``worker``, ``enqueue``, ``status`` and
-``migrate``."""
+"""Factory commands of ``mentalsim``: ``up``, ``api``, ``dashboard``, ``worker``, ``enqueue``,
+``status`` and ``migrate``."""
 
 from __future__ import annotations
 
@@ -54,6 +54,14 @@ def _cmd_api(args) -> int:
     from mentalsim.embedded import api_command
 
     command = api_command()
+    os.execv(command[0], command)  # becomes the uvicorn server
+    return 0  # pragma: no cover
+
+
+def _cmd_dashboard(args) -> int:
+    from mentalsim.embedded import dashboard_command
+
+    command = dashboard_command()
     os.execv(command[0], command)  # becomes the uvicorn server
     return 0  # pragma: no cover
 
@@ -203,6 +211,11 @@ def add_commands(commands, *, positive, scale) -> None:
 
     api = commands.add_parser("api", help="serve the API (MENTALSIM_API_HOST, _PORT, _WORKERS)")
     api.set_defaults(func=_cmd_api)
+
+    dashboard = commands.add_parser(
+        "dashboard", help="serve the read-only dashboard (MENTALSIM_DASHBOARD_HOST, _PORT)"
+    )
+    dashboard.set_defaults(func=_cmd_dashboard)
 
     worker = commands.add_parser("worker", help="run a worker that joins REDIS_URL's pool")
     worker.add_argument("--concurrency", type=positive, help="processes (default: cores)")

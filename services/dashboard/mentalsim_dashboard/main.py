@@ -1,0 +1,69 @@
+"""The dashboard application: the page in ``static/``, its JSON under ``/api``, read only.
+
+The page polls the JSON every ``MENTALSIM_DASHBOARD_REFRESH`` seconds (default 3); nothing
+here writes to the database but the schema migration every service runs at start.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from mentalsim.campaigns import CampaignError
+from mentalsim.settings import load_settings
+from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim_dashboard.deps import State
+from mentalsim_dashboard.routes import campaigns, factory
+
+STATIC = Path(__file__).parent / "static"
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with NaN and infinities as ``None``: JSON has no NaN."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+class FiniteJSONResponse(JSONResponse):
+    def render(self, content: Any) -> bytes:
+        return super().render(_finite(content))
+
+
+def create_app() -> FastAPI:
+    settings = load_settings()
+    migrate(settings.database_url)
+    app = FastAPI(
+        title="mentalsim dashboard",
+        summary="Learning curve, preference patterns, Table 2, factory and models, read only",
+        version="0.1.0",
+        default_response_class=FiniteJSONResponse,
+    )
+    app.state.mentalsim = State(
+        settings=settings,
+        sessions=make_sessions(make_engine(settings.database_url)),
+        refresh=float(os.environ.get("MENTALSIM_DASHBOARD_REFRESH", "3")),
+    )
+    app.include_router(campaigns.router)
+    app.include_router(factory.router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC / "index.html")
+
+    @app.exception_handler(CampaignError)
+    async def _unknown(request: Request, error: CampaignError):
+        return JSONResponse({"detail": str(error)}, status_code=404)
+
+    return app

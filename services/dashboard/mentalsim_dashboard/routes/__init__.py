@@ -1,0 +1,1 @@
+"""One router module per panel's data: campaigns (curve, preferences, Table 2), factory, models."""

@@ -1,0 +1,35 @@
+"""The factory (jobs, throughput, queue depth, workers, host CPU) and the model registry."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+from mentalsim.overview import factory_overview, registry
+from mentalsim_dashboard.deps import SessionDep, StateDep
+
+router = APIRouter(prefix="/api", tags=["factory"])
+
+
+@router.get("/factory")
+def get_factory(session: SessionDep, state: StateDep) -> dict[str, Any]:
+    """Jobs by state, jobs per hour (last 10 min), queue depth and each worker's state."""
+    return factory_overview(session, state.settings.redis_url)
+
+
+@router.get("/models")
+def get_models(session: SessionDep) -> list[dict[str, Any]]:
+    """The model registry, newest first: τ_w, champion / rejected / retired and why."""
+    return registry(session)
+
+
+@router.get("/config")
+def get_config(state: StateDep) -> dict[str, Any]:
+    """What the page needs to know about the server: how often to poll."""
+    return {"refresh_seconds": state.refresh}
+
+
+@router.get("/healthz", include_in_schema=False)
+def healthz() -> dict[str, str]:
+    return {"status": "alive"}

@@ -1,0 +1,410 @@
+"""The dashboard in a real browser: Debian's Chromium driven by Playwright, against a dashboard
+process fed by a real small trained campaign (real Redis, worker and trainer processes).
+
+The campaign: 6 logistics scenes of three objects in two batches of 3, two variants each, 5
+plans per variant, so the trainer evaluates two batches (two points of the learning curve).
+The page is opened before any work starts, so the live test sees the curve grow from nothing.
+Set ``MENTALSIM_SCREENSHOTS=docs`` to write the README's screenshots to ``docs/``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
+import pytest
+from sqlalchemy import func, select
+
+from factory_support import (
+    WorkerProcess,
+    factory_env,
+    free_port,
+    fresh_database,
+    redis_server,
+    wait_for,
+)
+from mentalsim.storage import (
+    Evaluation,
+    Job,
+    Model,
+    Sample,
+    Scene,
+    Variant,
+    Worker,
+    make_engine,
+    make_sessions,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "mentalsim.cli"]
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+LAPTOP = {"width": 1440, "height": 900}
+SCENES, BATCH, VARIANTS, REPETITIONS = 6, 3, 2, 5
+OBJECTS = 3  # dhl_box, barrel, detergent_bottle
+STATIC = ROOT / "services" / "dashboard" / "mentalsim_dashboard" / "static"
+
+
+def test_the_best_fit_line_is_the_least_squares_line_of_the_medians():
+    from mentalsim.overview import best_fit_line
+
+    line = best_fit_line([2, 4, 6, 8], [0.1, 0.3, 0.4, 0.6])
+    assert line["slope"] == pytest.approx(0.08) and line["intercept"] == pytest.approx(-0.05)
+    assert (line["x0"], line["x1"]) == (2, 8)
+    assert line["y1"] == pytest.approx(0.08 * 8 - 0.05)
+    skipped = best_fit_line([2, 4, 6], [0.2, None, 0.6])  # an evaluation without a median
+    assert skipped["slope"] == pytest.approx(0.1)
+    assert best_fit_line([2], [0.5]) is None
+    assert best_fit_line([2, 2], [0.5, 0.7]) is None  # one x: no line is defined
+    assert best_fit_line([], []) is None
+
+
+def test_the_vendored_files_match_their_recorded_checksums():
+    import hashlib
+    import re
+
+    record = (STATIC / "vendor" / "VENDORED.md").read_text()
+    files = re.findall(r"SHA-256 of `([^`]+)` `([0-9a-f]{64})`", record)
+    assert files  # the record names the files it vouches for
+    for name, digest in files:
+        assert hashlib.sha256((STATIC / "vendor" / name).read_bytes()).hexdigest() == digest
+    scripts = re.findall(r'src="([^"]+)"', (STATIC / "index.html").read_text())
+    assert scripts and all(s.startswith("/static/") for s in scripts)  # no CDN
+
+
+def test_up_opens_a_browser_only_at_a_terminal_with_a_display(monkeypatch):
+    import webbrowser
+
+    from mentalsim import embedded
+
+    opened = []
+    monkeypatch.setattr(webbrowser, "open", lambda url: opened.append(url) or True)
+    monkeypatch.setattr(webbrowser, "get", lambda: object())
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: False)
+    assert not embedded.open_browser("http://127.0.0.1:8001")  # a script or CI: no browser
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    monkeypatch.delenv("DISPLAY")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert not embedded.open_browser("http://127.0.0.1:8001")  # a terminal over ssh
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert embedded.open_browser("http://127.0.0.1:8001")
+    assert opened == ["http://127.0.0.1:8001"]
+
+
+def _browser_or_skip():
+    """Playwright and Chromium, or a skip with how to install them; in CI they must exist."""
+    missing = []
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        missing.append("the Python package playwright (pip install -e '.[test]')")
+        sync_playwright = None
+    if not Path(CHROMIUM).exists():
+        missing.append(f"{CHROMIUM} (apt-get install -y chromium; scripts/test does it as root)")
+    if missing:
+        message = "browser tests need " + " and ".join(missing)
+        if os.environ.get("CI", "").lower() in ("true", "1", "yes"):
+            pytest.fail(message)
+        pytest.skip(message)
+    return sync_playwright
+
+
+@pytest.fixture(scope="module")
+def browser():
+    sync_playwright = _browser_or_skip()
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+class Page:
+    """A browser page that records console errors and every requested URL."""
+
+    def __init__(self, browser, url: str):
+        self.context = browser.new_context(viewport=LAPTOP)
+        self.page = self.context.new_page()
+        self.errors: list[str] = []
+        self.requests: list[str] = []
+        self.page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
+        self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
+        self.page.on("request", lambda r: self.requests.append(r.url))
+        self.page.goto(url)
+
+    def polled(self, at_least: int = 1) -> None:
+        """Wait until the page has finished ``at_least`` polls of the server."""
+        self.page.wait_for_function(
+            f"window.mentalsimDashboard && window.mentalsimDashboard.polls >= {at_least}",
+            timeout=20_000,
+        )
+
+    def number(self, script: str) -> int:
+        return int(self.page.evaluate(script))
+
+    def assert_clean(self) -> None:
+        """No console error, and no request went anywhere but this machine."""
+        assert self.errors == []
+        hosts = {urlsplit(u).hostname for u in self.requests}
+        assert hosts <= {"127.0.0.1", "localhost"}, hosts
+        assert self.requests  # the recording works: the page itself was requested
+
+    def close(self) -> None:
+        self.context.close()
+
+
+def _points_drawn(page: Page, dataset: int) -> int:
+    """Elements Chart.js drew for a dataset of the learning curve (2 = the medians)."""
+    return page.number(
+        f"window.mentalsimDashboard.charts.curve.getDatasetMeta({dataset}).data.length"
+    )
+
+
+class Dashboard:
+    """A ``mentalsim dashboard`` process on a free port, reading ``database_url``."""
+
+    def __init__(self, env: dict[str, str], log: Path):
+        self.port = free_port()
+        self.env = dict(env, MENTALSIM_DASHBOARD_PORT=str(self.port))
+        self.env["MENTALSIM_DASHBOARD_REFRESH"] = "0.5"
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = open(log, "ab")  # noqa: SIM115 - closed in stop()
+        self.process = subprocess.Popen(
+            [*CLI, "dashboard"], env=self.env, stdout=self.log, stderr=subprocess.STDOUT
+        )
+        wait_for(self._alive, 60, "the dashboard to answer")
+
+    def _alive(self) -> bool:
+        assert self.process.poll() is None, "the dashboard process exited"
+        try:
+            return httpx.get(f"{self.url}/api/healthz", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def stop(self) -> None:
+        self.process.terminate()
+        self.process.wait(timeout=30)
+        self.log.close()
+
+
+class Campaign:
+    """A small trained campaign with a dashboard; :meth:`start_work` starts planning it."""
+
+    def __init__(self, stack: ExitStack, tmp: Path):
+        self.tmp = tmp
+        self.stack = stack
+        server = stack.enter_context(redis_server(tmp / "redis"))
+        self.database = stack.enter_context(fresh_database("sqlite", tmp))
+        self.env = factory_env(self.database, server.url, tmp / "var")
+        create = subprocess.run(
+            [*CLI, "campaign", "create", "small", "--scenario", "logistics",
+             "--types", "dhl_box,barrel,detergent_bottle", "--initial", str(BATCH),
+             "--batch", str(BATCH), "--max-scenes", str(SCENES), "--variants", str(VARIANTS),
+             "--repetitions", str(REPETITIONS)],
+            env=self.env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert create.returncode == 0, create.stderr[-2000:]
+        self.dashboard = Dashboard(self.env, tmp / "dashboard.log")
+        stack.callback(self.dashboard.stop)
+        self.engine = make_engine(self.database)
+        stack.callback(self.engine.dispose)
+        self.sessions = make_sessions(self.engine)
+        self.started = False
+
+    def start_work(self) -> None:
+        if self.started:
+            return
+        self.started = True
+        worker = WorkerProcess(self.env, self.tmp / "worker.log", concurrency=2)
+        self.stack.callback(worker.stop)
+        log = self.stack.enter_context(open(self.tmp / "trainer.log", "ab"))  # noqa: SIM115
+        trainer = subprocess.Popen(
+            [*CLI, "trainer"], env=self.env, stdout=log, stderr=subprocess.STDOUT
+        )
+
+        def stop_trainer():
+            trainer.terminate()
+            trainer.wait(timeout=30)
+
+        self.stack.callback(stop_trainer)
+
+    def count(self, model, *where) -> int:
+        with self.sessions() as session:
+            return session.scalar(select(func.count()).select_from(model).where(*where))
+
+    def evaluations(self) -> int:
+        return self.count(Evaluation)
+
+    def finished(self) -> None:
+        self.start_work()
+        batches = SCENES // BATCH
+        wait_for(lambda: self.evaluations() == batches, 240, "both batches to be evaluated")
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    with ExitStack() as stack:
+        yield Campaign(stack, tmp_path_factory.mktemp("dashboard"))
+
+
+@pytest.fixture
+def finished(campaign):
+    campaign.finished()
+    return campaign
+
+
+@pytest.fixture
+def open_page(browser):
+    pages = []
+
+    def _open(url: str) -> Page:
+        pages.append(Page(browser, url))
+        return pages[-1]
+
+    yield _open
+    for page in pages:
+        page.close()
+
+
+def test_the_live_curve_gains_a_point_when_each_batch_is_evaluated(campaign, open_page):
+    assert campaign.evaluations() == 0
+    page = open_page(campaign.dashboard.url)
+    page.polled()
+    assert _points_drawn(page, 2) == 0
+    assert "No batch evaluated yet" in page.page.inner_text("#curve-empty")
+    campaign.start_work()
+    for points in (1, 2):  # the page stays open: each point arrives by polling
+        page.page.wait_for_function(
+            f"document.getElementById('curve-chart').dataset.points === '{points}'",
+            timeout=240_000,
+        )
+        assert campaign.evaluations() >= points
+        assert _points_drawn(page, 2) == points
+    assert not page.page.is_visible("#curve-empty")
+    page.assert_clean()
+
+
+def test_the_charts_draw_the_campaign_data(finished, open_page):
+    with finished.sessions() as session:
+        evaluations = session.scalars(select(Evaluation).order_by(Evaluation.batch)).all()
+        models = session.scalars(select(Model)).all()
+    page = open_page(finished.dashboard.url)
+    page.polled(2)
+    page.page.wait_for_selector("#heatmap-svg")
+    # learning curve: one median per evaluation, a marker each, the least-squares line
+    assert _points_drawn(page, 2) == len(evaluations) == SCENES // BATCH
+    promoted = sum(e.promoted for e in evaluations)
+    assert (_points_drawn(page, 3), _points_drawn(page, 4)) == (
+        promoted,
+        len(evaluations) - promoted,
+    )
+    assert _points_drawn(page, 5) == 2
+    fit = httpx.get(f"{finished.dashboard.url}/api/campaigns/small/curve", timeout=10).json()["fit"]
+    (x0, y0), (x1, y1) = [(e.training_scenes, e.median) for e in evaluations]
+    assert fit["slope"] == pytest.approx((y1 - y0) / (x1 - x0), abs=1e-9)  # two points: exact
+    # preference patterns: an n x n heat map, the histogram, both views numbered 1..n
+    assert page.number("document.querySelectorAll('#heatmap-svg rect.cell').length") == OBJECTS**2
+    bars = page.number("document.getElementById('histogram-chart').dataset.bars")
+    assert 1 <= bars <= VARIANTS * REPETITIONS  # at most one distinct sequence per plan
+    assert page.number("document.querySelectorAll('#histogram-table tr').length") == 1 + bars
+    for view in ("top", "front"):
+        assert page.number(f"document.querySelectorAll('svg.scene-{view} polygon').length") == 3
+        numbers = page.page.eval_on_selector_all(
+            f"svg.scene-{view} g.order text", "nodes => nodes.map(n => n.textContent)"
+        )
+        assert sorted(numbers) == ["1", "2", "3"]
+    first = page.page.eval_on_selector_all(
+        "#histogram-table tr td:nth-child(2)", "cells => cells.map(c => c.textContent)"
+    )[0]
+    legend = page.page.eval_on_selector_all(
+        "#order-legend li", "items => items.map(i => i.textContent.split(' ')[0])"
+    )
+    assert " → ".join(legend) == first  # the numbers follow the most frequent sequence
+    # Table 2: a column per planned scene, the total and the paper's total
+    assert page.number("document.querySelectorAll('#table2-table th').length") == 1 + SCENES + 2
+    # factory and models: what the database holds
+    done = finished.count(Job, Job.status == "done")
+    assert page.page.inner_text("#jobs-done") == str(done) == str(SCENES * VARIANTS)
+    workers = finished.count(Worker)
+    assert page.number("document.querySelectorAll('#workers-table tr').length") == 1 + workers
+    rows = page.page.eval_on_selector_all(
+        "#models-table td.status", "cells => cells.map(c => c.textContent)"
+    )
+    assert sorted(rows) == sorted(m.status for m in models)
+    _screenshots(page)
+    page.assert_clean()
+
+
+def test_choosing_another_scene_redraws_its_preference_pattern(finished, open_page):
+    page = open_page(finished.dashboard.url)
+    page.page.wait_for_selector("#heatmap-svg")
+    first = page.page.get_attribute("#heatmap-svg", "data-scene")
+    other = next(str(i) for i in range(SCENES) if str(i) != first)
+    page.page.select_option("#scene", other)
+    page.page.wait_for_selector(f"#heatmap-svg[data-scene='{other}']")
+    with finished.sessions() as session:
+        sequences = session.scalars(
+            select(Sample.sequence)
+            .join(Variant, Variant.id == Sample.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(Scene.index == int(other))
+        ).all()
+    complete = [s for s in sequences if s is not None and len(s) == OBJECTS]
+    counts = page.page.eval_on_selector_all(
+        "#histogram-table tr td:nth-child(3)", "cells => cells.map(c => Number(c.textContent))"
+    )
+    assert sum(counts) == len(complete) >= 1  # the histogram counts this scene's plans
+    page.assert_clean()
+
+
+def test_an_unknown_campaign_or_scene_gives_a_404_message(finished, open_page):
+    url = finished.dashboard.url
+    for path, detail in (
+        ("/api/campaigns/nope/curve", "no campaign 'nope'"),
+        ("/api/campaigns/nope/table2", "no campaign 'nope'"),
+        ("/api/campaigns/small/scenes/99/patterns", "campaign 'small' has no scene 99"),
+    ):
+        response = httpx.get(url + path, timeout=10)
+        assert (response.status_code, response.json()) == (404, {"detail": detail})
+    page = open_page(f"{url}/?campaign=nope")
+    page.page.wait_for_selector("#curve-empty.error")
+    assert page.page.inner_text("#curve-empty") == "no campaign 'nope'"
+    assert all("404" in e for e in page.errors)  # the browser logs the failed requests only
+    page.errors.clear()
+    page.assert_clean()
+
+
+def test_an_empty_database_renders_with_no_campaign_and_no_model(tmp_path, browser, open_page):
+    with fresh_database("sqlite", tmp_path) as url:
+        env = factory_env(url, f"redis://127.0.0.1:{free_port()}/0", tmp_path / "var")
+        dashboard = Dashboard(env, tmp_path / "dashboard.log")
+        try:
+            page = open_page(dashboard.url)
+            page.polled()
+            assert "No campaign yet" in page.page.inner_text("#curve-empty")
+            assert "No model yet" in page.page.inner_text("#models")
+            assert "No worker has reported yet" in page.page.inner_text("#factory")
+            assert page.page.inner_text("#queue-depth") == "broker down"
+            assert page.page.inner_text("#jobs-done") == "0"
+            page.assert_clean()
+        finally:
+            dashboard.stop()
+
+
+def _screenshots(page: Page) -> None:
+    """The whole page and the preference panel; into ``docs/`` with MENTALSIM_SCREENSHOTS."""
+    target = os.environ.get("MENTALSIM_SCREENSHOTS")
+    whole = page.page.screenshot(full_page=True)
+    panel = page.page.locator("#preferences-panel").screenshot()
+    assert whole[:8] == panel[:8] == b"\x89PNG\r\n\x1a\n"
+    if target:
+        folder = ROOT / target
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "dashboard.png").write_bytes(whole)
+        (folder / "dashboard-preferences.png").write_bytes(panel)
