@@ -63,7 +63,7 @@ services:
       migrate:
         condition: service_completed_successfully
     healthcheck:
-      test: ["CMD", "mentalsim", "status"]
+      test: ["CMD", "mentalsim", "status", "--check-worker"]  # this container's worker reports
       interval: 30s
       timeout: 10s
       retries: 3

@@ -303,3 +303,26 @@ def test_a_queued_job_whose_message_was_lost_is_sent_again_once_the_queue_is_emp
         assert dispatch(sessions, send, queue_empty=True, resend_after=60) == 1
         assert sent == [unsent, lost]  # the queue is empty: the old message is gone
         engine.dispose()
+
+
+def test_the_worker_healthcheck_fails_once_the_worker_on_this_host_stops_reporting(
+    broker, tmp_path
+):
+    with fresh_database("sqlite", tmp_path) as database:
+        env = factory_env(database, broker.url, tmp_path, MENTALSIM_STALE_AFTER="3")
+        check = [sys.executable, "-m", "mentalsim.cli", "status", "--check-worker"]
+
+        def healthcheck():
+            return subprocess.run(check, env=env, capture_output=True, text=True)
+
+        before = healthcheck()
+        assert before.returncode == 1 and "no worker on" in before.stderr
+        worker = WorkerProcess(env, tmp_path / "worker.log")
+        try:
+            wait_for(lambda: healthcheck().returncode == 0, 60, "the worker's first heartbeat")
+        finally:
+            worker.kill()  # SIGKILL: it cannot say goodbye, its heartbeat just stops
+        time.sleep(3.5)
+        after = healthcheck()
+        assert after.returncode == 1
+        assert "no heartbeat from a worker on" in after.stderr

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
 
 from mentalsim.errors import MentalsimError
@@ -187,6 +188,8 @@ def _cmd_status(args) -> int:
     migrate(settings.database_url)
     with make_sessions(make_engine(settings.database_url))() as session:
         summary = status_summary(session)
+    if args.check_worker:
+        return _check_worker(summary["workers"], settings.stale_after)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -198,6 +201,22 @@ def _cmd_status(args) -> int:
         cpu = "" if w["other_cpu"] is None else f", other CPU {w['other_cpu']:.0f}%"
         print(f"worker {w['name']}: {w['state']} ({w['heartbeat_age']:.0f} s ago{cpu})")
     return 0
+
+
+def _check_worker(workers: list[dict], stale_after: float) -> int:
+    """The healthcheck of a worker container: a worker of this host reports in time."""
+    host = socket.gethostname()
+    mine = [w for w in workers if w["name"].endswith(f"@{host}") and w["state"] != "stopped"]
+    alive = [w for w in mine if w["heartbeat_age"] < stale_after]
+    if alive:
+        print(f"worker {alive[0]['name']}: {alive[0]['state']}")
+        return 0
+    if mine:
+        age = min(w["heartbeat_age"] for w in mine)
+        print(f"mentalsim: no heartbeat from a worker on {host} for {age:.0f} s", file=sys.stderr)
+    else:
+        print(f"mentalsim: no worker on {host} has reported", file=sys.stderr)
+    return 1
 
 
 def add_commands(commands, *, positive, scale) -> None:
@@ -235,6 +254,11 @@ def add_commands(commands, *, positive, scale) -> None:
 
     status = commands.add_parser("status", help="jobs by state, throughput, workers")
     status.add_argument("--json", action="store_true")
+    status.add_argument(
+        "--check-worker",
+        action="store_true",
+        help="exit 1 unless a worker on this host reported within MENTALSIM_STALE_AFTER",
+    )
     status.set_defaults(func=_cmd_status)
 
     migrate = commands.add_parser("migrate", help="bring the database to the newest schema")
