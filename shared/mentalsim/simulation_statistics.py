@@ -57,10 +57,11 @@ def table2(plans: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     count = 0
     for p in plans:
         count += 1
-        if p["node_costs"]:
-            first.append(float(np.mean(p["node_costs"])))
-        if p["second_node_costs"]:
-            second.append(float(np.mean(p["second_node_costs"])))
+        costs, second_costs = p["node_costs"], p["second_node_costs"]
+        if costs:
+            first.append(sum(costs) / len(costs))
+        if second_costs:
+            second.append(sum(second_costs) / len(second_costs))
         total = p["total_nodes"]
         if not total:
             continue
@@ -77,14 +78,7 @@ def table2(plans: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _sample_fields(sample: Sample) -> dict[str, Any]:
-    return {
-        "node_costs": sample.node_costs,
-        "second_node_costs": sample.second_node_costs,
-        "pruned": sample.pruned,
-        "total_nodes": sample.total_nodes,
-        "significant_nodes": sample.significant_nodes,
-    }
+_FIELDS = ("node_costs", "second_node_costs", "pruned", "total_nodes", "significant_nodes")
 
 
 def campaign_table2(session: Session, campaign_name: str) -> dict[str, Any]:
@@ -94,15 +88,15 @@ def campaign_table2(session: Session, campaign_name: str) -> dict[str, Any]:
     """
     campaign = find_campaign(session, campaign_name)
     rows = session.execute(
-        select(Scene.index, Sample)
+        select(Scene.index, *(getattr(Sample, name) for name in _FIELDS))
         .join(Variant, Variant.scene_id == Scene.id)
         .join(Sample, Sample.variant_id == Variant.id)
         .where(Scene.campaign_id == campaign.id)
         .order_by(Scene.index, Sample.id)
-    ).all()
+    )
     by_scene: dict[int, list[dict[str, Any]]] = {}
-    for index, sample in rows:
-        by_scene.setdefault(index, []).append(_sample_fields(sample))
+    for index, *values in rows:
+        by_scene.setdefault(index, []).append(dict(zip(_FIELDS, values, strict=True)))
     everything = [p for plans in by_scene.values() for p in plans]
     return {
         "campaign": campaign.name,
