@@ -203,6 +203,48 @@ def _cmd_bench_planner(args) -> int:
     return _print_report(report, args.json)
 
 
+def _cmd_reproduce(args) -> int:
+    from mentalsim.report import write_report
+    from mentalsim.reproduction import FULL, QUICK, SCENARIOS, Config, live_factory, run
+
+    out = Path(args.out)
+    if args.report_only:  # draw again from DIR/results.json (e.g. after writing discussion.md)
+        try:
+            results = json.loads((out / "results.json").read_text())
+        except (OSError, ValueError) as error:
+            raise MentalsimError(f"cannot read {out / 'results.json'}: {error}") from None
+        print(f"wrote {write_report(results, out)}")
+        return 0
+    sizes = dict(QUICK if args.quick else FULL)
+    for name in sizes:
+        if getattr(args, name) is not None:
+            sizes[name] = getattr(args, name)
+    config = Config(
+        scenarios=(args.scenario,) if args.scenario else SCENARIOS,
+        batch=args.batch,
+        seed=args.seed,
+        processes=args.processes or 0,
+        quick=args.quick,
+        **sizes,
+    )
+    config.check()
+    database_url, send = None, None
+    if os.environ.get("DATABASE_URL"):
+        from mentalsim.settings import load_settings
+
+        settings = load_settings()
+        if live_factory(settings.database_url):
+            from functools import partial
+
+            from mentalsim.queue import producer, send_jobs
+
+            database_url, send = settings.database_url, partial(send_jobs, producer(settings))
+    results = run(config, out, database_url=database_url, send=send, progress=sys.stderr.isatty())
+    report = write_report(results, out)
+    print(f"wrote {report}, {out / 'results.json'} and the figures")
+    return 0
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mentalsim",
@@ -245,6 +287,25 @@ def _build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--out", help="calibration file (default: the cache under var/visibility)")
     c.set_defaults(func=_cmd_calibrate_visibility)
+
+    r = commands.add_parser(
+        "reproduce", help="the paper's experiments: Table 2, Figs. 11-14, damage vs baselines"
+    )
+    r.add_argument("--scenario", choices=("logistics", "supermarket"), help="(default: both)")
+    r.add_argument("--scenes", type=_positive, help="base scenes per scenario (80; quick 20)")
+    r.add_argument("--variants", type=_positive, help="variants per scene (5; quick 3)")
+    r.add_argument("--repetitions", type=_positive, help="plans per variant (100; quick 20)")
+    r.add_argument("--splits", type=_positive, help="Fig. 13: random 2:1 splits (100; quick 20)")
+    r.add_argument("--executions", type=_positive, help="damage runs per scene (5; quick 3)")
+    r.add_argument("--batch", type=_positive, default=1, help="scenes per retrain (1)")
+    r.add_argument("--quick", action="store_true", help="reduced sizes: about 15 min on 2 cores")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--processes", type=_positive, help="local processes (default: cores)")
+    r.add_argument("--out", required=True, help="output directory (report.md, results.json)")
+    r.add_argument(
+        "--report-only", action="store_true", help="only redraw the report from DIR/results.json"
+    )
+    r.set_defaults(func=_cmd_reproduce)
 
     from mentalsim import factory_cli
 

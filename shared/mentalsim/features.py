@@ -18,6 +18,7 @@ See ``docs/features.md``.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -159,7 +160,7 @@ def physics_features(physics: Physics, visibility: VisibilityCalibration) -> Sce
         rotation = Rotation.from_quat(o.orientation)
         values += [
             position,
-            rotation.as_euler("xyz"),  # roll, pitch, yaw as pybullet's getEulerFromQuaternion
+            _euler(rotation),
             bottom - position,
             back - position,
             gripper - position,
@@ -184,6 +185,15 @@ def physics_features(physics: Physics, visibility: VisibilityCalibration) -> Sce
         np.concatenate([np.asarray(v, float) for v in values]),
         dict(zip(slot_names(len(objects)), ids, strict=True)),
     )
+
+
+def _euler(rotation: Rotation) -> np.ndarray:
+    """Roll, pitch, yaw as pybullet's getEulerFromQuaternion. A cylinder lying on its side is at
+    gimbal lock (pitch ±π/2): scipy then sets yaw to 0, a defined value, and its warning is noise.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        return rotation.as_euler("xyz")
 
 
 def _aabb_size(shape: Shape, rotation: np.ndarray) -> np.ndarray:

@@ -81,25 +81,31 @@ def table2(plans: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
 _FIELDS = ("node_costs", "second_node_costs", "pruned", "total_nodes", "significant_nodes")
 
 
+def stored_plans(session: Session, campaign_id: int) -> dict[int, list[dict[str, Any]]]:
+    """A campaign's stored repetitions per base scene index, in (scene, variant, repetition)
+    order, with the fields :func:`table2` reads."""
+    rows = session.execute(
+        select(Scene.index, *(getattr(Sample, name) for name in _FIELDS))
+        .join(Variant, Variant.scene_id == Scene.id)
+        .join(Sample, Sample.variant_id == Variant.id)
+        .where(Scene.campaign_id == campaign_id)
+        .order_by(Scene.index, Variant.variant, Sample.repetition)
+    )
+    by_scene: dict[int, list[dict[str, Any]]] = {}
+    for index, *values in rows:
+        by_scene.setdefault(index, []).append(dict(zip(_FIELDS, values, strict=True)))
+    return by_scene
+
+
 def campaign_table2(session: Session, campaign_name: str) -> dict[str, Any]:
     """Table 2 of a campaign from its stored samples: one column per scene and the total.
 
     Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign.
     """
-    campaign = find_campaign(session, campaign_name)
-    rows = session.execute(
-        select(Scene.index, *(getattr(Sample, name) for name in _FIELDS))
-        .join(Variant, Variant.scene_id == Scene.id)
-        .join(Sample, Sample.variant_id == Variant.id)
-        .where(Scene.campaign_id == campaign.id)
-        .order_by(Scene.index, Sample.id)
-    )
-    by_scene: dict[int, list[dict[str, Any]]] = {}
-    for index, *values in rows:
-        by_scene.setdefault(index, []).append(dict(zip(_FIELDS, values, strict=True)))
+    by_scene = stored_plans(session, find_campaign(session, campaign_name).id)
     everything = [p for plans in by_scene.values() for p in plans]
     return {
-        "campaign": campaign.name,
+        "campaign": campaign_name,
         "scenes": [{"scene": index, **table2(plans)} for index, plans in by_scene.items()],
         "total": table2(everything),
     }
