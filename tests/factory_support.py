@@ -169,3 +169,14 @@ def job_states(database_url: str) -> dict[int, tuple[str, int, str | None]]:
 def all_finished(database_url: str) -> bool:
     states = job_states(database_url)
     return bool(states) and all(s in ("done", "failed") for s, _, _ in states.values())
+
+
+def plan_here(sessions, spec, groups) -> None:
+    """Store a campaign's base scenes (each a list of variants) and plan every job in this
+    process, as a worker would (``factory.execute_job``)."""
+    from mentalsim.factory import enqueue_scenes, execute_job, get_or_create_campaign
+
+    with sessions.begin() as session:
+        jobs = enqueue_scenes(session, get_or_create_campaign(session, spec), groups)
+    for job in jobs:
+        execute_job(sessions, job, worker="test", max_attempts=1, heartbeat=60, stale_after=60)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from factory_support import fresh_database
+from factory_support import fresh_database, plan_here
 from mentalsim.campaigns import CampaignError
-from mentalsim.factory import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.factory import CampaignSpec
 from mentalsim.preference_patterns import campaign_patterns, preference_pattern, scene_views
 from mentalsim.storage import make_engine, make_sessions
 
@@ -57,11 +57,7 @@ def test_campaign_patterns_pool_the_repetitions_of_every_variant(tmp_path, stack
         engine = make_engine(url)
         sessions = make_sessions(engine)
         spec = CampaignSpec("prefs", "logistics", stacked_boxes.ids, variants=2, repetitions=3)
-        with sessions.begin() as session:
-            campaign = get_or_create_campaign(session, spec)
-            jobs = enqueue_scenes(session, campaign, [[stacked_boxes, stacked_boxes]])
-        for job in jobs:
-            execute_job(sessions, job, worker="test", max_attempts=1, heartbeat=60, stale_after=60)
+        plan_here(sessions, spec, [[stacked_boxes, stacked_boxes]])
         with sessions() as session:
             pattern = campaign_patterns(session, "prefs", 0)
             with pytest.raises(CampaignError, match="has no scene 5"):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from factory_support import fresh_database
+from factory_support import fresh_database, plan_here
 from mentalsim.campaigns import CampaignError
-from mentalsim.factory import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.factory import CampaignSpec
 from mentalsim.planner import PRUNE_CATEGORIES, plan
 from mentalsim.simulation_statistics import PAPER_TABLE2, campaign_table2, table2
 from mentalsim.storage import make_engine, make_sessions
@@ -53,11 +53,7 @@ def test_campaign_table2_has_a_column_per_scene_from_its_stored_samples(tmp_path
         engine = make_engine(url)
         sessions = make_sessions(engine)
         spec = CampaignSpec("stats", "logistics", stacked_boxes.ids, variants=1, repetitions=2)
-        with sessions.begin() as session:
-            campaign = get_or_create_campaign(session, spec)
-            jobs = enqueue_scenes(session, campaign, [[stacked_boxes], [stacked_boxes]])
-        for job in jobs:
-            execute_job(sessions, job, worker="test", max_attempts=1, heartbeat=60, stale_after=60)
+        plan_here(sessions, spec, [[stacked_boxes], [stacked_boxes]])
         with sessions() as session:
             stats = campaign_table2(session, "stats")
             with pytest.raises(CampaignError, match="no campaign 'other'"):
