@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import make_scene
+from mentalsim.cost import LOST_COST
 from mentalsim.generation import generate_scenes
 from mentalsim.noise import Noise
 from mentalsim.planner import plan, tree_size
@@ -119,8 +120,9 @@ def test_nominal_plan_does_not_depend_on_the_rng(stacked_boxes):
 
 
 def test_scene_without_a_strictly_feasible_order_still_gets_a_full_sequence():
-    # a cornflakes box leaning on a can, a tomato-sauce box in front of the salt box: every order
-    # pushes the object to grasp away or drops something, so the relaxed search decides
+    # a cornflakes box leaning on a can, a tomato-sauce box in front of the salt box: under this
+    # draw of noise every order pushes an object to grasp away twice or drops something, so the
+    # relaxed search decides
     scene = parse_scene(
         {
             "scenario": "supermarket",
@@ -152,20 +154,31 @@ def test_scene_without_a_strictly_feasible_order_still_gets_a_full_sequence():
             ],
         }
     )
-    result = plan(scene)
+    result = plan(scene, rng=np.random.default_rng(11), noise=Noise())
     assert result.relaxed
     assert sorted(result.sequence) == sorted(scene.ids)
+    assert result.lost and result.sequence[-len(result.lost) :] == result.lost  # listed last
+    assert result.damage == pytest.approx(result.cost + LOST_COST * len(result.lost))
     assert result.pruned["active_moved"] > 0
 
 
 def test_planner_benchmark_reports_the_figures_the_issue_names():
-    from mentalsim.planner_benchmark import run_benchmark
+    from mentalsim import planner_benchmark
 
-    report = run_benchmark(scenes_per_scenario=1, progress=False)
+    speed = planner_benchmark.speed(scenes_per_scenario=1)
     for key in ("seconds_per_plan", "pruned_fraction", "speedup_2_processes", "physics_fraction"):
-        assert report[key] > 0
-    assert report["scenes"] == 2
-    assert report["optimum_unchanged"] == 1.0
+        assert speed[key] > 0
+    assert speed["scenes"] == 2 and speed["optimum_unchanged"] == 1.0
+    oracle = planner_benchmark.oracle(scenes_per_scenario=1)
+    assert oracle["scenes"] == 2 and oracle["within_target"] == 2  # within 5 % + 0.05
+    noise = planner_benchmark.noise(scenes_per_scenario=1, test_draws=2, selection_draws=2)
+    for name in ("logistics", "supermarket"):
+        figures = noise[name]
+        assert figures["robust_cost"] >= 3.0 and figures["nearest_first_cost"] >= 3.0
+        assert figures["robust_seconds_max"] <= 1.5 * planner_benchmark.DEFAULT_BUDGET
+    table2 = planner_benchmark.table2(scenes_per_scenario=1, variants=1, repetitions=1)
+    assert 0 <= table2["logistics"]["active_moved_share"] <= 1
+    assert table2["supermarket"]["plans"] == 1
 
 
 def test_a_reused_physics_client_plans_exactly_like_a_new_one(stacked_boxes):

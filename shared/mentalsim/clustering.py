@@ -88,4 +88,5 @@ def plan_scene(scene: Scene, **options) -> PlanResult:
         relaxed=any(p.relaxed for p in parts),
         lost=[i for p in parts for i in p.lost],
         complete=all(p.complete for p in parts),
+        regrasps=sum(p.regrasps for p in parts),
     )

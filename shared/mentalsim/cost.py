@@ -24,6 +24,12 @@ from mentalsim.errors import SceneError
 DEFAULT_WEIGHTS = (1, 1, 2, 1, 1, 1)
 """Eq. 3.3: weights of (x, y, z, roll, pitch, yaw); w_z = 2 punishes vertical motion."""
 
+NODE_COST_CAP = 20.0
+"""A node's V_w saturates here: one fall must not outweigh a hundred other nodes (Section 3.1)."""
+
+LOST_COST = 20.0
+"""Damage charged once per object that leaves the workspace, on top of its node's cost."""
+
 REST_TRANSLATION = 5e-4  # metres: an object whose origin stays this close to p_0 ...
 REST_ROTATION = 0.005  # radians: ... and turns at most this far from p_0 has not moved
 SUBSAMPLE_STEP = 0.1  # fraction of the object's bounding-box diagonal (see _kept_poses)
@@ -177,6 +183,15 @@ def node_cost(
         key: swept_convex_volume(points, poses, weights) for key, (points, poses) in passive.items()
     }
     return NodeCost(cost=max(per_object.values(), default=0.0), per_object=per_object)
+
+
+def sequence_damage(node_costs: Sequence[float], lost: int) -> float:
+    """Damage of a carried-out sequence: its node costs plus ``LOST_COST`` per lost object.
+
+    This is what the planner minimises and what the robust planner and the benchmarks compare;
+    ``sum(node_costs)`` alone is the sequence cost of Section 3.1.
+    """
+    return float(sum(node_costs)) + LOST_COST * lost
 
 
 def _checked(points, poses, weights):

@@ -1,13 +1,13 @@
 """Damage of a removal order carried out in simulation, and simple orders to compare with.
 
-:func:`execute` plays one given order in physics, with fresh injected noise, as a robot would
-carry it out: no search, each node costs what Eq. 3.1 charges for the removal
-(:func:`mentalsim.cost.node_cost`), and a sequence costs the sum of its nodes (Section 3.1),
-as in the planner. What the planner prunes has to be lived with here: an active object pushed
-away during the approach is grasped again once from where it lies, an object without a
-plannable grasp is tried again after the others, and an object that falls out of the workspace
-is lost (it costs what its fall swept). :data:`BASELINES` are the orders a user might pick
-without mental simulation.
+:func:`execute` plays one given order in physics under one draw of the noise a real robot
+meets, as the robot would carry it out: no search, and every removal exactly as the planner
+simulates it (:mod:`mentalsim.removal`: the same grasp choice, the same one re-grasp, the same
+saturated node cost), so an order the planner costs at c under a draw costs c here under the
+same draw. What the planner prunes has to be lived with here: an object that is still pushed
+away after its re-grasp, or has no plannable grasp, is tried again after the others, and an
+object that falls out of the workspace is lost. :data:`BASELINES` are the orders a user might
+pick without mental simulation.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mentalsim.cost import DEFAULT_WEIGHTS, node_cost
-from mentalsim.noise import Noise
-from mentalsim.planner import perturbed, remove_object
+from mentalsim.cost import DEFAULT_WEIGHTS, sequence_damage
+from mentalsim.noise import Noise, NoiseDraw
+from mentalsim.removal import removal_cost, remove_object, start_scene
 from mentalsim.scene import Scene
 from mentalsim.simulation import Physics
 
@@ -29,58 +29,149 @@ class Execution:
     """One removal order carried out in simulation."""
 
     sequence: list[str]  # the order as carried out (objects tried again come later)
-    cost: float  # summed node costs
+    cost: float  # summed node costs (Section 3.1), lost objects not included
     node_costs: list[float] = field(default_factory=list)
     lost: list[str] = field(default_factory=list)  # fell out of the workspace
     failures: list[str] = field(default_factory=list)  # could not be removed at all
+    final_poses: dict[str, list[float]] = field(default_factory=dict)  # objects not in ``active``
+
+    @property
+    def damage(self) -> float:
+        """The node costs plus ``LOST_COST`` per lost object (:func:`cost.sequence_damage`)."""
+        return sequence_damage(self.node_costs, len(self.lost))
+
+
+def _draw_of(rng, noise, draw) -> NoiseDraw:
+    if draw is not None:
+        return draw
+    if rng is None:
+        raise ValueError("carrying out an order needs an rng or a draw")
+    return NoiseDraw.from_rng(rng, Noise() if noise is None else noise)
 
 
 def execute(
     scene: Scene,
     sequence: list[str],
     *,
-    rng: np.random.Generator,
+    rng: np.random.Generator | None = None,
     noise: Noise | None = None,
     weights=DEFAULT_WEIGHTS,
+    draw: NoiseDraw | None = None,
+    active: list[str] | None = None,
 ) -> Execution:
-    """Carry out ``sequence`` (every object of ``scene`` once) with noise drawn from ``rng``."""
-    if sorted(sequence) != sorted(scene.ids):
-        raise ValueError(f"sequence {sequence} is not an order of the scene's objects")
-    noise = Noise() if noise is None else noise
-    done = Execution(sequence=[], cost=0.0)
+    """Carry out ``sequence`` (every object of ``scene``, or of ``active``, once) under one draw.
+
+    The draw is ``NoiseDraw.from_rng(rng, noise)`` (``noise`` defaults to ``Noise()``), as in
+    :func:`mentalsim.planner.plan`, or ``draw`` itself. Objects not in ``active`` stay in the
+    scene as passive objects throughout (a cluster, Section 6.1.3).
+
+    Raises
+    ------
+    ValueError
+        If ``sequence`` is not an order of the scene's objects.
+    SceneError
+        If the drawn world does not settle inside the workspace.
+    """
+    draw = _draw_of(rng, noise, draw)
+    return execute_many(scene, [sequence], draw=draw, weights=weights, active=active)[0]
+
+
+def execute_many(
+    scene: Scene,
+    sequences: list[list[str]],
+    *,
+    draw: NoiseDraw,
+    weights=DEFAULT_WEIGHTS,
+    active: list[str] | None = None,
+) -> list[Execution]:
+    """Carry out each of ``sequences`` under the same draw; the same as :func:`execute` for each.
+
+    Orders that begin alike share the simulation of their common beginning: the state after it
+    is saved and restored for each continuation, as the planner's search tree does.
+    """
+    objects = scene.ids if active is None else active
+    for sequence in sequences:
+        if sorted(sequence) != sorted(objects) or not set(objects) <= set(scene.ids):
+            raise ValueError(f"sequence {sequence} is not an order of the scene's objects")
+    trie: dict = {}
+    for k, sequence in enumerate(sequences):
+        node = trie
+        for object_id in sequence:
+            node = node.setdefault(object_id, {})
+        node[None] = k  # a complete order ends here
+    results: list[Execution | None] = [None] * len(sequences)
     with Physics(scene) as physics:
-        noisy, friction = perturbed(scene, rng, noise)
-        physics.reset(noisy, friction)
-        physics.settle(scene.ids)
-        pending, retried = list(sequence), set()
-        while pending:
-            active = pending.pop(0)
-            passive = pending + done.failures  # a failed object stays in the scene
-            if not passive:  # the last object disturbs nothing: not a node (Eq. 6.1)
-                done.sequence.append(active)
-                break
-            removal = remove_object(physics, scene, active, passive, rng, noise, regrasp=True)
-            if removal is not None:
-                cost = node_cost(
-                    {p: (physics.model_points(p), removal.trajectories[p]) for p in passive},
-                    weights=weights,
-                ).cost
-                done.node_costs.append(cost)
-                done.cost += cost
-                for object_id in removal.out_of_workspace:
-                    physics.park(object_id)
-                    done.lost.append(object_id)
-                fallen = set(removal.out_of_workspace)
-                pending = [i for i in pending if i not in fallen]
-                done.failures = [i for i in done.failures if i not in fallen]
-            if removal is not None and not removal.active_moved:
-                done.sequence.append(active)
-            elif active not in retried:
-                retried.add(active)
-                pending.append(active)
-            else:
-                done.failures.append(active)
-    return done
+        start_scene(physics, scene, draw)
+        extra = [i for i in scene.ids if i not in set(objects)]
+        _Run(physics, scene, draw, weights, extra).walk(trie, set(objects), results)
+    return results
+
+
+class _Run:
+    """One execution in progress: what has been done, and the objects tried once and left."""
+
+    def __init__(self, physics, scene, draw, weights, extra):
+        self.physics, self.scene, self.draw, self.weights = physics, scene, draw, weights
+        self.done = Execution(sequence=[], cost=0.0)
+        self.extra = extra  # objects outside the planned cluster: always passive
+        self.deferred: list[str] = []  # pushed away or without a grasp: tried after the others
+
+    def copy(self) -> _Run:
+        other = _Run(self.physics, self.scene, self.draw, self.weights, list(self.extra))
+        done = self.done
+        other.done = Execution(
+            list(done.sequence), done.cost, list(done.node_costs), list(done.lost),
+            list(done.failures),
+        )  # fmt: skip
+        other.deferred = list(self.deferred)
+        return other
+
+    def walk(self, node: dict, rest: set[str], results: list) -> None:
+        """Carry out every order of the trie ``node``; ``rest``: objects not yet taken."""
+        children = [k for k in node if k is not None]
+        state = self.physics.save() if len(children) > 1 else None
+        for object_id in children:
+            run = self.copy() if state is not None else self
+            if state is not None:
+                self.physics.restore(state)
+            run.take(object_id, rest - {object_id}, retry=False)
+            run.walk(node[object_id], rest - {object_id}, results)
+        if state is not None:
+            self.physics.discard(state)
+        if None in node:
+            while self.deferred:
+                self.take(self.deferred.pop(0), set(), retry=True)
+            self.done.final_poses = {i: self.physics.pose(i).tolist() for i in self.extra}
+            results[node[None]] = self.done
+
+    def take(self, active: str, rest: set[str], *, retry: bool) -> None:
+        """Remove ``active`` (``rest``: objects still to take after it), as the robot would."""
+        done, physics = self.done, self.physics
+        if active in done.lost:
+            return
+        waiting = set(rest) | set(self.deferred) | set(done.failures) | set(self.extra)
+        passive = [i for i in self.scene.ids if i in waiting and i not in done.lost]
+        if not passive:  # the last object disturbs nothing: not a node (Eq. 6.1)
+            done.sequence.append(active)
+            return
+        removal = remove_object(physics, self.scene, active, passive, self.draw)
+        if removal is not None:
+            cost = removal_cost(physics, removal, self.weights)
+            done.node_costs.append(cost)
+            done.cost += cost
+            for object_id in removal.out_of_workspace:
+                physics.park(object_id)
+                done.lost.append(object_id)
+            fallen = set(removal.out_of_workspace)
+            self.deferred = [i for i in self.deferred if i not in fallen]
+            done.failures = [i for i in done.failures if i not in fallen]
+            self.extra = [i for i in self.extra if i not in fallen]
+        if removal is not None and not removal.active_moved:
+            done.sequence.append(active)
+        elif retry:
+            done.failures.append(active)
+        else:
+            self.deferred.append(active)
 
 
 def _random(scene: Scene, rng: np.random.Generator) -> list[str]:

@@ -2,8 +2,10 @@
 
 Grasps lie on the object's principal axes at a fixed approach offset, whatever the object, so a
 new object type needs no grasp engineering. Motion planning itself is abstracted away (Section
-6.1.4): a grasp is *plannable* when its pre-grasp pose is in free space (not inside the static
-environment) and within the arm's reach. Near the edge of the reach the stochastic motion planner
+6.1.4): a grasp is *plannable* when its pre-grasp point, on the grasp face's normal, is in free
+space (not inside the static environment) and within the arm's reach; the arm then reaches the
+pre-grasp pose around whatever is in the way, as a motion planner would, and only the straight
+approach along the normal is simulated. Near the edge of the reach the stochastic motion planner
 of the original sometimes fails; with planner noise on, success there is drawn with a logistic
 probability, which is what makes a right-handed robot prefer objects on its right (Section 4.4).
 """
@@ -43,18 +45,19 @@ def _in_static(scenario: Scenario, point: np.ndarray) -> bool:
     return False
 
 
-def plan_grasp(
+def grasp_candidates(
     shape: Shape,
     position: np.ndarray,
     orientation: np.ndarray,
     scenario: Scenario,
     rng: np.random.Generator,
     noise: Noise,
-) -> Grasp | None:
-    """The grasp the robot would use on an object at a pose, or ``None`` (planning failure).
+) -> list[Grasp]:
+    """The plannable grasps of an object at a pose, most preferred first (may be empty).
 
-    Faces are tried in order of how squarely they face the robot (``scenario.access``), with the
-    planner's choice noise added to that score; the first plannable one is taken.
+    Faces are ranked by how squarely they face the robot (``scenario.access``), with the
+    planner's choice noise added to that score. Which of them is carried out also depends on
+    the other objects: :meth:`mentalsim.simulation.Physics.choose_grasp` checks the approach.
     """
     rotation = Rotation.from_quat(orientation)
     axes = shape.principal_axes()
@@ -62,6 +65,7 @@ def plan_grasp(
     score = normals @ np.asarray(scenario.access)
     if noise.grasp_choice > 0:
         score = score + rng.normal(0.0, noise.grasp_choice, size=len(score))
+    candidates = []
     for index in np.argsort(-score, kind="stable"):
         if score[index] < _MIN_FACING:
             break
@@ -80,5 +84,5 @@ def plan_grasp(
                 continue
         elif distance > scenario.reach:
             continue
-        return Grasp(point, normal, pregrasp)
-    return None
+        candidates.append(Grasp(point, normal, pregrasp))
+    return candidates

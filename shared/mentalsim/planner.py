@@ -11,15 +11,18 @@ in Section 6.1.4:
 - ``cost_exceeded``: the branch cannot beat the best complete sequence. Every simulated node
   costs at least 1 (an object that does not move costs exactly 1), so a branch is cut as soon
   as its cost so far plus one per node still to come reaches the best total;
-- ``active_moved``: the active object was pushed away during the approach;
+- ``active_moved``: the active object was pushed away during the approach, and again when it
+  was grasped once more from where it lay (:mod:`mentalsim.removal`: the same removal that
+  execution carries out);
 - ``out_of_workspace``: an object fell out of the workspace;
 - ``planning_failure``: no plannable grasp exists for the active object.
 
-If no sequence survives these rules (every order drops something or pushes the object to grasp
-away), a *relaxed* search decides instead, so that the robot still gets an order: a pushed
-active object is grasped again once from where it lies, and an object that falls out of the
-workspace costs what its fall swept and is *lost*: it leaves the scene and is listed at the end
-of the sequence (``PlanResult.lost``). Objects outside the planned cluster may not be lost.
+A node costs Eq. 3.1 saturated at ``NODE_COST_CAP``. If no sequence survives these rules
+(every order drops something), a *relaxed* search decides instead, so that the robot still gets
+an order: an object that falls out of the workspace is *lost*: it leaves the scene, is listed at
+the end of the sequence (``PlanResult.lost``) and costs ``LOST_COST`` on top of its node
+(:func:`mentalsim.cost.sequence_damage`, what the relaxed search minimises). Objects outside
+the planned cluster may not be lost.
 
 A pruned node is counted with all its descendants in its category; the tree size counts every
 removal with at least one passive object (Eq. 6.1 without the root and the final removals:
@@ -34,12 +37,10 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from mentalsim.cost import DEFAULT_WEIGHTS, node_cost
-from mentalsim.errors import SceneError
-from mentalsim.grasping import plan_grasp
-from mentalsim.noise import NOISELESS, Noise
+from mentalsim.cost import DEFAULT_WEIGHTS, LOST_COST, sequence_damage
+from mentalsim.noise import NOISELESS, Noise, NoiseDraw
+from mentalsim.removal import removal_cost, remove_object, start_scene
 from mentalsim.scene import Scene
 from mentalsim.simulation import Physics
 
@@ -70,7 +71,7 @@ class PlanResult:
     """The outcome of planning one scene (one repetition)."""
 
     sequence: list[str] | None  # removal order, first removed first; None if none is feasible
-    cost: float  # summed node costs of the sequence
+    cost: float  # summed node costs of the sequence (Section 3.1), lost objects not included
     node_costs: list[float]
     second_sequence: list[str] | None  # the cheapest other complete sequence found
     second_cost: float
@@ -85,6 +86,12 @@ class PlanResult:
     relaxed: bool = False  # no strictly feasible sequence existed: the relaxed search decided
     lost: list[str] = field(default_factory=list)  # relaxed: objects that fell out, listed last
     complete: bool = True  # False: the time budget ended the search early (anytime result)
+    regrasps: int = 0  # removals whose first grasp pushed the object, so it was grasped again
+
+    @property
+    def damage(self) -> float:
+        """What the search minimised: the node costs plus ``LOST_COST`` per lost object."""
+        return sequence_damage(self.node_costs, len(self.lost)) if self.sequence else math.inf
 
     @property
     def pruned_nodes(self) -> int:
@@ -100,16 +107,18 @@ class PlanResult:
             if not math.isfinite(out[key]):
                 out[key] = None
         out["pruned_fraction"] = self.pruned_fraction
+        out["damage"] = self.damage if math.isfinite(self.damage) else None
         return out
 
 
 @dataclass
 class _Subtree:
-    cost: float  # best completion cost below a state (inf: none feasible)
+    cost: float  # best completion damage below a state (inf: none feasible)
     order: tuple[str, ...]
     node_costs: tuple[float, ...]
     bound: float  # lower bound on completions cut by cost pruning (inf: nothing cut)
     final_poses: dict[str, np.ndarray]
+    lost: tuple[str, ...] = ()  # relaxed: objects the best completion loses
 
     @property
     def exact(self) -> bool:
@@ -117,17 +126,16 @@ class _Subtree:
 
 
 class _Search:
-    def __init__(
-        self, physics, scene, active, *, rng, noise, weights, exhaustive, relaxed, deadline
-    ):
-        self.physics, self.scene, self.rng, self.noise = physics, scene, rng, noise
+    def __init__(self, physics, scene, active, *, draw, weights, exhaustive, relaxed, deadline):
+        self.physics, self.scene, self.draw = physics, scene, draw
+        self.rng = draw.search_rng()
         self.weights, self.exhaustive, self.relaxed = weights, exhaustive, relaxed
         self.deadline = deadline  # perf_counter time after which the best sequence so far wins
         self.interrupted = False
         self.extra = [i for i in scene.ids if i not in active]
         self.pruned = dict.fromkeys(PRUNE_CATEGORIES, 0)
-        self.simulated = self.significant = 0
-        self.best = (math.inf, (), (), ())  # total, order, node costs, lost objects
+        self.simulated = self.significant = self.regrasps = 0
+        self.best = (math.inf, (), (), ())  # damage, order, node costs, lost objects
         self.second = (math.inf, (), (), ())
         self.cache: dict[frozenset, list[tuple[dict[str, np.ndarray], _Subtree]]] = {}
 
@@ -137,11 +145,6 @@ class _Search:
         elif total < self.second[0] and order != self.best[1]:
             self.second = (total, order, costs, lost)
 
-    def _remove(self, active, passive):
-        return remove_object(
-            self.physics, self.scene, active, passive, self.rng, self.noise, regrasp=self.relaxed
-        )
-
     def _lookup(self, remaining, poses):
         for known, result in self.cache.get(frozenset(remaining), ()):
             if all(_same_pose(poses[i], known[i]) for i in poses):
@@ -149,7 +152,8 @@ class _Search:
         return None
 
     def expand(self, state, remaining, acc, prefix, costs, lost) -> _Subtree:
-        """Search below ``state``: ``remaining`` to remove, ``acc`` spent, ``lost`` fallen out."""
+        """Search below ``state``: ``remaining`` to remove, ``acc`` damage so far, ``lost``
+        fallen out."""
         physics = self.physics
         in_scene = list(remaining) + self.extra
         if len(remaining) == 0 or (len(remaining) == 1 and not self.extra):
@@ -165,14 +169,14 @@ class _Search:
                 self.pruned["known_subtree"] += size
                 if math.isfinite(known.cost):
                     order = prefix + known.order + lost
-                    self.offer(acc + known.cost, order, costs + known.node_costs, lost)
+                    self.offer(acc + known.cost, order, costs + known.node_costs, known.lost + lost)
                 return known
-        # nodes still to come below this one, each costing >= 1 (objects may be lost if relaxed)
-        min_rest = 0 if self.relaxed else len(remaining) - (1 if self.extra else 2)
+        # nodes still to come below this one, each costing >= 1 (a lost one costs LOST_COST >= 1)
+        min_rest = len(remaining) - (1 if self.extra else 2)
         best = _Subtree(math.inf, (), (), math.inf, {})
         below = tree_size(len(remaining) - 1, bool(self.extra))
         order = list(remaining)
-        if self.noise.shuffle:
+        if self.draw.noise.shuffle:
             self.rng.shuffle(order)
         for active in order:
             if math.isfinite(self.best[0]) and time.perf_counter() > self.deadline:
@@ -185,10 +189,11 @@ class _Search:
                 continue
             physics.restore(state)
             passive = [i for i in in_scene if i != active]
-            removal = self._remove(active, passive)
+            removal = remove_object(physics, self.scene, active, passive, self.draw)
             if removal is None:
                 self.pruned["planning_failure"] += 1 + below
                 continue
+            self.regrasps += removal.regrasped
             if removal.active_moved:
                 self.pruned["active_moved"] += 1 + below
                 continue
@@ -196,81 +201,37 @@ class _Search:
             if fallen and (not self.relaxed or set(fallen) & set(self.extra)):
                 self.pruned["out_of_workspace"] += 1 + below
                 continue
-            cost = node_cost(
-                {p: (physics.model_points(p), removal.trajectories[p]) for p in passive},
-                weights=self.weights,
-            ).cost
+            cost = removal_cost(physics, removal, self.weights)
+            damage = cost + LOST_COST * len(fallen)
             self.simulated += 1
             self.significant += cost > SIGNIFICANT_COST
-            if not self.exhaustive and acc + cost + min_rest >= self.best[0]:
+            if not self.exhaustive and acc + damage + min_rest >= self.best[0]:
                 self.pruned["cost_exceeded"] += below
-                best.bound = min(best.bound, cost + min_rest)
+                best.bound = min(best.bound, damage + min_rest)
                 continue
             for object_id in fallen:  # relaxed: a fallen object is lost, not removed
                 physics.park(object_id)
             rest = tuple(r for r in rest if r not in fallen)
             child = physics.save()
             sub = self.expand(
-                child, rest, acc + cost, prefix + (active,), costs + (cost,), lost + fallen
+                child, rest, acc + damage, prefix + (active,), costs + (cost,), lost + fallen
             )
             physics.discard(child)
-            if cost + sub.cost < best.cost:
-                best.cost = cost + sub.cost
+            if damage + sub.cost < best.cost:
+                best.cost = damage + sub.cost
                 best.order = (active,) + sub.order + fallen
                 best.node_costs = (cost,) + sub.node_costs
                 best.final_poses = sub.final_poses
-            best.bound = min(best.bound, cost + sub.bound)
+                best.lost = sub.lost + fallen
+            best.bound = min(best.bound, damage + sub.bound)
         self.cache.setdefault(frozenset(remaining), []).append((poses, best))
         return best
-
-
-def remove_object(physics, scene, active, passive, rng, noise, *, regrasp: bool):
-    """Simulate one removal of ``active`` (``None``: no plannable grasp).
-
-    With ``regrasp`` (the relaxed search), an active object pushed away during the approach is
-    looked at again and grasped once more from where it lies; the passive objects'
-    trajectories of both attempts are joined.
-    """
-
-    def grasp():
-        pose = physics.pose(active)
-        shape = scene.object(active).type.shape
-        return plan_grasp(shape, pose[:3], pose[3:], scene.scenario, rng, noise)
-
-    first = grasp()
-    if first is None:
-        return None
-    removal = physics.remove(active, first, passive)
-    if not (removal.active_moved and regrasp):
-        return removal
-    again = grasp()
-    if again is None:
-        return removal
-    second = physics.remove(active, again, passive)
-    second.trajectories = {
-        p: np.concatenate([removal.trajectories[p], second.trajectories[p][1:]]) for p in passive
-    }
-    return second
 
 
 def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
     if np.linalg.norm(a[:3] - b[:3]) > KNOWN_TRANSLATION:
         return False
     return abs(float(a[3:] @ b[3:])) >= math.cos(KNOWN_ROTATION / 2)
-
-
-def perturbed(scene: Scene, rng: np.random.Generator, noise: Noise) -> tuple[Scene, dict]:
-    """The scene as one noisy perception sees it, and each object's noisy friction."""
-    if noise.position == 0 and noise.rotation == 0 and noise.friction == 0:
-        return scene, {}
-    objects, friction = [], {}
-    for o in scene.objects:
-        position = np.asarray(o.position) + rng.normal(0.0, noise.position, 3)
-        turn = Rotation.from_rotvec(rng.normal(0.0, noise.rotation, 3))
-        orientation = (turn * Rotation.from_quat(o.orientation)).as_quat()
-        objects.append(o.with_pose(position, orientation))
-        friction[o.id] = o.type.friction * float(np.exp(rng.normal(0.0, noise.friction)))
-    return Scene(scene.scenario, tuple(objects)), friction
 
 
 def plan(
@@ -282,6 +243,7 @@ def plan(
     exhaustive: bool = False,
     active: list[str] | None = None,
     time_budget: float = math.inf,
+    draw: NoiseDraw | None = None,
 ) -> PlanResult:
     """Plan the cheapest removal sequence of a scene by mental simulation (Algorithm 3).
 
@@ -290,9 +252,13 @@ def plan(
     scene : Scene
         The scene as perceived (validated; interpenetration is checked here).
     rng : numpy.random.Generator, optional
-        Source of all injected noise; ``default_rng(0)`` if omitted.
+        Source of all injected noise; ``default_rng(0)`` if omitted. The plan meets the noise
+        of ``NoiseDraw.from_rng(rng, noise)``: :func:`mentalsim.damage.execute` with an equal
+        ``rng`` meets the same, so an order costs the same planned and carried out.
     noise : Noise
         Injected perception, grasp, friction and planner noise (``NOISELESS``: nominal plan).
+    draw : NoiseDraw, optional
+        The realised noise to plan under, instead of ``rng`` and ``noise``.
     weights : sequence of 6 floats
         Pose weights of Eq. 3.2 (Eq. 3.3 by default).
     exhaustive : bool
@@ -305,27 +271,19 @@ def plan(
         far (``PlanResult.complete`` is then false); the first complete sequence is always
         finished.
     """
-    rng = np.random.default_rng(0) if rng is None else rng
+    if draw is None:
+        draw = NoiseDraw.from_rng(np.random.default_rng(0) if rng is None else rng, noise)
     active = scene.ids if active is None else [i for i in scene.ids if i in set(active)]
     start = time.perf_counter()
     with Physics(scene) as physics:
-        noisy, friction = perturbed(scene, rng, noise)
-        physics.reset(noisy, friction)
-        physics.settle(scene.ids)
-        for object_id in scene.ids:
-            if not physics.in_workspace(object_id):
-                raise SceneError(
-                    f"object {object_id!r} is not stable: it leaves the workspace when the "
-                    "scene settles"
-                )
+        start_scene(physics, scene, draw)
         root = physics.save()
         for relaxed in (False, True):
             search = _Search(
                 physics,
                 scene,
                 active,
-                rng=rng,
-                noise=noise,
+                draw=draw,
                 weights=weights,
                 exhaustive=exhaustive,
                 relaxed=relaxed,
@@ -336,14 +294,15 @@ def plan(
                 break
         physics.discard(root)
         physics_seconds = physics.timer.seconds
-    best_cost, best_order, best_costs, lost = search.best
-    second_cost, second_order, second_costs, _ = search.second
+    best_damage, best_order, best_costs, lost = search.best
+    second_damage, second_order, second_costs, _ = search.second
+    found, second_found = math.isfinite(best_damage), math.isfinite(second_damage)
     return PlanResult(
-        sequence=list(best_order) if math.isfinite(best_cost) else None,
-        cost=best_cost,
+        sequence=list(best_order) if found else None,
+        cost=sum(best_costs) if found else math.inf,
         node_costs=list(best_costs),
-        second_sequence=list(second_order) if math.isfinite(second_cost) else None,
-        second_cost=second_cost,
+        second_sequence=list(second_order) if second_found else None,
+        second_cost=sum(second_costs) if second_found else math.inf,
         second_node_costs=list(second_costs),
         total_nodes=tree_size(len(active), bool(search.extra)),
         simulated_nodes=search.simulated,
@@ -355,4 +314,5 @@ def plan(
         relaxed=search.relaxed,
         lost=list(lost),
         complete=not search.interrupted,
+        regrasps=search.regrasps,
     )

@@ -4,12 +4,13 @@
 scene's objects and a gripper body, and answers the planner's questions by name: settle the
 scene, save and restore a state, remove an object and report what happened to the others.
 
-A removal (:meth:`Physics.remove`) moves the gripper from its start pose to the pre-grasp pose
-and on to the grasp point, ignoring the other movable objects in its path (they are not
-obstacles: physics decides what happens to them), grasps, lifts and extracts the object out of
-the workspace towards the robot, releases it, and lets the scene settle. Every passive object's
-pose is recorded at every step. Free-space stretches of a motion, where the swept bounding box
-touches nothing, are skipped by teleporting: they cannot change the outcome.
+A removal (:meth:`Physics.remove`) puts the gripper at the pre-grasp pose (the arm gets there
+around the other objects, as a motion planner would: :meth:`Physics.choose_grasp` only offers
+grasps whose pre-grasp pose is free), drives it along the face normal to the grasp point
+(physics decides what happens to objects in that path), grasps, lifts and extracts the object
+out of the workspace towards the robot, releases it, and lets the scene settle. Every passive
+object's pose is recorded at every step. Free-space stretches of a motion, where the swept
+bounding box touches nothing, are skipped by teleporting: they cannot change the outcome.
 
 Determinism: ``deterministicOverlappingPairs`` makes a restored state simulate exactly as the
 first time, whatever ran in between (``../shared/notes/pybullet-facts.md``). A closed
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
 import sys
 import time
@@ -31,7 +33,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mentalsim.errors import SceneError
-from mentalsim.grasping import Grasp
+from mentalsim.grasping import APPROACH_OFFSET, Grasp
 from mentalsim.scene import Scene, SceneObject
 
 _LIBC = ctypes.CDLL(None)
@@ -68,7 +70,7 @@ _GRIPPER_HALF = (0.15, 0.04, 0.04)  # metres: palm and wrist link, long axis = a
 _GRIPPER_MASS = 2.0  # kg
 _GRIPPER_FORCE = 2000.0  # N, the arm does not stop for a parcel in its way
 _GRASP_GAP = 0.003  # metres left between gripper and face at the grasp
-_TRANSFER_SPEED = 1.0  # m/s from the start pose to the pre-grasp pose
+_APPROACH_CLEARANCE = 0.005  # metres a free approach keeps from every other object
 _APPROACH_SPEED = 0.3  # m/s over the last APPROACH_OFFSET
 _EXTRACT_SPEED = 0.6  # m/s
 _LIFT = 0.03  # metres the object is lifted before it is pulled out
@@ -116,6 +118,7 @@ class Removal:
     active_moved: bool  # the active object was pushed during the approach (Section 6.2.3)
     out_of_workspace: list[str]  # passive objects that left the workspace
     steps: int = 0
+    regrasped: bool = False  # the first grasp pushed the object: this is the second attempt
 
 
 @dataclass
@@ -195,6 +198,13 @@ class Physics:
             for i, obj in enumerate(scene.objects)
         }
         self._gripper = self._gripper_body()
+        sweep = _GRIPPER_HALF[0] + (APPROACH_OFFSET - _GRASP_GAP) / 2
+        self._probes = {  # collision shapes of the gripper at the pre-grasp pose, and its approach
+            "pregrasp": client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=_GRIPPER_HALF),
+            "approach": client.createCollisionShape(
+                pybullet.GEOM_BOX, halfExtents=(sweep, *_GRIPPER_HALF[1:])
+            ),
+        }
         self._gripper_constraint = client.createConstraint(
             self._gripper,
             -1,
@@ -435,6 +445,48 @@ class Physics:
                 return k
         return steps
 
+    def _clearance(self, probe: str, centre, orientation, others, margin: float) -> float:
+        """Distance (at most ``margin``) from a gripper probe at a pose to the nearest other."""
+        nearest = margin
+        for other in others:
+            for point in pybullet.getClosestPoints(
+                bodyA=self.bodies[other],
+                bodyB=-1,
+                distance=margin,
+                collisionShapeB=self._probes[probe],
+                collisionShapePositionB=centre,
+                collisionShapeOrientationB=orientation,
+                physicsClientId=self._client._client,
+            ):
+                nearest = min(nearest, point[8])
+        return nearest
+
+    def choose_grasp(self, candidates: list[Grasp], passive: list[str]) -> Grasp | None:
+        """The grasp to carry out among ``candidates`` (most preferred first), given the others.
+
+        A candidate whose pre-grasp pose overlaps a passive object cannot be reached. Of the
+        rest, the most preferred one whose approach along the face normal passes every passive
+        object at ``_APPROACH_CLEARANCE`` is taken, or else the one whose approach comes least
+        close (it will push). ``None``: no candidate can be reached (a planning failure).
+        """
+        best, best_clearance = None, -math.inf
+        for grasp in candidates:
+            orientation = _quaternion_aligning_x(-grasp.normal)
+            back = grasp.pregrasp + _GRIPPER_HALF[0] * grasp.normal
+            if self._clearance("pregrasp", back, orientation, passive, 0.0) < 0.0:
+                continue
+            middle = grasp.point + (_GRASP_GAP + APPROACH_OFFSET + 2 * _GRIPPER_HALF[0]) / 2 * (
+                grasp.normal
+            )
+            clearance = self._clearance(
+                "approach", middle, orientation, passive, _APPROACH_CLEARANCE
+            )
+            if clearance >= _APPROACH_CLEARANCE:
+                return grasp
+            if clearance > best_clearance:
+                best, best_clearance = grasp, clearance
+        return best
+
     def remove(self, active: str, grasp: Grasp, passive: list[str]) -> Removal:
         """Remove ``active`` with ``grasp``; ``passive``: the other objects still in the scene."""
         client = self._client
@@ -453,11 +505,10 @@ class Physics:
         for object_id, body in self.bodies.items():
             client.setCollisionFilterPair(self._gripper, body, -1, -1, int(object_id != active))
         orientation = _quaternion_aligning_x(-grasp.normal)
-        self._set_gripper(self.scenario.gripper_start, orientation)
         before = self.pose(active)
 
-        # approach T1: start -> pre-grasp -> grasp point
-        self._move_gripper(grasp.pregrasp, orientation, _TRANSFER_SPEED, record, passive)
+        # approach T1: the arm reaches the free pre-grasp pose, then drives to the grasp point
+        self._set_gripper(grasp.pregrasp, orientation)
         tip = grasp.point + _GRASP_GAP * grasp.normal
         self._move_gripper(tip, orientation, _APPROACH_SPEED, record, passive)
         after = self.pose(active)
