@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from hypothesis import given
+from sqlalchemy.engine import make_url
 
 from factory_support import fresh_database
 from mentalsim.api_benchmark import train_champion
@@ -94,10 +95,23 @@ def test_eight_objects_are_split_into_clusters_each_decided_alone(client):
         o["id"] += "_far"
         o["position"][1] -= 0.75
     scene["objects"] += far
-    body = client.post("/v1/sequence", json=scene).json()
+    body = client.post("/v1/sequence?mode=plan&budget=3", json=scene).json()
     assert len(body["clusters"]) == 2 and all(len(c["objects"]) == 4 for c in body["clusters"])
+    assert body["sequence"] == [i for c in body["clusters"] for i in c["sequence"]]
     assert sorted(body["sequence"]) == sorted(o["id"] for o in scene["objects"])
-    assert body["sequence"].index("box_top") < body["sequence"].index("box_bottom")
+    for suffix in ("", "_far"):  # the box on top comes off before the box it stands on
+        assert body["sequence"].index(f"box_top{suffix}") < body["sequence"].index(
+            f"box_bottom{suffix}"
+        )
+
+
+def test_a_planned_answer_reports_its_expected_damage_and_lost_objects(client):
+    body = client.post("/v1/sequence?mode=plan", json=_scene()).json()
+    (cluster,) = body["clusters"]
+    assert cluster["runs"] >= 1 and cluster["expected_damage"] >= 3.0  # three nodes, each >= 1
+    assert cluster["lost_per_run"] >= 0 and cluster["damage_std"] >= 0
+    assert body["expected_damage"] == cluster["expected_damage"]
+    assert body["lost_per_run"] == cluster["lost_per_run"]
 
 
 def _with(path, value, scene=None):
@@ -230,7 +244,7 @@ def test_readiness_turns_503_when_the_database_is_gone(tmp_path, monkeypatch):
 
             from factory_support import postgres_admin
 
-            name = url.rsplit("/", 1)[1].split("?")[0]
+            name = make_url(url).database
             with psycopg.connect(postgres_admin(), autocommit=True) as admin:
                 admin.execute(f'DROP DATABASE "{name}" WITH (FORCE)')
             gone = client.get("/readyz")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -35,6 +36,13 @@ def _scale(text: str) -> float:
     return value
 
 
+def _seconds(text: str) -> float:
+    value = _scale(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return value
+
+
 def _weights(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))
@@ -48,58 +56,100 @@ def _weights(text: str) -> tuple[float, ...]:
 
 
 def _cmd_plan(args) -> int:
+    from mentalsim.clustering import plan_scene
     from mentalsim.cost import DEFAULT_WEIGHTS
-    from mentalsim.noise import Noise
+    from mentalsim.noise import NOISELESS, Noise
     from mentalsim.repetitions import plan_repetitions
+    from mentalsim.robust import DEFAULT_BUDGET, plan_robust
     from mentalsim.scene import load_scene
 
     scene = load_scene(args.scene)
-    result = plan_repetitions(
-        scene,
-        args.repetitions,
-        seed=args.seed,
-        noise=Noise().scaled(args.noise),
-        weights=args.weights or DEFAULT_WEIGHTS,
-        exhaustive=args.exhaustive,
-        processes=args.processes,
-        progress=args.repetitions > 1 and sys.stderr.isatty(),
-    )
-    report = result.to_dict()
+    noise = Noise().scaled(args.noise)
+    weights = args.weights or DEFAULT_WEIGHTS
+    report: dict = {}
+    if args.nominal or args.exhaustive:
+        nominal = plan_scene(scene, noise=NOISELESS, weights=weights, exhaustive=args.exhaustive)
+        report["nominal"] = nominal.to_dict()
+        found = nominal.sequence is not None
+    else:
+        answer = plan_robust(
+            scene,
+            seed=args.seed,
+            noise=noise,
+            weights=weights,
+            time_budget=args.budget or DEFAULT_BUDGET,
+            processes=args.processes,
+        )
+        report["answer"] = answer.to_dict()
+        report["nominal"] = report["answer"].pop("nominal")
+        found = answer.sequence is not None
+    if args.repetitions > 1:
+        repetitions = plan_repetitions(
+            scene,
+            args.repetitions,
+            seed=args.seed,
+            noise=noise,
+            weights=weights,
+            processes=args.processes,
+            progress=sys.stderr.isatty() and not args.json,
+        )
+        report["repetitions"] = repetitions.to_dict()
     if args.json:
         print(json.dumps(report, indent=2))
-        return 0 if result.sequences else 1
-    _print_plan(report)
-    return 0 if result.sequences else 1
+    else:
+        _print_plan(report)
+    return 0 if found else 1
 
 
 def _print_plan(report: dict) -> None:
-    plans = report["plans"]
-    if not report["frequencies"]:
+    answer, nominal = report.get("answer"), report["nominal"]
+    if (answer or nominal)["sequence"] is None:
         print("no feasible removal sequence: every order drops an object out of the workspace,")
-        print("pushes the object to grasp away, or has no plannable grasp")
+        print("pushes the object to grasp away even after a re-grasp, or has no plannable grasp")
         return
-    best = report["frequencies"][0]["sequence"]
-    first = next(p for p in plans if p["sequence"] == best)
-    print("removal sequence: " + " -> ".join(best))
-    print(
-        f"cost: {first['cost']:.3f}  per node: "
-        + ", ".join(f"{c:.3f}" for c in first["node_costs"])
-    )
-    pruned = ", ".join(f"{k} {v}" for k, v in first["pruned"].items() if v)
-    print(
-        f"tree: {first['total_nodes']} nodes, {first['simulated_nodes']} simulated, "
-        f"{100 * first['pruned_fraction']:.0f}% pruned ({pruned or 'none'}), "
-        f"{first['seconds']:.2f} s"
-    )
-    if report["repetitions"] > 1:
-        print(f"first-ranked sequences over {report['repetitions']} repetitions:")
-        for entry in report["frequencies"]:
+    if answer:
+        low, high = answer["damage_range"] or (math.nan, math.nan)
+        print("removal sequence: " + " -> ".join(answer["sequence"]))
+        print(
+            f"expected damage under noise: {answer['expected_damage']:.3f} "
+            f"± {answer['damage_std']:.3f} over {answer['runs']} runs (range {low:.3f}-"
+            f"{high:.3f}), lost objects per run {answer['lost_per_run']:.2f}, "
+            f"{answer['seconds']:.2f} s"
+        )
+        print(
+            f"candidates ({answer['repetitions']} noisy repetitions, "
+            f"{answer['failed_repetitions']} did not settle):"
+        )
+        for c in answer["candidates"]:
+            mean = "    -  " if c["expected_damage"] is None else f"{c['expected_damage']:7.3f}"
+            mark = " dropped" if c["dropped"] else ""
+            print(
+                f"  {mean} over {c['runs']:2d} runs  " + " -> ".join(c["sequence"])
+                + f"  ({', '.join(c['sources'][:3])}{', ...' if len(c['sources']) > 3 else ''})"
+                + mark
+            )  # fmt: skip
+    if nominal is not None and nominal["sequence"] is not None:
+        lost = f", lost {', '.join(nominal['lost'])}" if nominal["lost"] else ""
+        print(
+            f"nominal plan: {' -> '.join(nominal['sequence'])}  cost {nominal['cost']:.3f}"
+            f"{lost}  per node: " + ", ".join(f"{c:.3f}" for c in nominal["node_costs"])
+        )
+        pruned = ", ".join(f"{k} {v}" for k, v in nominal["pruned"].items() if v)
+        print(
+            f"tree: {nominal['total_nodes']} nodes, {nominal['simulated_nodes']} simulated, "
+            f"{100 * nominal['pruned_fraction']:.0f}% pruned ({pruned or 'none'}), "
+            f"{nominal['seconds']:.2f} s"
+        )
+    repetitions = report.get("repetitions")
+    if repetitions:
+        print(f"first-ranked sequences over {repetitions['repetitions']} repetitions:")
+        for entry in repetitions["frequencies"]:
             print(f"  {entry['count']:4d}  " + " -> ".join(entry["sequence"]))
-        labels = report["labels"]
+        labels = repetitions["labels"]
         width = max(len(label) for label in labels)
         print("preference weights w_ij (row removed before column):")
         print(" " * (width + 2) + " ".join(f"{label[:7]:>7}" for label in labels))
-        for label, row in zip(labels, report["preference_weights"], strict=True):
+        for label, row in zip(labels, repetitions["preference_weights"], strict=True):
             cells = " ".join("      -" if v is None else f"{v:7.2f}" for v in row)
             print(f"  {label:<{width}}{cells}")
 
@@ -166,13 +216,15 @@ def _print_report(report: dict, as_json: bool) -> int:
     if as_json:
         print(json.dumps(report, indent=2))
         return 0
-    for key, value in report.items():
-        if isinstance(value, dict):  # a group of figures, e.g. one run of the API benchmark
-            for inner, figure in value.items():
-                if not isinstance(figure, list | dict):
-                    print(f"{key}.{inner}: {figure}")
-        elif not isinstance(value, list):
-            print(f"{key}: {value}")
+
+    def show(prefix: str, group: dict) -> None:  # groups of figures, e.g. one run or scenario
+        for key, value in group.items():
+            if isinstance(value, dict):
+                show(f"{prefix}{key}.", value)
+            elif not isinstance(value, list):
+                print(f"{prefix}{key}: {value}")
+
+    show("", report)
     return 0
 
 
@@ -197,9 +249,22 @@ def _cmd_bench_api(args) -> int:
 
 
 def _cmd_bench_planner(args) -> int:
-    from mentalsim.planner_benchmark import run_benchmark
+    from mentalsim.planner_benchmark import PARTS, run_benchmark
 
-    report = run_benchmark(scenes_per_scenario=args.scenes, seed=args.seed, progress=not args.json)
+    parts = args.parts.split(",")
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown:
+        raise MentalsimError(f"unknown part {unknown[0]!r}: choose from {', '.join(PARTS)}")
+    report = run_benchmark(
+        parts=parts,
+        scenes_per_scenario=args.scenes,
+        seed=args.seed,
+        progress=not args.json,
+        oracle_scenes=args.oracle_scenes,
+        noise_scenes=args.noise_scenes,
+        test_draws=args.test_draws,
+        table2_scenes=args.table2_scenes,
+    )
     return _print_report(report, args.json)
 
 
@@ -254,11 +319,15 @@ def _build_parser() -> argparse.ArgumentParser:
 
     p = commands.add_parser("plan", help="plan the damage-minimising removal order of a scene")
     p.add_argument("scene", help="scene JSON file")
-    p.add_argument("--repetitions", "-r", type=_positive, default=1, help="noisy plans (R)")
+    p.add_argument("--budget", type=_seconds, help="seconds for the robust answer (1.5)")
+    p.add_argument("--nominal", action="store_true", help="the noiseless optimum only")
+    p.add_argument(
+        "--repetitions", "-r", type=_positive, default=1, help="also R noisy plans and w_ij"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise")
-    p.add_argument("--noise", type=_scale, default=1.0, help="noise scale (0 = nominal plan)")
+    p.add_argument("--noise", type=_scale, default=1.0, help="noise scale (0 = none)")
     p.add_argument("--weights", type=_weights, help="pose weights wx,wy,wz,wroll,wpitch,wyaw")
-    p.add_argument("--exhaustive", action="store_true", help="search without pruning")
+    p.add_argument("--exhaustive", action="store_true", help="nominal, without pruning")
     p.add_argument("--processes", type=_positive, help="parallel processes (default: cores)")
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.set_defaults(func=_cmd_plan)
@@ -326,8 +395,15 @@ def _build_parser() -> argparse.ArgumentParser:
     factory.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")
     factory.add_argument("--json", action="store_true")
     factory.set_defaults(func=_cmd_bench_factory)
-    planner = benches.add_parser("planner", help="planning speed, pruning and parallel speed-up")
-    planner.add_argument("--scenes", type=_positive, default=6, help="scenes per scenario")
+    planner = benches.add_parser(
+        "planner", help="planning speed, the oracle gap, damage under noise, Table 2"
+    )
+    planner.add_argument("--parts", default="speed,oracle,noise,table2", help="parts to run")
+    planner.add_argument("--scenes", type=_positive, default=6, help="speed: scenes per scenario")
+    planner.add_argument("--oracle-scenes", type=_positive, default=10, help="per scenario")
+    planner.add_argument("--noise-scenes", type=_positive, default=20, help="per scenario")
+    planner.add_argument("--test-draws", type=_positive, default=5, help="noise: runs per scene")
+    planner.add_argument("--table2-scenes", type=_positive, default=80, help="per scenario")
     planner.add_argument("--seed", type=int, default=0)
     planner.add_argument("--json", action="store_true")
     planner.set_defaults(func=_cmd_bench_planner)

@@ -2,9 +2,11 @@
 
 With a champion model for the scene's object set, the sequence is predicted from the scene
 features in milliseconds (Section 4); without one, mental simulation plans it within a time
-budget (Sections 2-3). Scenes of more than four objects are split into clusters (Section 6.1.3)
-and each cluster is decided on its own: a cluster with a model is predicted from the features
-of its own objects, one without is planned with every object still in the scene.
+budget (Sections 2-3), robustly: the order with the least expected damage under the noise a
+real robot meets (:func:`mentalsim.robust.plan_robust`). Scenes of more than four objects are
+split into clusters (Section 6.1.3) and each cluster is decided on its own: a cluster with a
+model is predicted from the features of its own objects, one without is planned with every
+object still in the scene.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ from mentalsim.clustering import MAX_CLUSTER, clusters
 from mentalsim.errors import MentalsimError
 from mentalsim.features import scene_features
 from mentalsim.metrics import ranks_to_order
-from mentalsim.planner import plan
 from mentalsim.ranking import RPCRanker
+from mentalsim.robust import DEFAULT_BUDGET, plan_robust
 from mentalsim.scene import Scene
 from mentalsim.training import object_set_key
 
@@ -42,7 +44,11 @@ class ClusterDecision:
     sequence: list[str]
     confidences: list[list[float]]  # P(row removed before column), objects x objects
     model_version: int | None = None
-    plan_complete: bool | None = None  # plan: whether the search finished in its budget
+    plan_complete: bool | None = None  # plan: whether the nominal search finished in its budget
+    expected_damage: float | None = None  # plan: mean damage of the order carried out under noise
+    damage_std: float | None = None
+    lost_per_run: float | None = None  # plan: objects lost (or not removable) per run
+    runs: int | None = None  # plan: runs under noise behind these figures
 
 
 @dataclass
@@ -79,9 +85,10 @@ def decide(
     *,
     mode: str = "auto",
     champions: Champions,
-    time_budget: float = 10.0,
+    time_budget: float = DEFAULT_BUDGET,
     seed: int = 0,
     visibility=None,
+    executor=None,
 ) -> Decision:
     """The removal sequence of ``scene`` and how it was decided.
 
@@ -93,9 +100,11 @@ def decide(
     champions : callable
         Object set key -> ``(version, model)`` of its champion, or ``None``.
     time_budget : float
-        Seconds each planned cluster may search before its best sequence so far is taken.
+        Seconds each planned cluster's robust plan may take.
     visibility : callable, optional
         Scene -> visibility calibration, to reuse calibrations between calls.
+    executor : concurrent.futures.Executor, optional
+        A process pool for the robust plans (default: one per call, a process per core).
     """
     if mode not in MODES:
         raise MentalsimError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -104,7 +113,6 @@ def decide(
     current = scene
     decisions: list[ClusterDecision] = []
     missing: list[str] = []
-    rng = np.random.default_rng(seed)
     for group in groups:
         sub = scene.with_objects(scene.object(i) for i in group)
         key = object_set_key(o.type.name for o in sub.objects)
@@ -121,14 +129,21 @@ def decide(
         else:
             if mode == "auto":
                 missing.append(key)
-            result = plan(current, rng=rng, active=sub.ids, time_budget=time_budget)
+            result = plan_robust(
+                current, seed=seed, active=sub.ids, time_budget=time_budget, executor=executor
+            )
             if result.sequence is None:
                 raise MentalsimError(f"no removal sequence exists for objects {sub.ids}")
-            sequence = [i for i in result.sequence if i in set(sub.ids)]
+            sequence = result.sequence
+            finite = result.runs > 0
             decisions.append(
                 ClusterDecision(
                     sub.ids, key, "plan", sequence, _plan_matrix(sequence, sub.ids).tolist(),
-                    plan_complete=result.complete,
+                    plan_complete=result.nominal.complete if result.nominal else None,
+                    expected_damage=result.expected_damage if finite else None,
+                    damage_std=result.damage_std if finite else None,
+                    lost_per_run=result.lost_per_run if finite else None,
+                    runs=result.runs,
                 )
             )  # fmt: skip
             final = result.final_poses

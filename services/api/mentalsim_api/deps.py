@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from multiprocessing import get_context
 from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Request
 from sqlalchemy.orm import Session, sessionmaker
 
+from mentalsim.repetitions import default_processes
 from mentalsim.settings import Settings
 from mentalsim.visibility import VisibilityCalibration, load_calibration
 from mentalsim_api.champions import Champions
@@ -21,6 +26,33 @@ class State:
     champions: Champions
     api_key: str
     _visibility: dict[tuple, VisibilityCalibration] = field(default_factory=dict)
+    _planning: ProcessPoolExecutor | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def planning_pool(self) -> ProcessPoolExecutor:
+        """The processes robust plans run in, one per core (started by :meth:`start_planning`).
+
+        They are forked from a clean server process that has the planner imported, not from
+        this threaded one (``forkserver``).
+        """
+        with self._lock:
+            if self._planning is None:
+                context = get_context("forkserver")
+                context.set_forkserver_preload(["mentalsim.robust"])
+                self._planning = ProcessPoolExecutor(default_processes(), mp_context=context)
+            return self._planning
+
+    def start_planning(self) -> None:
+        """Start the planning processes now, so that the first request does not wait for them."""
+        pool = self.planning_pool()
+        for _ in range(pool._max_workers):
+            pool.submit(time.sleep, 0.05)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._planning is not None:
+                self._planning.shutdown(wait=False, cancel_futures=True)
+                self._planning = None
 
     def visibility(self, scene) -> VisibilityCalibration:
         """The visibility calibration of a scene's scenario and types, loaded once."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -71,7 +72,15 @@ def create_app() -> FastAPI:
     settings = load_settings()
     migrate(settings.database_url)
     sessions = make_sessions(make_engine(settings.database_url))
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.mentalsim.start_planning()
+        yield
+        app.state.mentalsim.close()
+
     app = FastAPI(
+        lifespan=lifespan,
         title="mentalsim",
         summary="Damage-avoiding removal sequences by mental simulation and learned strategies",
         version="0.1.0",

@@ -61,6 +61,14 @@ class ClusterPublic(BaseModel):
     confidences: list[list[float]]
     model_version: int | None
     plan_complete: bool | None
+    expected_damage: float | None = Field(
+        None, description="plan: mean damage of the order carried out under perception noise"
+    )
+    damage_std: float | None = None
+    lost_per_run: float | None = Field(
+        None, description="plan: objects lost (or not removable) per run under noise"
+    )
+    runs: int | None = Field(None, description="plan: runs under noise behind these figures")
 
 
 class SequencePublic(BaseModel):
@@ -71,6 +79,12 @@ class SequencePublic(BaseModel):
     clusters: list[ClusterPublic]
     fallback: str | None
     seconds: float
+    expected_damage: float | None = Field(
+        None, description="summed over the clusters, when every cluster was planned"
+    )
+    lost_per_run: float | None = Field(
+        None, description="summed over the clusters, when every cluster was planned"
+    )
 
 
 class CampaignCreate(BaseModel):

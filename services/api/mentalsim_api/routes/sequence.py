@@ -6,6 +6,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 
+from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.sequencing import decide
 from mentalsim.training import object_set_key
@@ -26,16 +27,21 @@ def post_sequence(
     scene_in: SceneIn,
     state: StateDep,
     mode: Literal["auto", "plan", "model"] = "auto",
-    budget: Annotated[float, Query(gt=0, le=600, description="planning seconds")] = 10.0,
+    budget: Annotated[
+        float, Query(gt=0, le=600, description="seconds of robust planning per cluster")
+    ] = DEFAULT_BUDGET,
 ) -> SequencePublic:
     """The removal sequence of a scene: predicted by the champion of its object set, or, without
-    one (``mode=auto``) or on request (``mode=plan``), planned by mental simulation."""
+    one (``mode=auto``) or on request (``mode=plan``), planned by mental simulation: the order
+    with the least expected damage under perception noise, with that damage and its lost
+    objects."""
     scene = parse_scene(scene_in.to_scene_json())
     decision = decide(
         scene, mode=mode, champions=state.champions, time_budget=budget,
-        visibility=state.visibility,
+        visibility=state.visibility, executor=state.planning_pool(),
     )  # fmt: skip
     versions = [c.model_version for c in decision.clusters if c.model_version is not None]
+    planned = all(c.expected_damage is not None for c in decision.clusters)
     return SequencePublic(
         sequence=decision.sequence,
         method=decision.method,
@@ -44,4 +50,6 @@ def post_sequence(
         clusters=[c.__dict__ for c in decision.clusters],
         fallback=decision.fallback,
         seconds=decision.seconds,
+        expected_damage=sum(c.expected_damage for c in decision.clusters) if planned else None,
+        lost_per_run=sum(c.lost_per_run for c in decision.clusters) if planned else None,
     )
