@@ -51,6 +51,7 @@ from mentalsim.scene import Scene
 DEFAULT_BUDGET = 1.5  # seconds for a whole robust plan
 PLANNING_SHARE = 0.45  # of the budget spent planning candidates; the rest scores them
 _REPETITION_STREAM, _FRESH_STREAM = 1, 2
+_BUDGET_MARGIN = 0.08  # share of the budget kept free: runs take longer than estimated
 _MIN_RUNS_TO_DROP = 3  # runs a candidate and the leader need before one can be dropped
 _MIN_RUNS_TO_ANSWER = 3  # runs a candidate needs to be the answer (else: the nominal plan's)
 MAX_REPETITIONS = 20  # noisy plans proposing candidates, however long the budget
@@ -202,7 +203,7 @@ def plan_robust(
         A pool to run in, kept by the caller (for example a server's).
     """
     start = time.perf_counter()
-    deadline = start + time_budget
+    deadline = start + (1.0 - _BUDGET_MARGIN) * time_budget  # room for the last runs' spread
     noise = Noise() if noise is None else noise
     entropy = seed if isinstance(seed, tuple) else (seed,)
     own = None
