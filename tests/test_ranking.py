@@ -12,7 +12,7 @@ from mentalsim.cli import main
 from mentalsim.errors import RankingInputError
 from mentalsim.label_ranking_data import load_label_ranking
 from mentalsim.metrics import order_to_ranks
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
 from mentalsim.ranking_benchmark import (
     DATA_ENV,
     find_data_dir,
@@ -131,6 +131,128 @@ def test_rpc_ranker_is_a_scikit_learn_estimator():
     model = RPCRanker(C=2.0, voting="binary")
     assert clone(model).get_params() == model.get_params()
     assert "coef_" not in vars(model)
+    cv = RPCRankerCV(Cs=[0.1, 1.0], cv=3, voting="binary")
+    assert clone(cv).get_params() == cv.get_params()
+    assert "C" not in cv.get_params() and "C_" not in vars(cv)
+
+
+def test_a_version_1_model_file_still_loads(tmp_path):
+    path = tmp_path / "v1.json"
+    path.write_text(
+        json.dumps(
+            {
+                "format": "mentalsim.rpc_ranker",
+                "format_version": 1,
+                "params": {"C": 1.0, "max_iter": 100, "preference_weights": None,
+                           "tol": 1e-06, "voting": "soft"},
+                "label_names": ["box", "bottle", "barrel"],
+                "feature_names": ["height", "visibility"],
+                "mean": [1.5, 0.75],
+                "scale": [1.118033988749895, 0.5590169943749475],
+                "preference_weights": [[0.0, 1.0, 1.0], [0.0, 0.0, 0.5], [0.0, 0.5, 0.0]],
+                "n_iter": 3,
+                "pairs": [
+                    {"labels": [0, 1], "constant": 1.0},
+                    {"labels": [0, 2], "constant": 1.0},
+                    {"labels": [1, 2], "coef": [-0.42486296982910177, -0.4248629698291017],
+                     "intercept": -0.026376684817468434},
+                ],
+            }
+        )
+    )  # fmt: skip
+    model = RPCRanker.load(path)
+    assert model.C == 1.0 and model.cross_validation_ is None
+    np.testing.assert_array_equal(model.predict([[2.0, 1.0], [1.0, 0.5]]), [[1, 3, 2], [1, 2, 3]])
+    assert model.to_dict()["format_version"] == 2
+
+
+def _grouped_scenes(n_groups=20, variants=3, n_features=4, noise=0.0, seed=0):
+    """Scenes of ``variants`` noisy copies each, ranked by a linear rule of their features plus
+    Gumbel noise (a Plackett-Luce draw per variant), and each scene's index as group."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(n_groups, n_features))
+    X = np.repeat(base, variants, axis=0) + 0.05 * rng.normal(
+        size=(n_groups * variants, n_features)
+    )
+    scores = X @ rng.normal(size=(n_features, 4)) + noise * rng.gumbel(size=(len(X), 4))
+    Y = np.argsort(np.argsort(-scores, axis=1), axis=1) + 1
+    return X, Y, np.repeat(np.arange(n_groups), variants)
+
+
+def test_cross_validation_holds_out_whole_groups():
+    # Each scene gets its own random ranking and its own feature direction (one-hot): a model
+    # only ranks a scene well if that scene was among its training samples.
+    rng = np.random.default_rng(1)
+    groups = np.repeat(np.arange(20), 3)
+    X = np.eye(20)[groups] + 0.05 * rng.normal(size=(60, 20))
+    Y = np.argsort(rng.random((20, 4)), axis=1)[groups] + 1
+    grouped = RPCRankerCV(Cs=[1.0, 100.0], cv=5).fit(X, Y, groups=groups)
+    leaky = RPCRankerCV(Cs=[1.0, 100.0], cv=5).fit(X, Y, groups=np.arange(60))
+    assert grouped.scores_.mean(axis=0).max() < 0.3  # held-out scenes are new to the model
+    assert leaky.scores_.mean(axis=0).max() > 0.8  # a variant's scene was also in training
+    for train, test in group_folds(groups, 5):
+        assert not set(groups[train]) & set(groups[test])
+
+
+def test_group_folds_hold_out_every_group_once():
+    groups = np.array(["b", "a", "c", "a", "d", "b", "e"])
+    folds = group_folds(groups, 3)
+    assert len(folds) == 3
+    held_out = [sorted(set(groups[test])) for _, test in folds]
+    assert held_out == [["a", "d"], ["b", "e"], ["c"]]
+    for train, test in folds:
+        assert sorted([*train, *test]) == list(range(7))
+    assert len(group_folds(groups, 10)) == 5  # at most one fold per group
+
+
+def test_cross_validation_chooses_a_weaker_ridge_for_a_cleaner_rule():
+    X, Y, groups = _grouped_scenes(noise=0.1)
+    clean = RPCRankerCV().fit(X, Y, groups=groups)
+    X_noisy, Y_noisy, noisy_groups = _grouped_scenes(noise=3.0)
+    noisy = RPCRankerCV().fit(X_noisy, Y_noisy, groups=noisy_groups)
+    assert clean.C_ > noisy.C_
+    np.testing.assert_allclose(clean.Cs_, np.logspace(-3, 2, 8))
+    assert clean.scores_.shape == (5, 8)
+    chosen, best = clean.C_, np.argmax(clean.scores_.mean(axis=0))
+    assert chosen == clean.Cs_[best]
+    refit = RPCRanker(C=clean.C_).fit(X, Y)  # the final model: refitted on all samples
+    np.testing.assert_allclose(clean.coef_, refit.coef_, atol=1e-8)
+
+
+def test_the_chosen_c_survives_the_json_round_trip(tmp_path):
+    X, Y, groups = _grouped_scenes(noise=1.0)
+    model = RPCRankerCV(Cs=[0.01, 0.1, 1.0, 10.0], cv=4).fit(X, Y, groups=groups)
+    path = tmp_path / "model.json"
+    model.save(path)
+    loaded = RPCRanker.load(path)
+    assert type(loaded) is RPCRanker and loaded.C == model.C_
+    assert loaded.cross_validation_ == {
+        "Cs": [0.01, 0.1, 1.0, 10.0],
+        "folds": 4,
+        "scoring": "mean_tau",
+        "scores": model.scores_.tolist(),
+    }
+    np.testing.assert_array_equal(loaded.predict_proba_pairs(X), model.predict_proba_pairs(X))
+    assert loaded.to_dict() == json.loads(path.read_text())
+
+
+@pytest.mark.parametrize(
+    ("params", "fit_kwargs", "message"),
+    [
+        ({"Cs": 0}, {}, "RPCRankerCV parameter Cs must be an integer >= 1 or a sequence"),
+        ({"Cs": [1.0, -1.0]}, {}, "parameter Cs must be"),
+        ({"cv": 1}, {}, "RPCRankerCV parameter cv must be an integer >= 2"),
+        ({"scoring": "tau_w"}, {}, "parameter scoring must be None or a callable"),
+        ({}, {"groups": [0, 1]}, r"groups must have shape \(6,\), got shape \(2,\)"),
+        ({}, {"groups": [0] * 6}, "needs samples of at least 2 groups"),
+    ],
+)
+def test_invalid_cross_validation_parameters_are_rejected_with_a_clear_message(
+    params, fit_kwargs, message
+):
+    X, Y, _ = _grouped_scenes(n_groups=3, variants=2)
+    with pytest.raises(RankingInputError, match=message):
+        RPCRankerCV(**params).fit(X, Y, **fit_kwargs)
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,8 @@ One ridge-regularised logistic regression per label pair (i, j), i < j, estimate
 confidence ``C_ij = P(label i before label j | x)`` (the paper's base classifier, its
 references 45 and 52). The votes ``C_ij`` are summed per label (Eq. 4.2, optionally weighted by
 preference weights, Eq. 4.3-4.5) and the labels are ranked by their sums.
+:class:`RPCRankerCV` chooses the ridge strength by cross-validation over groups of samples
+(the base scenes), as scikit-learn's ``LogisticRegressionCV`` does over folds.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ import json
 import math
 import numbers
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,15 +31,27 @@ from mentalsim.errors import RankingInputError
 from mentalsim.metrics import check_ranks, kendall_tau, preference_weights, ranks_to_order
 
 FORMAT = "mentalsim.rpc_ranker"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2 added "cross_validation"; files of version 1 are still read
+_READABLE_VERSIONS = (1, 2)
 
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
-_PARAMETER_CHECKS = {
-    "C": (lambda v: _is_number(v) and 0 < v < math.inf, "a positive finite number"),
+def _is_positive(value: Any) -> bool:
+    return _is_number(value) and 0 < value < math.inf
+
+
+def _is_grid(value: Any) -> bool:
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        return value >= 1
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence | np.ndarray):
+        return False
+    return len(value) >= 1 and all(_is_positive(c) for c in value)
+
+
+_SHARED_CHECKS = {
     "voting": (lambda v: isinstance(v, str) and v in ("soft", "binary"), "'soft' or 'binary'"),
     "preference_weights": (
         lambda v: v is None or not isinstance(v, str) or v == "training",
@@ -47,6 +62,16 @@ _PARAMETER_CHECKS = {
         lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1,
         "an integer >= 1",
     ),
+}
+_RANKER_CHECKS = {"C": (_is_positive, "a positive finite number"), **_SHARED_CHECKS}
+_CV_CHECKS = {
+    "Cs": (_is_grid, "an integer >= 1 or a sequence of positive finite numbers"),
+    "cv": (
+        lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 2,
+        "an integer >= 2",
+    ),
+    "scoring": (lambda v: v is None or callable(v), "None or a callable"),
+    **_SHARED_CHECKS,
 }
 
 
@@ -99,6 +124,10 @@ default=None
         Eq. 4.5 on the training rankings: weighted fraction of samples ranking i before j.
     n_iter_ : int
         Newton iterations of the last fit (of its slowest pair).
+    cross_validation_ : dict or None
+        How ``C`` was chosen when :class:`RPCRankerCV` fitted the model (kept by save and
+        load): the grid ``Cs``, the number of ``folds``, the ``scoring``'s name and the
+        ``scores`` per fold and C. None after :meth:`fit`.
 
     Notes
     -----
@@ -106,6 +135,8 @@ default=None
     ``voting``, ``preference_weights`` only affect prediction and may be changed on a fitted
     model with ``set_params``.
     """
+
+    _parameter_checks = _RANKER_CHECKS
 
     def __init__(
         self,
@@ -150,55 +181,55 @@ default=None
         self : RPCRanker
         """
         self._check_params()
+        X, Y, weight, _ = self._check_training_data(X, Y, sample_weight, label_names, feature_names)
+        with _one_blas_thread():
+            self._fit_pairs(_merge(X, Y, weight), C=float(self.C))
+        self.cross_validation_ = None
+        return self
+
+    def _check_training_data(self, X, Y, sample_weight, label_names, feature_names):
+        """``X``, ``Y`` and weights of the samples of positive weight, and which samples those
+        are (a mask); sets the names and ``n_features_in_``."""
         X = _check_features(X)
         Y = check_ranks(Y, name="Y")
         if Y.ndim != 2 or len(Y) != len(X):
             raise RankingInputError(
                 f"Y must have shape ({len(X)}, n_labels) to match X, got shape {Y.shape}"
             )
-        n_labels = Y.shape[1]
         weight = _check_sample_weight(sample_weight, len(X))
-        self.label_names_ = _check_names(label_names, n_labels, "label_names") or [
-            str(label) for label in range(n_labels)
+        self.label_names_ = _check_names(label_names, Y.shape[1], "label_names") or [
+            str(label) for label in range(Y.shape[1])
         ]
         self.feature_names_in_ = _check_names(feature_names, X.shape[1], "feature_names")
         self.n_features_in_ = X.shape[1]
-
         kept = weight > 0
-        X, Y, weight = X[kept], Y[kept], weight[kept]
-        first, second = np.triu_indices(n_labels, k=1)
-        before = Y[:, first] < Y[:, second]
-        rows, group = _unique_rows(X)
-        row_weight = np.bincount(group, weights=weight)
-        fraction = (
-            np.column_stack([np.bincount(group, weights=weight * column) for column in before.T])
-            / row_weight[:, None]
-        )
-        self.mean_, self.scale_ = _standardisation(rows, row_weight)
-        self.preference_weights_ = preference_weights(
-            ranks_to_order(Y), n_labels, sample_weight=weight
-        )
-        self._vote_weights()
+        return X[kept], Y[kept], weight[kept], kept
 
-        always, never = before.all(axis=0), ~before.any(axis=0)
-        varies = ~(always | never)
-        self.coef_ = np.zeros((len(first), X.shape[1]))
-        self.intercept_ = np.where(always, np.inf, np.where(never, -np.inf, 0.0))
+    def _fit_pairs(
+        self, data: _Merged, *, C: float, start: np.ndarray | None = None
+    ) -> np.ndarray | None:
+        """Fit the pair classifiers on merged rows; returns the parameters of the pairs that
+        vary (coefficients and intercept per row), the warm start of a fit with another C."""
+        self.mean_, self.scale_ = data.mean, data.scale
+        self.preference_weights_ = data.preference_weights
+        self._vote_weights()
+        varies = ~(data.always | data.never)
+        self.coef_ = np.zeros((len(varies), data.rows.shape[1]))
+        self.intercept_ = np.where(data.always, np.inf, np.where(data.never, -np.inf, 0.0))
         self.n_iter_ = 0
-        if varies.any():
-            # One BLAS thread: threaded small products stall when the other core is busy
-            # (measured: over 10x slower), and the large ones gain only 1.3x from two.
-            with threadpool_limits(limits=1, user_api="blas"):
-                coef, intercept, self.n_iter_ = _fit_logistic(
-                    (rows - self.mean_) / self.scale_,
-                    row_weight,
-                    fraction[:, varies],
-                    C=float(self.C),
-                    tol=float(self.tol),
-                    max_iter=int(self.max_iter),
-                )
-            self.coef_[varies], self.intercept_[varies] = coef, intercept
-        return self
+        if not varies.any():
+            return None
+        params, self.n_iter_ = _fit_logistic(
+            (data.rows - data.mean) / data.scale,
+            data.weight,
+            data.fraction[:, varies],
+            C=C,
+            tol=float(self.tol),
+            max_iter=int(self.max_iter),
+            start=start,
+        )
+        self.coef_[varies], self.intercept_[varies] = params[:, :-1], params[:, -1]
+        return params
 
     def predict_proba_pairs(self, X: ArrayLike) -> np.ndarray:
         """Pairwise confidences of the base classifiers.
@@ -259,7 +290,7 @@ default=None
     def to_dict(self) -> dict[str, Any]:
         """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
         self._check_fitted()
-        params = self.get_params()
+        params = self._ranker_params()
         if not (
             params["preference_weights"] is None or isinstance(params["preference_weights"], str)
         ):
@@ -286,21 +317,35 @@ default=None
             "preference_weights": self.preference_weights_.tolist(),
             "n_iter": int(self.n_iter_),
             "pairs": pairs,
+            "cross_validation": self.cross_validation_,
         }
+
+    def _ranker_params(self) -> dict[str, Any]:
+        """The parameters of the :class:`RPCRanker` that predicts as this model."""
+        return self.get_params()
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RPCRanker:
-        """Rebuild a fitted model from :meth:`to_dict` data; it predicts exactly the same."""
+        """Rebuild a fitted model from :meth:`to_dict` data; it predicts exactly the same.
+
+        Always an :class:`RPCRanker`: a model fitted by :class:`RPCRankerCV` comes back as the
+        RPCRanker of its chosen ``C``, with its ``cross_validation_`` record.
+        """
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise RankingInputError(f"not an RPCRanker model: 'format' must be {FORMAT!r}")
-        if data.get("format_version") != FORMAT_VERSION:
+        version = data.get("format_version")
+        if version not in _READABLE_VERSIONS:
+            readable = ", ".join(map(str, _READABLE_VERSIONS))
             raise RankingInputError(
-                f"RPCRanker model format_version {data.get('format_version')!r} is not "
-                f"supported (this version reads {FORMAT_VERSION})"
+                f"RPCRanker model format_version {version!r} is not supported (this version "
+                f"reads {readable})"
             )
         try:
-            model = cls(**data["params"])
+            model = RPCRanker(**data["params"])
             model._check_params()
+            model.cross_validation_ = (
+                _check_cross_validation(data["cross_validation"]) if version >= 2 else None
+            )
             model.label_names_ = [str(name) for name in data["label_names"]]
             names = data["feature_names"]
             model.feature_names_in_ = None if names is None else [str(name) for name in names]
@@ -358,11 +403,11 @@ default=None
             raise RankingInputError(f"{path}: {error}") from None
 
     def _check_params(self) -> None:
-        for name, (valid, expected) in _PARAMETER_CHECKS.items():
+        for name, (valid, expected) in self._parameter_checks.items():
             value = getattr(self, name)
             if not valid(value):
                 raise RankingInputError(
-                    f"RPCRanker parameter {name} must be {expected}, got {value!r}"
+                    f"{type(self).__name__} parameter {name} must be {expected}, got {value!r}"
                 )
 
     def _check_fitted(self) -> None:
@@ -395,6 +440,184 @@ default=None
         if not ((w >= 0) & (w <= 1)).all():
             raise RankingInputError("preference_weights must hold values in [0, 1]")
         return w
+
+
+#: ``scoring(estimator, X, Y, *, sample_weight, groups) -> float`` of :class:`RPCRankerCV`:
+#: the score (higher is better) of a fitted model on the held-out samples of one fold.
+Scoring = Callable[..., float]
+
+
+def mean_tau(estimator: RPCRanker, X, Y, *, sample_weight, groups) -> float:
+    """The default scoring of :class:`RPCRankerCV`: Kendall's tau (Eq. 4.7) between the
+    prediction and each held-out ranking, averaged with the sample weights."""
+    return float(np.average(kendall_tau(estimator.predict(X), Y), weights=sample_weight))
+
+
+def group_folds(groups: ArrayLike, n_folds: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(train, test)`` sample indices of ``min(n_folds, n_groups)`` cross-validation folds.
+
+    The k-th group in sorted order is held out in fold ``k % n_folds``: every group is held out
+    once, and no group has samples on both sides of a fold.
+    """
+    names, index = np.unique(np.asarray(groups), return_inverse=True)
+    fold = index.ravel() % min(n_folds, len(names))
+    return [(np.flatnonzero(fold != f), np.flatnonzero(fold == f)) for f in np.unique(fold)]
+
+
+class RPCRankerCV(RPCRanker):
+    """RPC whose ridge strength ``C`` is chosen by cross-validation over groups of samples.
+
+    The scikit-learn pattern of ``LogisticRegressionCV``: for every fold and every ``C`` of
+    the grid an :class:`RPCRanker` is fitted on the other folds and scored on the held-out
+    one; ``C_`` is the C of the best mean score over the folds (ties: the smaller C, the
+    stronger ridge), and the model is refitted with it on all samples. Samples of one group
+    (the repetitions and variants of one base scene) never fall on both sides of a fold.
+    Within a fold, each C's fit starts from the previous C's solution.
+
+    Parameters
+    ----------
+    Cs : int or sequence of float, default=8
+        The grid of C; an integer k stands for k values log-spaced from 1e-3 to 1e2, a range
+        suited to sample weights that sum to 1 per scene (``mentalsim.training``).
+    cv : int, default=5
+        Number of folds (at most the number of groups).
+    scoring : callable or None, default=None
+        ``scoring(estimator, X, Y, *, sample_weight, groups) -> float`` on the held-out
+        samples of a fold; None: :func:`mean_tau`.
+    voting, preference_weights, tol, max_iter
+        As for :class:`RPCRanker`.
+
+    Attributes
+    ----------
+    C_ : float
+        The chosen C.
+    Cs_ : ndarray of shape (n_Cs,)
+        The grid, ascending.
+    scores_ : ndarray of shape (n_folds, n_Cs)
+        Score of each fold and C.
+    cross_validation_ : dict
+        ``Cs``, ``folds``, the ``scoring``'s name and ``scores``: saved with the model.
+    Others as :class:`RPCRanker` (of the refit with ``C_``).
+    """
+
+    _parameter_checks = _CV_CHECKS
+
+    def __init__(
+        self,
+        *,
+        Cs: int | Sequence[float] = 8,
+        cv: int = 5,
+        scoring: Scoring | None = None,
+        voting: str = "soft",
+        preference_weights: str | ArrayLike | None = None,
+        tol: float = 1e-6,
+        max_iter: int = 100,
+    ) -> None:
+        self.Cs = Cs
+        self.cv = cv
+        self.scoring = scoring
+        self.voting = voting
+        self.preference_weights = preference_weights
+        self.tol = tol
+        self.max_iter = max_iter
+
+    def fit(
+        self,
+        X: ArrayLike,
+        Y: ArrayLike,
+        sample_weight: ArrayLike | None = None,
+        *,
+        groups: ArrayLike | None = None,
+        label_names: Sequence[str] | None = None,
+        feature_names: Sequence[str] | None = None,
+    ) -> RPCRankerCV:
+        """Choose C by cross-validation, then fit on all samples with it.
+
+        Parameters
+        ----------
+        X, Y, sample_weight, label_names, feature_names
+            As for :meth:`RPCRanker.fit`.
+        groups : array-like of shape (n_samples,), default=None
+            Group of each sample (e.g. its base scene); at least two groups. None: samples
+            with identical features form a group (the repetitions of one scene).
+
+        Returns
+        -------
+        self : RPCRankerCV
+        """
+        self._check_params()
+        X, Y, weight, kept = self._check_training_data(
+            X, Y, sample_weight, label_names, feature_names
+        )
+        if groups is None:
+            groups = _unique_rows(X)[1]
+        else:
+            groups = np.asarray(groups)
+            if groups.shape != kept.shape:
+                raise RankingInputError(
+                    f"groups must have shape {kept.shape}, got shape {groups.shape}"
+                )
+            groups = groups[kept]
+        folds = group_folds(groups, int(self.cv))
+        if len(folds) < 2:
+            raise RankingInputError("cross-validation needs samples of at least 2 groups")
+        grid = (
+            np.logspace(-3, 2, self.Cs)
+            if isinstance(self.Cs, numbers.Integral)
+            else np.sort(np.asarray(self.Cs, dtype=float))
+        )
+        scoring = mean_tau if self.scoring is None else self.scoring
+        fold_model = RPCRanker(
+            voting=self.voting, preference_weights=self.preference_weights, tol=self.tol,
+            max_iter=self.max_iter,
+        )  # fmt: skip
+        fold_model.label_names_ = self.label_names_
+        fold_model.feature_names_in_ = self.feature_names_in_
+        fold_model.n_features_in_ = self.n_features_in_
+        scores = np.empty((len(folds), len(grid)))
+        with _one_blas_thread():
+            for f, (train, test) in enumerate(folds):
+                merged, start = _merge(X[train], Y[train], weight[train]), None
+                for k, C in enumerate(grid):
+                    start = fold_model._fit_pairs(merged, C=float(C), start=start)
+                    scores[f, k] = scoring(
+                        fold_model, X[test], Y[test], sample_weight=weight[test],
+                        groups=groups[test],
+                    )  # fmt: skip
+            self.Cs_, self.scores_ = grid, scores
+            self.C_ = float(grid[int(np.argmax(scores.mean(axis=0)))])  # the first of a tie
+            self._fit_pairs(_merge(X, Y, weight), C=self.C_)
+        self.cross_validation_ = {
+            "Cs": grid.tolist(),
+            "folds": len(folds),
+            "scoring": getattr(scoring, "__name__", type(scoring).__name__),
+            "scores": scores.tolist(),
+        }
+        return self
+
+    def _ranker_params(self) -> dict[str, Any]:
+        params = {k: v for k, v in self.get_params().items() if k in _SHARED_CHECKS}
+        return {"C": self.C_, **params}
+
+
+def _one_blas_thread():
+    """Fits run BLAS single-threaded: threaded small products stall when the other core is
+    busy (measured: over 10x slower), and the large ones gain only 1.3x from two threads."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _check_cross_validation(record: Any) -> dict[str, Any] | None:
+    if record is None:
+        return None
+    Cs, scores = np.asarray(record["Cs"], dtype=float), np.asarray(record["scores"], dtype=float)
+    if Cs.ndim != 1 or scores.shape != (int(record["folds"]), len(Cs)):
+        raise ValueError("'cross_validation' must hold scores of shape (folds, len(Cs))")
+    return {
+        "Cs": Cs.tolist(),
+        "folds": int(record["folds"]),
+        "scoring": str(record["scoring"]),
+        "scores": scores.tolist(),
+    }
 
 
 def _check_features(X: ArrayLike) -> np.ndarray:
@@ -444,6 +667,36 @@ def _unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return X[first], group
 
 
+@dataclass(frozen=True)
+class _Merged:
+    """Training samples with identical feature rows merged (the rows of one repeated scene)."""
+
+    rows: np.ndarray  # (n_rows, n_features), distinct
+    weight: np.ndarray  # (n_rows,), summed sample weight
+    fraction: np.ndarray  # (n_rows, n_pairs), weighted fraction of samples ranking i before j
+    always: np.ndarray  # (n_pairs,), label i came first in every sample
+    never: np.ndarray  # (n_pairs,), in no sample
+    mean: np.ndarray  # (n_features,), standardisation
+    scale: np.ndarray
+    preference_weights: np.ndarray  # (n_labels, n_labels), Eq. 4.5
+
+
+def _merge(X: np.ndarray, Y: np.ndarray, weight: np.ndarray) -> _Merged:
+    first, second = np.triu_indices(Y.shape[1], k=1)
+    before = Y[:, first] < Y[:, second]
+    rows, group = _unique_rows(X)
+    row_weight = np.bincount(group, weights=weight)
+    fraction = (
+        np.column_stack([np.bincount(group, weights=weight * column) for column in before.T])
+        / row_weight[:, None]
+    )
+    mean, scale = _standardisation(rows, row_weight)
+    w = preference_weights(ranks_to_order(Y), Y.shape[1], sample_weight=weight)
+    return _Merged(
+        rows, row_weight, fraction, before.all(axis=0), ~before.any(axis=0), mean, scale, w
+    )
+
+
 def _standardisation(rows: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean and standard deviation per column; a constant column gets its value and 1."""
     constant = (rows == rows[0]).all(axis=0)
@@ -458,14 +711,23 @@ def _softplus(z: np.ndarray) -> np.ndarray:
 
 
 def _fit_logistic(
-    X: np.ndarray, weight: np.ndarray, target: np.ndarray, *, C: float, tol: float, max_iter: int
-) -> tuple[np.ndarray, np.ndarray, int]:
+    X: np.ndarray,
+    weight: np.ndarray,
+    target: np.ndarray,
+    *,
+    C: float,
+    tol: float,
+    max_iter: int,
+    start: np.ndarray | None = None,
+) -> tuple[np.ndarray, int]:
     """Ridge logistic regression for every column of ``target`` at once, by Newton's method.
 
     Minimises, per column k, ``C sum_u weight_u CE(target_uk, sigmoid(X_u coef_k + b_k)) +
     ||coef_k||^2 / 2`` divided by ``C sum(weight)``, with CE the cross-entropy against the
     fraction ``target_uk`` in [0, 1]. Each Newton step solves the exact (n_features + 1)-square
     Hessian of every unconverged column, with a backtracking (Armijo) line search per column.
+    Returns the parameters, one row ``(coef_k, b_k)`` per column, and the iterations. The
+    iteration starts from ``start`` (such rows) or else from the best constant model.
     """
     n_pairs = target.shape[1]
     design = np.column_stack([X, np.ones(len(X))])
@@ -477,16 +739,19 @@ def _fit_logistic(
         z = design @ params.T
         return share @ (_softplus(z) - target * z) + 0.5 * (ridge * params**2).sum(axis=1), z
 
-    params = np.zeros((n_pairs, design.shape[1]))
-    mean = np.clip(share @ target, 1e-6, 1 - 1e-6)
-    params[:, -1] = np.log(mean / (1 - mean))  # start from the best constant model
+    if start is None:
+        params = np.zeros((n_pairs, design.shape[1]))
+        mean = np.clip(share @ target, 1e-6, 1 - 1e-6)
+        params[:, -1] = np.log(mean / (1 - mean))  # the best constant model
+    else:
+        params = np.array(start, dtype=float)
     loss, z = objective(params)
     for iteration in range(max_iter):
         p = expit(z)
         gradient = ((p - target) * share[:, None]).T @ design + ridge * params
         active = np.abs(gradient).max(axis=1) > tol
         if not active.any():
-            return params[:, :-1], params[:, -1], iteration
+            return params, iteration
         root = np.sqrt(p[:, active] * (1.0 - p[:, active]) * share[:, None])
         hessian = np.empty((len(root.T), len(ridge), len(ridge)))
         for k, r in enumerate(root.T):
@@ -512,4 +777,4 @@ def _fit_logistic(
         ConvergenceWarning,
         stacklevel=3,
     )
-    return params[:, :-1], params[:, -1], max_iter
+    return params, max_iter
