@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from sqlalchemy import select, update
 
 from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
 from mentalsim.cli import main
+from mentalsim.ranking import group_folds
 from mentalsim.storage import (
     Evaluation,
     Features,
@@ -27,7 +29,17 @@ from mentalsim.storage import (
     make_engine,
     make_sessions,
 )
-from mentalsim.training import current_champion, retrain, rollback, scene_split
+from mentalsim.training import (
+    CS,
+    FOLDS,
+    current_champion,
+    fit_ranker,
+    load_campaign_data,
+    retrain,
+    rollback,
+    scene_split,
+    training_rows,
+)
 from mentalsim.training_benchmark import synthetic_campaign
 
 CLI = [sys.executable, "-m", "mentalsim.cli"]
@@ -42,10 +54,12 @@ def sessions(tmp_path):
 
 
 def _two_batches(sessions, **extra) -> int:
-    """A synthetic campaign whose two batches of twelve scenes are planned (all jobs done),
-    16 features per variant so that a few scenes teach the rule."""
+    """A synthetic campaign whose two batches, of 12 and 24 scenes, are planned (all jobs done),
+    16 features per variant so that a few scenes teach the rule. Batch 1 holds two thirds of
+    the training scenes: reversing its labels outweighs batch 0 (cross-validation would
+    otherwise answer a contradiction by a ridge strong enough to predict one fixed order)."""
     return synthetic_campaign(
-        sessions, "synthetic", scenes=24, variants=3, repetitions=10, initial=12, batch=12,
+        sessions, "synthetic", scenes=36, variants=3, repetitions=10, initial=12, batch=24,
         n_features=16, **extra,
     )  # fmt: skip
 
@@ -151,6 +165,60 @@ def test_rollback_makes_an_earlier_model_the_champion_again(sessions, monkeypatc
     assert "no model version 99" in capsys.readouterr().err
     assert main(["model", "rollback", str(v1)]) == 2
     assert "already the champion" in capsys.readouterr().err
+
+
+def _planned(sessions):
+    """The data of both batches of :func:`_two_batches`' campaign."""
+    campaign = _two_batches(sessions)
+    with sessions() as session:
+        return load_campaign_data(session, campaign, up_to_batch=1)
+
+
+def test_every_training_variant_weighs_one_however_often_it_was_planned(sessions):
+    data = _planned(sessions)
+    X, _, weight, _ = training_rows(data)
+    variant = np.unique(X, axis=0, return_inverse=True)[1]  # the variants' features differ
+    assert variant.max() + 1 == sum(len(s.features) for s in data.split("train")) == 24 * 3
+    np.testing.assert_allclose(np.bincount(variant, weights=weight), 1.0, rtol=1e-12)
+
+
+def test_duplicating_every_sample_of_a_training_set_leaves_the_fitted_model_unchanged(sessions):
+    data = _planned(sessions)
+    twice = replace(
+        data,
+        scenes=[
+            replace(s, sequences=[np.concatenate([q, q]) for q in s.sequences]) for s in data.scenes
+        ],
+    )
+    model, again = fit_ranker(data), fit_ranker(twice)
+    assert again.C_ == model.C_
+    np.testing.assert_allclose(again.coef_, model.coef_, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(again.intercept_, model.intercept_, rtol=1e-12, atol=1e-12)
+
+
+def test_no_base_scene_falls_on_both_sides_of_a_cross_validation_fold(sessions):
+    data = _planned(sessions)
+    X, _, _, groups = training_rows(data)
+    folds = group_folds(groups, FOLDS)
+    assert len(folds) == FOLDS
+    held_out = []
+    for train, test in folds:
+        assert not set(groups[train]) & set(groups[test])
+        assert not {x.tobytes() for x in X[train]} & {x.tobytes() for x in X[test]}  # variants
+        held_out += sorted(set(groups[test]))
+    assert sorted(held_out) == sorted(s.index for s in data.split("train"))  # each once
+
+
+def test_the_trainer_stores_the_cross_validated_c_with_its_model(sessions):
+    campaign = _two_batches(sessions)
+    retrain(sessions, campaign, 0)
+    with sessions() as session:
+        champion = current_champion(session, session.scalars(select(Model.object_set)).one())
+    record = champion.cross_validation_
+    assert record["Cs"] == list(CS) and record["folds"] == FOLDS
+    assert record["scoring"] == "median_tau_w"
+    best = int(np.argmax(np.mean(record["scores"], axis=0)))
+    assert record["Cs"][best] == champion.C
 
 
 def test_campaign_create_names_a_bad_option_in_one_line(sessions, monkeypatch, capsys):

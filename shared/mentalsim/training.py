@@ -1,16 +1,18 @@
 """Retraining, evaluation and the promotion gate of the learned strategy (Section 5, Algorithm 4
 lines 6-8; Sections 6.2.6-6.2.7), and the model registry.
 
-After a batch of a campaign is planned, :func:`retrain` fits an :class:`RPCRanker` (soft voting,
-no preference weights, the configuration chosen in Section 6.2.6) on the features of the
-campaign's training variants and the sequences of their samples, and evaluates it on the test
-scenes: each test base scene has its **first-ranked sequence** (the most frequent over all its
-samples) as reference and its own preference weights ``w_ij`` (Eq. 4.5, from all its samples);
-the model's prediction on each variant's features gives a ``tau_w`` (Eq. 4.8-4.10), averaged
-per scene; the evaluation keeps the median and quartiles over the test scenes. The current
-champion of the object set is evaluated on the same test scenes; the new model is promoted if
-``tau_w`` did not drop (new median >= champion median), otherwise it is stored as rejected and
-the batch's samples are marked rejected (kept for audit, excluded from training and tests).
+After a batch of a campaign is planned, :func:`retrain` fits an RPC ranker (soft voting, no
+preference weights, the configuration chosen in Section 6.2.6) on the features of the
+campaign's training variants and the sequences of their samples (every variant weighing 1),
+with its ridge strength chosen by cross-validation over the training base scenes, and
+evaluates it on the test scenes: each test base scene has its **first-ranked sequence** (the
+most frequent over all its samples) as reference and its own preference weights ``w_ij``
+(Eq. 4.5, from all its samples); the model's prediction on each variant's features gives a
+``tau_w`` (Eq. 4.8-4.10), averaged per scene; the evaluation keeps the median and quartiles
+over the test scenes. The current champion of the object set is evaluated on the same test
+scenes; the new model is promoted if ``tau_w`` did not drop (new median >= champion median),
+otherwise it is stored as rejected and the batch's samples are marked rejected (kept for
+audit, excluded from training and tests).
 
 Crash safety: fitting and evaluating happen outside any transaction; one transaction then
 stores the model, the evaluation, the status flips and the rejections. A trainer killed before
@@ -24,7 +26,7 @@ import socket
 import time
 from collections import Counter
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -35,7 +37,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from mentalsim.errors import MentalsimError
 from mentalsim.features import slot_names
 from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import RPCRanker, RPCRankerCV
 from mentalsim.storage import (
     Campaign,
     Evaluation,
@@ -52,6 +54,11 @@ from mentalsim.storage import (
 #: scenes holds two training scenes and one test scene, shuffled per block by the seed.
 _SPLIT_BLOCK = ("train", "train", "test")
 _SPLIT_STREAM = 2024  # keeps the split's random stream apart from scene generation's
+
+#: The C grid of the trainer's cross-validation (every training variant weighs 1 in all) and
+#: its number of folds over the training base scenes.
+CS = tuple(float(c) for c in np.logspace(-3, 2, 8))
+FOLDS = 5
 
 
 class ModelError(MentalsimError):
@@ -143,25 +150,54 @@ def load_campaign_data(
     return CampaignData(labels, list(names), list(scenes.values()))
 
 
-def fit_ranker(data: CampaignData) -> RPCRanker:
-    """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6).
+def training_rows(data: CampaignData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The training set of the training scenes: ``X, Y, sample_weight, groups``.
 
-    Each distinct (variant, sequence) pair is one row weighted by how often it was planned,
-    which is the same objective as one row per sample.
+    One row per distinct (variant, sequence): the variant's features, the sequence as ranking,
+    its share of the variant's samples as weight (every variant weighs 1 in all, however often
+    it was planned) and the base scene's index as group.
     """
-    X, Y, weight = [], [], []
+    X, Y, weight, groups = [], [], [], []
     for scene in data.split("train"):
         for features, sequences in zip(scene.features, scene.sequences, strict=True):
-            for sequence, count in Counter(map(tuple, sequences)).items():
-                X.append(features)
-                Y.append(order_to_ranks(np.array(sequence)))
-                weight.append(count)
+            distinct, counts = np.unique(sequences, axis=0, return_counts=True)
+            X.append(np.broadcast_to(features, (len(distinct), len(features))))
+            Y.append(order_to_ranks(distinct))
+            weight.append(counts / len(sequences))
+            groups.append(np.full(len(distinct), scene.index))
     if not X:
         raise ModelError("no training scene has planned samples yet")
-    return RPCRanker(voting="soft", preference_weights=None).fit(
-        np.array(X), np.array(Y), np.array(weight, dtype=float),
-        label_names=data.labels, feature_names=data.feature_names,
-    )  # fmt: skip
+    return np.concatenate(X), np.concatenate(Y), np.concatenate(weight), np.concatenate(groups)
+
+
+def fit_ranker(data: CampaignData) -> RPCRankerCV:
+    """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6), its
+    ridge strength C chosen from :data:`CS` by cross-validation over the training base scenes
+    (:data:`FOLDS` folds) on the median tau_w of the held-out scenes (:func:`tau_w_scorer`).
+
+    The rows are :func:`training_rows`: each variant weighs 1, so the regularisation does not
+    depend on the number of planning repetitions.
+    """
+    X, Y, weight, groups = training_rows(data)
+    if len(np.unique(groups)) < 2:
+        raise ModelError("choosing C by cross-validation needs at least 2 training scenes")
+    model = RPCRankerCV(Cs=CS, cv=FOLDS, scoring=tau_w_scorer(data), voting="soft")
+    return model.fit(
+        X, Y, weight, groups=groups, label_names=data.labels, feature_names=data.feature_names
+    )
+
+
+def tau_w_scorer(data: CampaignData):
+    """The scoring of :func:`fit_ranker`'s cross-validation: the median tau_w of the held-out
+    training scenes, each against its own first-ranked sequence and ``w_ij`` (as
+    :func:`reference_rankings` and :func:`score` evaluate the test scenes)."""
+    held_out = replace(data, scenes=[replace(s, split="test") for s in data.split("train")])
+    references = {scene.index: (scene, r, w) for scene, r, w in reference_rankings(held_out)}
+
+    def median_tau_w(estimator: RPCRanker, X, Y, *, sample_weight, groups) -> float:
+        return score(estimator, [references[int(g)] for g in np.unique(groups)]).median
+
+    return median_tau_w
 
 
 @dataclass(frozen=True)
