@@ -9,9 +9,13 @@ import pytest
 
 from conftest import make_scene
 from mentalsim.cli import main
-from mentalsim.errors import CalibrationError
-from mentalsim.features import feature_names, scene_features
+from mentalsim.errors import CalibrationError, FeatureError
+from mentalsim.features import ENCODINGS, encoding_of, feature_names, scene_features
+from mentalsim.generation import generate_scenes
+from mentalsim.ranking import RPCRanker
+from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.scene import parse_scene
+from mentalsim.sequencing import decide
 from mentalsim.visibility import shipped_calibration
 
 _ROW = [  # objects standing apart on the container floor, 0.5 m between centres
@@ -29,12 +33,41 @@ def _by_name(features):
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
-def test_feature_vector_has_23n_plus_17p_values(n):
-    features = scene_features(make_scene("logistics", *_ROW[:n]))
+def test_the_paper_encoding_still_has_23n_plus_17p_values(n):
+    features = scene_features(make_scene("logistics", *_ROW[:n]), encoding="paper")
     p = n * (n - 1) // 2
     assert features.values.shape == (23 * n + 17 * p,)
     assert len(features.names) == len(set(features.names)) == len(features.values)
     assert np.all(np.isfinite(features.values))
+    assert features.encoding == "paper"
+
+
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_the_linear_encoding_has_17n_plus_18p_values(n):
+    features = scene_features(make_scene("logistics", *_ROW[:n]), encoding="linear")
+    p = n * (n - 1) // 2
+    assert features.values.shape == (17 * n + 18 * p,)
+    assert len(features.names) == len(set(features.names)) == len(features.values)
+    assert np.all(np.isfinite(features.values))
+    assert features.encoding == "linear"
+
+
+def test_an_unknown_encoding_is_refused_naming_the_allowed_ones(stacked_boxes):
+    with pytest.raises(FeatureError, match="unknown feature encoding 'euler': .* paper, linear"):
+        scene_features(stacked_boxes, encoding="euler")
+    with pytest.raises(FeatureError, match="paper, linear"):
+        feature_names(4, "euler")
+
+
+def test_feature_names_tell_their_encoding_and_object_count():
+    for encoding in ENCODINGS:
+        for n in (1, 2, 4, 7):
+            assert encoding_of(feature_names(n, encoding)) == encoding
+    assert feature_names(4, "paper") != feature_names(4, "linear")
+    with pytest.raises(FeatureError, match="of no encoding"):
+        encoding_of(["f0", "f1"])
+    with pytest.raises(FeatureError, match="of no encoding"):
+        encoding_of(feature_names(4, "paper")[:-1])
 
 
 def test_four_objects_give_the_papers_194_features(stacked_boxes):
@@ -138,3 +171,129 @@ def test_a_calibration_of_another_scenario_is_refused(stacked_boxes):
     )
     with pytest.raises(CalibrationError, match="another camera or geometry"):
         scene_features(stacked_boxes, visibility=supermarket)
+
+
+def _turned_box(angle: float, axis=(0.0, 0.0, 1.0)):
+    """A DHL box upright on the container floor, turned by ``angle`` about a world axis (for
+    the vertical one it stays upright), and a barrel far from it."""
+    axis = np.asarray(axis) * np.sin(angle / 2)
+    return parse_scene(
+        {
+            "scenario": "logistics",
+            "objects": [
+                {"id": "box", "type": "dhl_box", "position": [2.8, 0.0, 0.309],
+                 "orientation": [*axis, np.cos(angle / 2)]},
+                {"id": "barrel", "type": "barrel", "position": [3.5, 0.5, 0.281]},
+            ],
+        }
+    )  # fmt: skip
+
+
+def _orientation(scene, encoding="linear"):
+    names = ("second_moment.xx", "second_moment.yy", "second_moment.zz", "second_moment.xy",
+             "second_moment.xz", "second_moment.yz") if encoding == "linear" else (
+             "pose.roll", "pose.pitch", "pose.yaw")  # fmt: skip
+    features = _by_name(scene_features(scene, encoding=encoding))
+    return np.array([features[f"obj0.{name}"] for name in names])
+
+
+def test_a_box_turned_by_2pi_minus_eps_and_by_eps_has_nearly_the_same_orientation_features():
+    eps = 0.01
+    near_zero = [_orientation(_turned_box(a)) for a in (eps, 2 * np.pi - eps)]
+    near_half = [_orientation(_turned_box(a)) for a in (np.pi - eps, np.pi + eps)]
+    square = 0.372**2 / 4  # the box's largest second moment, m^2
+    for first, second in (near_zero, near_half):
+        assert np.abs(first - second).max() < 2 * eps * square
+    # Euler angles jump by 2 pi where the yaw passes pi
+    paper = [_orientation(_turned_box(a), "paper") for a in (np.pi - eps, np.pi + eps)]
+    assert abs(paper[0][2] - paper[1][2]) > 6.0
+
+
+def test_orientations_a_shape_cannot_tell_apart_have_the_same_orientation_features():
+    upright = _orientation(_turned_box(0.0))
+    np.testing.assert_allclose(_orientation(_turned_box(np.pi)), upright, atol=1e-6)  # half turn
+    assert np.abs(_orientation(_turned_box(0.5)) - upright).max() > 1e-3  # not just any turn
+    standing = [
+        make_scene("logistics", ("barrel", "barrel", [2.8, 0.0, 0.281])),
+        parse_scene({"scenario": "logistics", "objects": [{
+            "id": "barrel", "type": "barrel", "position": [2.8, 0.0, 0.281],
+            "orientation": [0.0, 0.0, np.sin(0.6), np.cos(0.6)]}]}),  # spun about its axis
+    ]  # fmt: skip
+    spun = [_orientation(scene) for scene in standing]
+    np.testing.assert_allclose(spun[0], spun[1], atol=1e-6)
+
+
+def test_objects_that_do_not_touch_have_contact_indicator_0_and_zero_contact_coordinates(
+    stacked_boxes,
+):
+    features = _by_name(scene_features(stacked_boxes, encoding="linear"))
+    for pair in ("obj0-obj2", "obj0-obj3", "obj2-obj3", "obj1-obj2"):
+        contact = [v for k, v in features.items() if k.startswith(f"{pair}.contact.")]
+        assert len(contact) == 8 and contact == [0.0] * 8
+    # the top box lies centred on the bottom one: they touch at the middle of their centres
+    assert features["obj0-obj1.contact.touching"] == 1.0
+    offset = [features[f"obj0-obj1.contact.offset.{a}"] for a in "xyz"]
+    np.testing.assert_allclose(offset, 0.0, atol=0.002)
+    normal = [features[f"obj0-obj1.contact.normal.{a}"] for a in "xyz"]
+    np.testing.assert_allclose(normal, [0.0, 0.0, -1.0], atol=0.01)
+    assert features["obj0-obj1.contact.force"] == pytest.approx(0.25 * 9.8, rel=0.05)
+
+
+def test_gaps_to_the_open_front_the_nearest_side_edge_and_the_gripper():
+    scene = make_scene(
+        "logistics",
+        ("box", "dhl_box", [2.8, 0.7, 0.309]),  # 0.372 m deep, 0.126 m wide
+        ("barrel", "barrel", [3.5, -0.2, 0.281]),  # 0.164 m across
+    )
+    features = _by_name(scene_features(scene, encoding="linear"))
+    assert features["obj0.to_front"] == pytest.approx(2.8 - 0.186 - 2.1, abs=0.002)
+    assert features["obj0.to_side"] == pytest.approx(1.065 - 0.7 - 0.063, abs=0.002)
+    assert features["obj1.to_side"] == pytest.approx(1.065 - 0.2 - 0.082, abs=0.002)
+    gripper = np.linalg.norm(np.subtract([2.8, 0.7, 0.309], [1.85, 0.0, 0.75]))
+    assert features["obj0.to_gripper.distance"] == pytest.approx(gripper, abs=0.002)
+
+
+def _affine_copies(values: np.ndarray, names) -> set[tuple[str, str]]:
+    """Pairs of columns where one is an affine function of the other over the rows, exactly up
+    to rounding: |correlation| within 1e-12 of 1. Copies by definition come within 5e-16;
+    physics makes some columns nearly affine (the centre of an object on the floor is half its
+    height up: 4e-10). Columns with fewer than 5 distinct values are left out: on a few scenes
+    a rare contact makes near-constant columns coincide."""
+    rich = [k for k in range(values.shape[1]) if len(np.unique(values[:, k])) >= 5]
+    correlation = np.corrcoef(values[:, rich].T)
+    first, second = np.triu_indices(len(rich), k=1)
+    copies = 1 - np.abs(correlation[first, second]) < 1e-12
+    pairs = zip(first[copies], second[copies], strict=True)
+    return {(names[rich[i]], names[rich[j]]) for i, j in pairs}
+
+
+def test_no_two_linear_encoding_columns_are_identical_or_affine_copies_over_generated_scenes():
+    for name in ("logistics", "supermarket"):
+        scenes = [
+            variant
+            for group in generate_scenes(BUILTIN_SCENARIOS[name], 4, seed=0, variants=3)
+            for variant in group
+        ]
+        linear = [scene_features(scene, encoding="linear") for scene in scenes]
+        values = np.array([f.values for f in linear])
+        assert _affine_copies(values, linear[0].names) == set()
+        per_object = values[:, : 17 * 4]
+        assert (np.ptp(per_object, axis=0) > 0).all()  # no object column is constant
+        # the same check finds the paper's vectors to fixed points: copies of the position
+        paper = [scene_features(scene, encoding="paper") for scene in scenes]
+        copies = _affine_copies(np.array([f.values for f in paper]), paper[0].names)
+        assert ("obj0.pose.x", "obj0.to_bottom.x") in copies
+        assert ("obj3.to_back.z", "obj3.to_gripper.z") in copies
+        assert len(copies) == 4 * 3 * 6  # per object and axis, each two of the four
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_a_model_is_fed_the_features_of_the_encoding_it_was_trained_on(stacked_boxes, encoding):
+    rng = np.random.default_rng(0)
+    names = feature_names(4, encoding)
+    X = rng.normal(size=(40, len(names)))
+    Y = np.argsort(rng.random((40, 4)), axis=1) + 1
+    model = RPCRanker().fit(X, Y, feature_names=names)
+    decision = decide(stacked_boxes, mode="model", champions=lambda key: (1, model))
+    assert decision.method == "model"
+    assert sorted(decision.sequence) == sorted(stacked_boxes.ids)

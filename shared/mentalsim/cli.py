@@ -123,13 +123,18 @@ def _cmd_generate(args) -> int:
 
 
 def _cmd_features(args) -> int:
-    from mentalsim.features import scene_features
+    from mentalsim.features import DEFAULT_ENCODING, scene_features
     from mentalsim.scene import load_scene
     from mentalsim.visibility import VisibilityCalibration
 
     scene = load_scene(args.scene)
     visibility = VisibilityCalibration.load(args.visibility) if args.visibility else None
-    features = scene_features(scene, visibility=visibility, progress=sys.stderr.isatty())
+    features = scene_features(
+        scene,
+        encoding=args.encoding or DEFAULT_ENCODING,
+        visibility=visibility,
+        progress=sys.stderr.isatty(),
+    )
     if args.json:
         print(json.dumps(features.to_dict()))
         return 0
@@ -177,9 +182,13 @@ def _print_report(report: dict, as_json: bool) -> int:
 
 
 def _cmd_bench_features(args) -> int:
+    from mentalsim.features import DEFAULT_ENCODING
     from mentalsim.features_benchmark import run_benchmark
 
-    report = run_benchmark(scenes_per_scenario=args.scenes, seed=args.seed, repeats=args.repeats)
+    report = run_benchmark(
+        scenes_per_scenario=args.scenes, seed=args.seed, repeats=args.repeats,
+        encoding=args.encoding or DEFAULT_ENCODING,
+    )  # fmt: skip
     return _print_report(report, args.json)
 
 
@@ -274,6 +283,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     f = commands.add_parser("features", help="the scene features of Table 1 (23n + 17p values)")
     f.add_argument("scene", help="scene JSON file")
+    f.add_argument("--encoding", help="feature encoding: paper (Table 1) or linear "
+                   "(default: mentalsim.features.DEFAULT_ENCODING)")  # fmt: skip
     f.add_argument("--visibility", help="visibility calibration file (default: shipped/cached)")
     f.add_argument("--json", action="store_true", help='print {"names": [...], "values": [...]}')
     f.set_defaults(func=_cmd_features)
@@ -336,6 +347,7 @@ def _build_parser() -> argparse.ArgumentParser:
     features.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")
     features.add_argument("--repeats", type=_positive, default=5, help="timings per scene")
     features.add_argument("--seed", type=int, default=0)
+    features.add_argument("--encoding", help="feature encoding (default: the default)")
     features.add_argument("--json", action="store_true")
     features.set_defaults(func=_cmd_bench_features)
 

@@ -15,3 +15,7 @@ class RankingInputError(MentalsimError, ValueError):
 
 class CalibrationError(MentalsimError, ValueError):
     """A visibility calibration cannot be made, or a calibration file is invalid."""
+
+
+class FeatureError(MentalsimError, ValueError):
+    """An unknown scene feature encoding, or feature names of no encoding."""

@@ -1,11 +1,11 @@
 """``mentalsim bench features``: how long the features of one scene take (budget 50 ms).
 
 On generated 4-object scenes of both scenarios (seeded, one variant each), every scene's
-:func:`mentalsim.features.scene_features` is timed ``repeats`` times in this one process with
-the shipped visibility calibration already loaded, visibility included (pybullet runs on one
-core). Reported in milliseconds: median, mean, 95th percentile and maximum over all timings,
-and the median of the parts: building the physics, settling it, the visibility image (render,
-back-projection, hulls) and everything else.
+:func:`mentalsim.features.scene_features` (in one encoding) is timed ``repeats`` times in this
+one process with the shipped visibility calibration already loaded, visibility included
+(pybullet runs on one core). Reported in milliseconds: median, mean, 95th percentile and
+maximum over all timings, and the median of the parts: building the physics, settling it, the
+visibility image (render, back-projection, hulls) and everything else.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from mentalsim.features import scene_features
+from mentalsim.features import DEFAULT_ENCODING, check_encoding, scene_features
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.simulation import Physics
@@ -37,7 +37,14 @@ def _parts(scene) -> dict[str, float]:
     return {"build_ms": build, "settle_ms": settle, "visibility_ms": visibility}
 
 
-def run_benchmark(*, scenes_per_scenario: int = 5, seed: int = 0, repeats: int = 5) -> dict:
+def run_benchmark(
+    *,
+    scenes_per_scenario: int = 5,
+    seed: int = 0,
+    repeats: int = 5,
+    encoding: str = DEFAULT_ENCODING,
+) -> dict:
+    check_encoding(encoding)
     scenes = []
     for name in ("logistics", "supermarket"):
         scenario = BUILTIN_SCENARIOS[name]
@@ -47,13 +54,14 @@ def run_benchmark(*, scenes_per_scenario: int = 5, seed: int = 0, repeats: int =
     for name in ("logistics", "supermarket"):
         types = [o.type for n, scene in scenes if n == name for o in scene.objects]
         calibrations[name] = load_calibration(BUILTIN_SCENARIOS[name], types)
-    scene_features(scenes[0][1], visibility=calibrations[scenes[0][0]])  # warm up the caches
+    first, scene = scenes[0]
+    scene_features(scene, encoding=encoding, visibility=calibrations[first])  # warm the caches
     per_scene, timings = [], []
     for name, scene in scenes:
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            scene_features(scene, visibility=calibrations[name])
+            scene_features(scene, encoding=encoding, visibility=calibrations[name])
             times.append(1000 * (time.perf_counter() - start))
         timings += times
         parts = _parts(scene)
@@ -65,6 +73,7 @@ def run_benchmark(*, scenes_per_scenario: int = 5, seed: int = 0, repeats: int =
     }
     rest = float(np.median(total)) - sum(medians.values())
     return {
+        "encoding": encoding,
         "scenes": len(scenes),
         "objects_per_scene": 4,
         "repeats": repeats,

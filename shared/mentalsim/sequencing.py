@@ -17,7 +17,7 @@ import numpy as np
 
 from mentalsim.clustering import MAX_CLUSTER, clusters
 from mentalsim.errors import MentalsimError
-from mentalsim.features import scene_features
+from mentalsim.features import encoding_of, scene_features
 from mentalsim.metrics import ranks_to_order
 from mentalsim.planner import plan
 from mentalsim.ranking import RPCRanker
@@ -58,7 +58,12 @@ class Decision:
 
 
 def _predict(scene: Scene, model: RPCRanker, visibility) -> tuple[list[str], np.ndarray]:
-    features = scene_features(scene, visibility=visibility(scene) if visibility else None)
+    """The model's order from the scene's features in the encoding the model was trained on."""
+    features = scene_features(
+        scene,
+        encoding=encoding_of(model.feature_names_in_),
+        visibility=visibility(scene) if visibility else None,
+    )
     x = features.values[None, :]
     order = ranks_to_order(model.predict(x)[0])
     return [scene.ids[i] for i in order], model.predict_proba_pairs(x)[0]

@@ -542,7 +542,7 @@ class Physics:
         Returns ``(point, normal, force)`` over the contact points closer than ``max_distance``
         metres: the mean contact point (the midpoint of the two bodies' points, metres, shape
         (3,)), the mean contact normal on ``b`` pointing towards ``a`` (unit length, shape (3,))
-        and the total normal force (N). All zeros when the two do not touch.
+        and the total normal force (N); None when the two do not touch.
         """
         points = [
             c
@@ -550,7 +550,7 @@ class Physics:
             if c[8] <= max_distance
         ]
         if not points:
-            return np.zeros(3), np.zeros(3), 0.0
+            return None
         data = np.array([(*c[5], *c[6], *c[7], c[9]) for c in points])
         point = (data[:, 0:3] + data[:, 3:6]).mean(axis=0) / 2
         normal = data[:, 6:9].mean(axis=0)
