@@ -221,6 +221,56 @@ def test_the_trainer_stores_the_cross_validated_c_with_its_model(sessions):
     assert record["Cs"][best] == champion.C
 
 
+def _rename_features(sessions, campaign_id: int, batches: tuple[int, ...]) -> None:
+    """Give the features of the batches' variants other names (as another encoding has)."""
+    with sessions.begin() as session:
+        rows = session.execute(
+            select(Features.variant_id, Features.names)
+            .join(Variant, Variant.id == Features.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(Scene.campaign_id == campaign_id, Scene.batch.in_(batches))
+        ).all()
+        for variant_id, names in rows:
+            session.execute(
+                update(Features)
+                .where(Features.variant_id == variant_id)
+                .values(names=[f"other.{name}" for name in names])
+            )
+
+
+def test_variants_whose_features_have_other_names_are_not_mixed_into_training(sessions):
+    campaign = _two_batches(sessions)
+    _rename_features(sessions, campaign, (1,))
+    with sessions() as session:
+        data = load_campaign_data(session, campaign, up_to_batch=1)
+    assert {s.batch for s in data.scenes if s.features} == {0}
+    assert not any(name.startswith("other.") for name in data.feature_names)
+
+
+def test_a_champion_trained_on_other_features_is_not_compared_with(sessions):
+    campaign = _two_batches(sessions)
+    first = retrain(sessions, campaign, 0)
+    _rename_features(sessions, campaign, (0, 1))  # same count of values, other names
+    second = retrain(sessions, campaign, 1)
+    assert second.promoted and second.champion_median is None
+    assert second.reason == f"champion v{first.version} ranks other labels or features"
+
+
+def test_a_worker_computes_the_features_in_its_campaigns_encoding(sessions):
+    from mentalsim.factory import CampaignSpec, get_or_create_campaign, plan_variant
+    from mentalsim.features import DEFAULT_ENCODING, feature_names
+    from mentalsim.generation import generate_scenes
+    from mentalsim.scenarios import BUILTIN_SCENARIOS
+
+    with sessions.begin() as session:
+        spec = CampaignSpec(name="new", scenario="supermarket", object_set=[])
+        assert get_or_create_campaign(session, spec).params["feature_encoding"] == DEFAULT_ENCODING
+    scene = generate_scenes(BUILTIN_SCENARIOS["supermarket"], 1, seed=3, variants=1)[0][0]
+    for params, encoding in (({"feature_encoding": "linear"}, "linear"), ({}, "paper")):
+        _, features = plan_variant(scene.to_dict(), {"repetitions": 1, **params}, (0, 0, 0))
+        assert features["names"] == feature_names(4, encoding)  # {}: made before encodings
+
+
 def test_campaign_create_names_a_bad_option_in_one_line(sessions, monkeypatch, capsys):
     monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
     assert main(["campaign", "create", "c", "--scenario", "logistics", "--initial", "2"]) == 2

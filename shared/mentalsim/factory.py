@@ -57,7 +57,10 @@ class CampaignSpec:
 
 
 def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
-    """The campaign named ``spec.name``, created from ``spec`` if it does not exist yet."""
+    """The campaign named ``spec.name``, created from ``spec`` if it does not exist yet; its
+    variants' features are computed in the feature encoding that is the default now."""
+    from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
+
     campaign = session.scalar(select(Campaign).where(Campaign.name == spec.name))
     if campaign is not None:
         return campaign
@@ -70,6 +73,7 @@ def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
             "repetitions": spec.repetitions,
             "seed": spec.seed,
             "noise": spec.noise,
+            "feature_encoding": DEFAULT_ENCODING,
         }
         | (
             {}
@@ -154,13 +158,14 @@ def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> Wo
                 "seconds": p.seconds,
             }
         )
-    return samples, _features(scene)
+    # campaigns made before feature encodings existed have the paper's
+    return samples, _features(scene, params.get("feature_encoding", "paper"))
 
 
-def _features(scene: SceneModel) -> dict[str, Any] | None:
+def _features(scene: SceneModel, encoding: str) -> dict[str, Any] | None:
     from mentalsim.features import scene_features
 
-    features = scene_features(scene)
+    features = scene_features(scene, encoding=encoding)
     return {"labels": scene.ids, "names": list(features.names), "values": features.values.tolist()}
 
 

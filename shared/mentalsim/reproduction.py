@@ -479,7 +479,7 @@ def _damage_tasks(sessions, number: int, campaign_id: int, config: Config) -> li
             counts = Counter(map(tuple, sequences))
             planner = list(max(counts, key=counts.__getitem__))  # the first of a tie
             orders = {"planner": planner}
-            if model is not None and model.n_features_in_ == len(features.values):
+            if model is not None and model.feature_names_in_ == features.names:
                 ranks = model.predict(np.asarray([features.values], dtype=float))[0]
                 orders["learned"] = [features.labels[k] for k in ranks_to_order(ranks)]
             for strategy in STRATEGIES:

@@ -105,9 +105,17 @@ def load_campaign_data(
     """Features and non-rejected sample sequences of a campaign's batches ``<= up_to_batch``,
     as label slots: index k is the k-th object of the variant's label order
     (``Features.labels``). ``include_rejected`` also loads the samples the gate rejected (the
-    whole data set, as Section 6.2.6 trains on it)."""
+    whole data set, as Section 6.2.6 trains on it). Only variants whose feature names are
+    those of the first variant are loaded: one object count, one feature encoding."""
     rows = session.execute(
-        select(Scene.index, Scene.split, Scene.batch, Features.variant_id, Features.labels)
+        select(
+            Scene.index,
+            Scene.split,
+            Scene.batch,
+            Features.variant_id,
+            Features.labels,
+            Features.names,
+        )  # fmt: skip
         .join(Variant, Variant.scene_id == Scene.id)
         .join(Features, Features.variant_id == Variant.id)
         .where(Scene.campaign_id == campaign_id, Scene.batch <= up_to_batch)
@@ -121,7 +129,6 @@ def load_campaign_data(
             select(Features.variant_id, Features.values).where(Features.variant_id.in_(variant_ids))
         ).all()
     )
-    names = session.scalar(select(Features.names).where(Features.variant_id == variant_ids[0]))
     sequences: dict[int, list[list[str]]] = {}
     kept = [Scene.campaign_id == campaign_id, Scene.batch <= up_to_batch]
     if not include_rejected:
@@ -137,13 +144,13 @@ def load_campaign_data(
             sequences.setdefault(variant_id, []).append(sequence)
     # labels are the label slots obj0, obj1, ... of the canonical order, not object ids: two
     # scenes name their two DHL boxes in either order, slot k is always the k-th in label order
-    labels = slot_names(len(rows[0].labels))
+    labels, names = slot_names(len(rows[0].labels)), rows[0].names
     scenes: dict[int, SceneData] = {}
     for r in rows:
         scene = scenes.setdefault(r.index, SceneData(r.index, r.split, r.batch))
         found = sequences.get(r.variant_id)
-        if not found or len(r.labels) != len(labels):
-            continue  # no feasible plan stored (or another object count): nothing to learn
+        if not found or r.names != names:
+            continue  # no feasible plan stored (or other features): nothing to learn
         position = {object_id: k for k, object_id in enumerate(r.labels)}
         scene.features.append(np.asarray(values[r.variant_id], dtype=float))
         scene.sequences.append(np.array([[position[o] for o in s] for s in found], dtype=np.int64))
@@ -244,7 +251,8 @@ def score(model: RPCRanker, references) -> Score:
 
 
 def _compatible(model: RPCRanker, data: CampaignData) -> bool:
-    return model.label_names_ == data.labels and model.n_features_in_ == len(data.feature_names)
+    """Whether ``model`` ranks these labels from these features (names: one encoding)."""
+    return model.label_names_ == data.labels and model.feature_names_in_ == data.feature_names
 
 
 def champion_row(session: Session, object_set: str | Iterable[str], *, lock: bool = False):
