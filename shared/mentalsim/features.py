@@ -235,8 +235,7 @@ def physics_features(
     ids = [o.id for o in objects]
     reach = float(np.linalg.norm(np.subtract(scenario.workspace_hi, scenario.workspace_lo)))
     r_vis = visibility_ratios(physics, scenario.camera)
-    object_values = _linear_object if encoding == "linear" else _paper_object
-    pair_values = _linear_pair if encoding == "linear" else _paper_pair
+    object_values, pair_values = _VALUES[encoding]
     values = []
     for k, o in enumerate(objects):
         rho = visibility.rho(o.type, r_vis[k])
@@ -319,6 +318,9 @@ def _linear_pair(a: SceneObject, b: SceneObject, contact) -> list:
         [force],
         spatial_relations(a, b),
     ]
+
+
+_VALUES = {"paper": (_paper_object, _paper_pair), "linear": (_linear_object, _linear_pair)}
 
 
 def _euler(rotation: Rotation) -> np.ndarray:

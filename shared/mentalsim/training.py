@@ -115,7 +115,7 @@ def load_campaign_data(
             Features.variant_id,
             Features.labels,
             Features.names,
-        )  # fmt: skip
+        )
         .join(Variant, Variant.scene_id == Scene.id)
         .join(Features, Features.variant_id == Variant.id)
         .where(Scene.campaign_id == campaign_id, Scene.batch <= up_to_batch)
