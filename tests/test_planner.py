@@ -198,3 +198,20 @@ def test_a_plan_out_of_time_returns_the_best_sequence_found_so_far(stacked_boxes
     assert not result.complete
     assert sorted(result.sequence) == sorted(stacked_boxes.ids)  # the first complete sequence
     assert plan(stacked_boxes, exhaustive=True).complete
+
+
+def test_pulling_the_bottom_box_first_has_a_large_pair_regret_and_far_objects_none(stacked_boxes):
+    result = plan(stacked_boxes, exhaustive=True)
+    regret = np.array(result.pair_regret)
+    k = {object_id: i for i, object_id in enumerate(stacked_boxes.ids)}
+    assert regret[k["bottom"], k["top"]] >= 10.0  # drags the top box out of the container
+    assert regret[k["top"], k["bottom"]] == 0.0  # the best order's own direction
+    assert regret[k["barrel"], k["bottle"]] == pytest.approx(0.0, abs=0.05)  # they never touch
+    assert regret[k["bottle"], k["barrel"]] == pytest.approx(0.0, abs=0.05)
+
+
+def test_pruned_pair_regrets_never_exceed_the_exhaustive_ones_on_generated_scenes():
+    (scene,), (other,) = generate_scenes(BUILTIN_SCENARIOS["supermarket"], 2, seed=5, variants=1)
+    for s in (scene, other):
+        pruned, full = plan(s), plan(s, exhaustive=True)
+        assert np.all(np.array(pruned.pair_regret) <= np.array(full.pair_regret) + 1e-6)

@@ -155,6 +155,7 @@ def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> Wo
                 "simulated_nodes": p.simulated_nodes,
                 "significant_nodes": p.significant_nodes,
                 "relaxed": p.relaxed,
+                "lost": p.lost,
                 "seconds": p.seconds,
             }
         )
@@ -163,10 +164,20 @@ def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> Wo
 
 
 def _features(scene: SceneModel, encoding: str) -> dict[str, Any] | None:
+    """The variant's features, and the pairwise regrets of its nominal exhaustive search (what
+    getting each pair wrong costs: the damage-aware training weights)."""
+    from mentalsim.clustering import MAX_CLUSTER
     from mentalsim.features import scene_features
+    from mentalsim.planner import plan
 
     features = scene_features(scene, encoding=encoding)
-    return {"labels": scene.ids, "names": list(features.names), "values": features.values.tolist()}
+    regret = plan(scene, exhaustive=True).pair_regret if len(scene.ids) <= MAX_CLUSTER else None
+    return {
+        "labels": scene.ids,
+        "names": list(features.names),
+        "values": features.values.tolist(),
+        "pair_regret": regret,
+    }
 
 
 class _Heartbeat(threading.Thread):

@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from mentalsim.cost import DEFAULT_WEIGHTS, LOST_COST, sequence_damage
+from mentalsim.cost import DEFAULT_WEIGHTS, LOST_COST, NODE_COST_CAP, sequence_damage
 from mentalsim.noise import NOISELESS, Noise, NoiseDraw
 from mentalsim.removal import removal_cost, remove_object, start_scene
 from mentalsim.scene import Scene
@@ -52,6 +52,7 @@ PRUNE_CATEGORIES = (
     "planning_failure",
 )
 SIGNIFICANT_COST = 2.0  # a node costing more moved something significantly (Table 2)
+REGRET_CAP = NODE_COST_CAP + LOST_COST  # regret of a pair whose inversion no order survives
 KNOWN_TRANSLATION = 0.001  # metres: poses this close make a known subtree
 KNOWN_ROTATION = 0.01  # radians
 
@@ -87,6 +88,10 @@ class PlanResult:
     lost: list[str] = field(default_factory=list)  # relaxed: objects that fell out, listed last
     complete: bool = True  # False: the time budget ended the search early (anytime result)
     regrasps: int = 0  # removals whose first grasp pushed the object, so it was grasped again
+    # pair_regret[a][b]: a lower bound on how much more damage than the best the cheapest
+    # sequence removing a before b does (objects in the order of ``active``; REGRET_CAP when
+    # no feasible sequence does); None when clusters were planned apart
+    pair_regret: list[list[float]] | None = None
 
     @property
     def damage(self) -> float:
@@ -133,17 +138,41 @@ class _Search:
         self.deadline = deadline  # perf_counter time after which the best sequence so far wins
         self.interrupted = False
         self.extra = [i for i in scene.ids if i not in active]
+        self.index = {object_id: k for k, object_id in enumerate(active)}
+        # lower bounds on the damage of the cheapest sequence removing a before b
+        self.pair_bound = np.full((len(active), len(active)), math.inf)
         self.pruned = dict.fromkeys(PRUNE_CATEGORIES, 0)
         self.simulated = self.significant = self.regrasps = 0
         self.best = (math.inf, (), (), ())  # damage, order, node costs, lost objects
         self.second = (math.inf, (), (), ())
         self.cache: dict[frozenset, list[tuple[dict[str, np.ndarray], _Subtree]]] = {}
 
+    def bound(self, prefix: tuple, lower: float) -> None:
+        """Every completion of ``prefix`` does at least ``lower`` damage: bound the pairs such a
+        completion can order (all but those where the prefix removed b and not a before it)."""
+        index, bound = self.index, self.pair_bound
+        done = [index[o] for o in prefix if o in index]
+        allowed = np.ones(bound.shape, dtype=bool)
+        for k, b in enumerate(done):
+            allowed[:, b] = False
+            allowed[done[:k], b] = True
+        np.minimum(bound, np.where(allowed, lower, math.inf), out=bound)
+
     def offer(self, total: float, order: tuple, costs: tuple, lost: tuple) -> None:
+        positions = [self.index[o] for o in order if o in self.index]
+        for k, a in enumerate(positions):
+            later = positions[k + 1 :]
+            self.pair_bound[a, later] = np.minimum(self.pair_bound[a, later], total)
         if total < self.best[0]:
             self.best, self.second = (total, order, costs, lost), self.best
         elif total < self.second[0] and order != self.best[1]:
             self.second = (total, order, costs, lost)
+
+    def regrets(self) -> list[list[float]]:
+        """``pair_regret`` of the result (see :class:`PlanResult`)."""
+        regret = np.minimum(self.pair_bound - self.best[0], REGRET_CAP)
+        np.fill_diagonal(regret, 0.0)
+        return np.maximum(regret, 0.0).round(6).tolist()
 
     def _lookup(self, remaining, poses):
         for known, result in self.cache.get(frozenset(remaining), ()):
@@ -170,6 +199,7 @@ class _Search:
                 if math.isfinite(known.cost):
                     order = prefix + known.order + lost
                     self.offer(acc + known.cost, order, costs + known.node_costs, known.lost + lost)
+                    self.bound(prefix, acc + known.cost)
                 return known
         # nodes still to come below this one, each costing >= 1 (a lost one costs LOST_COST >= 1)
         min_rest = len(remaining) - (1 if self.extra else 2)
@@ -181,11 +211,13 @@ class _Search:
         for active in order:
             if math.isfinite(self.best[0]) and time.perf_counter() > self.deadline:
                 self.interrupted = True  # anytime: out of time, keep the best sequence found
+                self.bound(prefix, acc + 1 + min_rest)
                 break
             rest = tuple(r for r in remaining if r != active)
             if not self.exhaustive and acc + 1 + min_rest >= self.best[0]:
                 self.pruned["cost_exceeded"] += 1 + below
                 best.bound = min(best.bound, 1 + min_rest)
+                self.bound(prefix + (active,), acc + 1 + min_rest)
                 continue
             physics.restore(state)
             passive = [i for i in in_scene if i != active]
@@ -208,6 +240,7 @@ class _Search:
             if not self.exhaustive and acc + damage + min_rest >= self.best[0]:
                 self.pruned["cost_exceeded"] += below
                 best.bound = min(best.bound, damage + min_rest)
+                self.bound(prefix + (active,), acc + damage + min_rest)
                 continue
             for object_id in fallen:  # relaxed: a fallen object is lost, not removed
                 physics.park(object_id)
@@ -315,4 +348,5 @@ def plan(
         lost=list(lost),
         complete=not search.interrupted,
         regrasps=search.regrasps,
+        pair_regret=search.regrets() if found else None,
     )

@@ -124,6 +124,7 @@ class Sample(Base):
     simulated_nodes: Mapped[int] = mapped_column(Integer)
     significant_nodes: Mapped[int] = mapped_column(Integer)
     relaxed: Mapped[bool] = mapped_column(Boolean, default=False)
+    lost: Mapped[list | None] = mapped_column(JSON)  # objects that fell out (relaxed plans)
     seconds: Mapped[float] = mapped_column(Float)
     rejected: Mapped[bool] = mapped_column(Boolean, default=False)  # set by the trainer
 
@@ -136,6 +137,9 @@ class Features(Base):
     labels: Mapped[list] = mapped_column(JSON)  # object ids in label order
     names: Mapped[list] = mapped_column(JSON)
     values: Mapped[list] = mapped_column(JSON)
+    # [a][b]: how much more damage than the best the cheapest order removing label a before
+    # label b does, from the nominal exhaustive search (PlanResult.pair_regret); None: not known
+    pair_regret: Mapped[list | None] = mapped_column(JSON)
 
 
 class Worker(Base):
