@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import FIRST_COMPLETED, Executor, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 
@@ -44,7 +44,7 @@ from mentalsim.cost import DEFAULT_WEIGHTS, LOST_COST
 from mentalsim.damage import execute, execute_many
 from mentalsim.errors import SceneError
 from mentalsim.noise import NOISELESS, Noise, NoiseDraw
-from mentalsim.planner import PlanResult
+from mentalsim.planner import PlanResult, plan
 from mentalsim.repetitions import default_processes
 from mentalsim.scene import Scene
 
@@ -136,8 +136,6 @@ def _plan_task(job) -> PlanResult | None:
     try:
         if active is None:
             return plan_scene(scene, draw=draw, weights=weights, time_budget=budget)
-        from mentalsim.planner import plan
-
         return plan(scene, draw=draw, weights=weights, active=active, time_budget=budget)
     except SceneError:
         if draw.noise == NOISELESS:
@@ -163,8 +161,6 @@ class _Inline(Executor):
     """Runs each task at once in this process (one core, or no process pool wanted)."""
 
     def submit(self, fn, /, *args, **kwargs):
-        from concurrent.futures import Future
-
         future: Future = Future()
         try:
             future.set_result(fn(*args, **kwargs))
