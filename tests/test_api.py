@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from hypothesis import given
@@ -14,9 +16,14 @@ from sqlalchemy.engine import make_url
 
 from factory_support import fresh_database
 from mentalsim.api_benchmark import train_champion
+from mentalsim.features import scene_features
 from mentalsim.generation import generate_scenes
+from mentalsim.planner import plan
+from mentalsim.ranking import RPCRanker
 from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.scene import parse_scene
 from mentalsim.storage import Model, make_engine, make_sessions
+from mentalsim.training import object_set_key
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "test-key-0123456789"
@@ -112,6 +119,81 @@ def test_a_planned_answer_reports_its_expected_damage_and_lost_objects(client):
     assert cluster["lost_per_run"] >= 0 and cluster["damage_std"] >= 0
     assert body["expected_damage"] == cluster["expected_damage"]
     assert body["lost_per_run"] == cluster["lost_per_run"]
+
+
+def _model_of_the_example_predicting(order: list[str]) -> RPCRanker:
+    """A real RPC model fitted on the logistics example's own features, always ranked ``order``:
+    it predicts ``order`` for that scene."""
+    scene = parse_scene(_scene())
+    features = scene_features(scene)
+    ranks = [order.index(i) + 1 for i in scene.ids]
+    return RPCRanker().fit(
+        np.repeat(features.values[None], 3, axis=0), np.array([ranks] * 3),
+        feature_names=features.names,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def serving(tmp_path, monkeypatch):
+    """``serving(model)``: a client of the API whose fresh database has ``model`` as the
+    champion of the logistics example's object set."""
+    with contextlib.ExitStack() as stack:
+
+        def serve(model: RPCRanker) -> TestClient:
+            url = stack.enter_context(fresh_database("sqlite", tmp_path))
+            engine = make_engine(url)
+            with make_sessions(engine).begin() as session:
+                session.add(Model(
+                    version=1, campaign_id=None, status="champion", reason="test",
+                    object_set=object_set_key(o["type"] for o in _scene()["objects"]),
+                    parent_version=None, training_scenes=1, metrics={}, model=model.to_dict(),
+                ))  # fmt: skip
+            engine.dispose()
+            monkeypatch.setenv("DATABASE_URL", url)
+            monkeypatch.setenv("MENTALSIM_VAR", str(tmp_path / "var"))
+            monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+            monkeypatch.setenv("REDIS_URL", "redis://127.0.0.1:1/0")
+            from mentalsim_api.main import create_app
+
+            return stack.enter_context(TestClient(create_app()))
+
+        yield serve
+
+
+def test_verified_auto_falls_back_to_planning_when_the_models_order_loses_an_object(serving):
+    # a model that predicts the bottom box first: box_top, lying on it, falls out of the
+    # container when the bottom box is pulled out (the issue's demo answer)
+    bad = _model_of_the_example_predicting(["box_bottom", "box_top", "bottle", "barrel"])
+    client = serving(bad)
+    predicted = client.post("/v1/sequence?mode=model", json=_scene()).json()
+    assert predicted["method"] == "model" and predicted["verified"] is None
+    assert predicted["sequence"] == ["box_bottom", "box_top", "bottle", "barrel"]
+    assert predicted["clusters"][0]["simulated_cost"] is None
+
+    body = client.post("/v1/sequence", json=_scene()).json()
+    (cluster,) = body["clusters"]
+    assert body["method"] == "plan" and cluster["method"] == "plan"
+    assert body["sequence"].index("box_top") < body["sequence"].index("box_bottom")
+    assert body["verified"] is False and cluster["verified"] is False
+    assert cluster["model_sequence"] == predicted["sequence"]
+    assert cluster["simulated_lost"] == ["box_top"] and cluster["simulated_cost"] > 3.0
+    assert "loses box_top when simulated: planned" in body["fallback"]
+    assert body["model_version"] is None and cluster["expected_damage"] >= 3.0
+
+
+def test_verified_auto_keeps_a_good_models_order(serving):
+    nominal = plan(parse_scene(_scene())).sequence
+    assert nominal.index("box_top") < nominal.index("box_bottom")
+    client = serving(_model_of_the_example_predicting(nominal))
+    body = client.post("/v1/sequence", json=_scene()).json()
+    (cluster,) = body["clusters"]
+    assert body["method"] == "model" and body["sequence"] == nominal
+    assert body["verified"] is True and body["fallback"] is None and body["model_version"] == 1
+    assert cluster["simulated_cost"] == pytest.approx(3.0, abs=0.05)  # three quiet nodes
+    assert cluster["simulated_lost"] == [] and cluster["expected_damage"] is None
+    # a budget too small to simulate in answers the prediction unverified
+    quick = client.post("/v1/sequence?budget=0.2", json=_scene()).json()
+    assert quick["method"] == "model" and quick["verified"] is None
 
 
 def _with(path, value, scene=None):

@@ -4,7 +4,10 @@ A private SQLite database gets a champion trained on really planned logistics sc
 scenes x 2 variants x 3 repetitions), the API runs as its own uvicorn process (as ``mentalsim
 api`` runs it), and a real HTTP client (httpx) posts 4-object scenes of the trained object set,
 features included, with 1 and then 16 concurrent clients. Each client posts scenes from a fixed
-set of generated scenes in turn.
+set of generated scenes in turn, with ``mode=model`` (the pure prediction) or ``mode=auto``
+(the prediction verified by one nominal simulation, planned instead where it fails: Section 5,
+anytime deployment); for ``auto`` the latencies of kept and of rejected predictions are given
+apart.
 """
 
 from __future__ import annotations
@@ -64,37 +67,54 @@ def train_champion(database_url: str, name: str = "bench"):
     return outcome
 
 
-def _run(client: httpx.Client, bodies, count: int, offset: int) -> tuple[list[float], int]:
-    latencies, errors = [], 0
+def _run(client: httpx.Client, bodies, count: int, offset: int, mode: str) -> list[tuple]:
+    """``count`` requests in turn: (seconds, ok, verified) each."""
+    out = []
     for k in range(count):
         start = time.perf_counter()
-        response = client.post("/v1/sequence?mode=model", json=bodies[(offset + k) % len(bodies)])
-        latencies.append(time.perf_counter() - start)
-        errors += response.status_code != 200
-    return latencies, errors
+        response = client.post(f"/v1/sequence?mode={mode}", json=bodies[(offset + k) % len(bodies)])
+        seconds = time.perf_counter() - start
+        ok = response.status_code == 200
+        out.append((seconds, ok, response.json()["verified"] if ok else None))
+    return out
 
 
-def _measure(url: str, bodies, clients: int, requests: int) -> dict:
-    per_client = max(1, requests // clients)
-    with ThreadPoolExecutor(clients) as pool:
-        sessions = [httpx.Client(base_url=url, timeout=30) for _ in range(clients)]
-        start = time.perf_counter()
-        results = list(pool.map(lambda k: _run(sessions[k], bodies, per_client, k), range(clients)))
-        wall = time.perf_counter() - start
-        for session in sessions:
-            session.close()
-    latencies = np.array([t for r, _ in results for t in r]) * 1000
+def _percentiles(seconds: list[float]) -> dict:
+    if not seconds:
+        return {"requests": 0}
+    ms = np.array(seconds) * 1000
     return {
-        "clients": clients,
-        "requests": int(latencies.size),
-        "errors": int(sum(e for _, e in results)),
-        "p50_ms": float(np.percentile(latencies, 50)),
-        "p99_ms": float(np.percentile(latencies, 99)),
-        "requests_per_second": latencies.size / wall,
+        "requests": len(seconds),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
     }
 
 
-def run_benchmark(*, requests: int = 400, workers: int = 1) -> dict:
+def _measure(url: str, bodies, clients: int, requests: int, mode: str = "model") -> dict:
+    per_client = max(1, requests // clients)
+    with ThreadPoolExecutor(clients) as pool:
+        sessions = [httpx.Client(base_url=url, timeout=60) for _ in range(clients)]
+        start = time.perf_counter()
+        results = [
+            row
+            for rows in pool.map(
+                lambda k: _run(sessions[k], bodies, per_client, k, mode), range(clients)
+            )
+            for row in rows
+        ]
+        wall = time.perf_counter() - start
+        for session in sessions:
+            session.close()
+    out = {"clients": clients, **_percentiles([t for t, _, _ in results])}
+    out["errors"] = sum(not ok for _, ok, _ in results)
+    out["requests_per_second"] = len(results) / wall
+    if mode == "auto":  # verified and kept, or rejected and planned
+        out["kept"] = _percentiles([t for t, _, v in results if v is True])
+        out["rejected"] = _percentiles([t for t, _, v in results if v is False])
+    return out
+
+
+def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model") -> dict:
     bodies = [
         group[0].to_dict()
         for group in generate_scenes(BUILTIN_SCENARIOS["logistics"], _SCENES, seed=7, variants=1)
@@ -126,9 +146,12 @@ def run_benchmark(*, requests: int = 400, workers: int = 1) -> dict:
                     raise RuntimeError("the API did not start")
                 time.sleep(0.2)
             _measure(url, bodies, 1, 20)  # warm-up: calibrations, model, pybullet clients
-            single = _measure(url, bodies, 1, requests)
-            concurrent = _measure(url, bodies, 16, requests)
+            single = _measure(url, bodies, 1, requests, mode)
+            concurrent = _measure(url, bodies, 16, requests, mode)
         finally:
             server.terminate()
             server.wait(timeout=30)
-    return {"uvicorn_workers": workers, "one_client": single, "sixteen_clients": concurrent}
+    return {
+        "mode": mode, "uvicorn_workers": workers,
+        "one_client": single, "sixteen_clients": concurrent,
+    }  # fmt: skip

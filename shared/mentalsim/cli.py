@@ -254,7 +254,8 @@ def _cmd_bench_factory(args) -> int:
 def _cmd_bench_api(args) -> int:
     from mentalsim.api_benchmark import run_benchmark
 
-    return _print_report(run_benchmark(requests=args.requests, workers=args.workers), args.json)
+    report = run_benchmark(requests=args.requests, workers=args.workers, mode=args.mode)
+    return _print_report(report, args.json)
 
 
 def _cmd_bench_planner(args) -> int:
@@ -399,6 +400,10 @@ def _build_parser() -> argparse.ArgumentParser:
     api = benches.add_parser("api", help="POST /v1/sequence latency, 1 and 16 clients")
     api.add_argument("--requests", type=_positive, default=400, help="requests per run")
     api.add_argument("--workers", type=_positive, default=1, help="uvicorn worker processes")
+    api.add_argument(
+        "--mode", choices=("model", "auto"), default="model",
+        help="model: the prediction alone; auto: verified by a nominal simulation",
+    )  # fmt: skip
     api.add_argument("--json", action="store_true")
     api.set_defaults(func=_cmd_bench_api)
     factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")

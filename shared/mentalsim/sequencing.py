@@ -7,6 +7,13 @@ real robot meets (:func:`mentalsim.robust.plan_robust`). Scenes of more than fou
 split into clusters (Section 6.1.3) and each cluster is decided on its own: a cluster with a
 model is predicted from the features of its own objects, one without is planned with every
 object still in the scene.
+
+In ``auto`` mode a predicted order is *verified* before it is answered, when the budget allows
+(:data:`VERIFY_BUDGET`): carried out once in physics without noise
+(:func:`mentalsim.damage.execute`, the removal the planner simulates), from the state the
+previous clusters left. If it loses an object, cannot remove one, or costs more than
+:data:`VERIFY_COST_PER_NODE` per node, the cluster is planned instead with what remains of its
+budget, and the answer says why.
 """
 
 from __future__ import annotations
@@ -18,15 +25,27 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from mentalsim.clustering import MAX_CLUSTER, clusters
+from mentalsim.damage import Execution, execute
 from mentalsim.errors import MentalsimError
 from mentalsim.features import encoding_of, scene_features
 from mentalsim.metrics import ranks_to_order
+from mentalsim.noise import NOISELESS, NoiseDraw
+from mentalsim.planner import SIGNIFICANT_COST
 from mentalsim.ranking import RPCRanker
 from mentalsim.robust import DEFAULT_BUDGET, plan_robust
 from mentalsim.scene import Scene
 from mentalsim.training import object_set_key
 
 MODES = ("auto", "plan", "model")
+
+#: A verified order may cost at most this much per node, the paper's threshold of significant
+#: movement (Table 2). An order that moves nothing costs exactly 1 a node; on 56 generated
+#: 4-object scenes of both scenarios this rule kept 155 of the 174 orders within 0.5 of the
+#: cheapest and rejected all 968 orders more than 5 worse than it (most of them lose an object).
+VERIFY_COST_PER_NODE = SIGNIFICANT_COST
+#: The least budget (seconds per cluster) with which a predicted order is verified: the slowest
+#: nominal run of a 4-object scene measured (0.25 s; median 0.06 s) with some room.
+VERIFY_BUDGET = 0.3
 
 #: object set key -> (model version, model) of its champion, or None
 Champions = Callable[[str], tuple[int, RPCRanker] | None]
@@ -49,6 +68,10 @@ class ClusterDecision:
     damage_std: float | None = None
     lost_per_run: float | None = None  # plan: objects lost (or not removable) per run
     runs: int | None = None  # plan: runs under noise behind these figures
+    model_sequence: list[str] | None = None  # the champion's predicted order
+    verified: bool | None = None  # auto: the prediction passed (True) or failed (False) a run
+    simulated_cost: float | None = None  # auto: the predicted order's cost, carried out nominally
+    simulated_lost: list[str] | None = None  # auto: objects that run lost
 
 
 @dataclass
@@ -58,6 +81,7 @@ class Decision:
     clusters: list[ClusterDecision] = field(default_factory=list)
     fallback: str | None = None  # why planning was used in auto mode
     seconds: float = 0.0
+    verified: bool | None = None  # every verified prediction passed; None: none was verified
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,6 +109,71 @@ def _plan_matrix(sequence: list[str], objects: list[str]) -> np.ndarray:
     ).reshape(n, n)  # fmt: skip
 
 
+def _verify(
+    scene: Scene, sequence: list[str], active: list[str], seed: int
+) -> tuple[Execution, str | None]:
+    """The predicted ``sequence`` carried out once without noise, and what is wrong with it
+    (``None``: it is kept)."""
+    run = execute(scene, sequence, draw=NoiseDraw(NOISELESS, (seed,)), active=active)
+    nodes = len(run.node_costs)
+    if run.lost:
+        return run, f"loses {', '.join(run.lost)}"
+    if run.failures:
+        return run, f"cannot remove {', '.join(run.failures)}"
+    if run.cost > VERIFY_COST_PER_NODE * nodes:
+        return run, (
+            f"costs {run.cost:.2f} over {nodes} nodes (more than {VERIFY_COST_PER_NODE:g} a node)"
+        )
+    return run, None
+
+
+def _plan(scene, sub, key, *, seed, time_budget, executor) -> tuple[ClusterDecision, dict]:
+    """The robust plan of cluster ``sub`` in ``scene``, and where it leaves the other objects."""
+    result = plan_robust(
+        scene, seed=seed, active=sub.ids, time_budget=time_budget, executor=executor
+    )
+    if result.sequence is None:
+        raise MentalsimError(f"no removal sequence exists for objects {sub.ids}")
+    finite = result.runs > 0
+    decision = ClusterDecision(
+        sub.ids, key, "plan", result.sequence, _plan_matrix(result.sequence, sub.ids).tolist(),
+        plan_complete=result.nominal.complete if result.nominal else None,
+        expected_damage=result.expected_damage if finite else None,
+        damage_std=result.damage_std if finite else None,
+        lost_per_run=result.lost_per_run if finite else None,
+        runs=result.runs,
+    )  # fmt: skip
+    return decision, result.final_poses
+
+
+def _predicted(scene, sub, key, champion, *, verify, seed, time_budget, executor, visibility):
+    """Cluster ``sub``'s order predicted by ``champion``; with ``verify``, carried out once in
+    ``scene`` and planned instead if it fails. Returns the decision, where it leaves the other
+    objects, and why the prediction was rejected (``None``: kept, or not verified)."""
+    start = time.perf_counter()
+    version, model = champion
+    sequence, matrix = _predict(sub, model, visibility)
+    decision = ClusterDecision(
+        sub.ids, key, "model", sequence, matrix.tolist(), version, model_sequence=sequence
+    )
+    if not verify:
+        return decision, {}, None  # predicted, not simulated: the other objects keep their poses
+    run, problem = _verify(scene, sequence, sub.ids, seed)
+    final, reason = run.final_poses, None
+    if problem is not None:
+        reason = (
+            f"model v{version}'s order {' -> '.join(sequence)} {problem} when simulated: "
+            "planned by mental simulation"
+        )
+        left = max(time_budget - (time.perf_counter() - start), 0.0)
+        decision, final = _plan(scene, sub, key, seed=seed, time_budget=left, executor=executor)
+        decision.model_sequence = sequence
+    decision.verified = problem is None
+    decision.simulated_cost = run.cost
+    decision.simulated_lost = list(run.lost)
+    return decision, final, reason
+
+
 def decide(
     scene: Scene,
     *,
@@ -100,12 +189,15 @@ def decide(
     Parameters
     ----------
     mode : {"auto", "plan", "model"}
-        ``auto`` predicts where a champion exists and plans elsewhere; ``plan`` always plans;
-        ``model`` never plans and raises :class:`NoModelError` without a champion.
+        ``auto`` predicts where a champion exists, verifies the prediction when
+        ``time_budget`` is at least :data:`VERIFY_BUDGET` and plans where there is no champion
+        or the prediction failed; ``plan`` always plans; ``model`` only predicts (no
+        simulation) and raises :class:`NoModelError` without a champion.
     champions : callable
         Object set key -> ``(version, model)`` of its champion, or ``None``.
     time_budget : float
-        Seconds each planned cluster's robust plan may take.
+        Seconds per cluster: of the verification and the robust plan after it, or of the
+        robust plan alone.
     visibility : callable, optional
         Scene -> visibility calibration, to reuse calibrations between calls.
     executor : concurrent.futures.Executor, optional
@@ -118,40 +210,28 @@ def decide(
     current = scene
     decisions: list[ClusterDecision] = []
     missing: list[str] = []
+    rejected: list[str] = []
     for group in groups:
         sub = scene.with_objects(scene.object(i) for i in group)
         key = object_set_key(o.type.name for o in sub.objects)
         champion = None if mode == "plan" else champions(key)
         if champion is None and mode == "model":
             raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
-        if champion is not None:
-            version, model = champion
-            sequence, matrix = _predict(sub, model, visibility)
-            decisions.append(
-                ClusterDecision(sub.ids, key, "model", sequence, matrix.tolist(), version)
-            )
-            final = {}  # predicted, not simulated: the other objects keep their poses
-        else:
+        if champion is None:
             if mode == "auto":
                 missing.append(key)
-            result = plan_robust(
-                current, seed=seed, active=sub.ids, time_budget=time_budget, executor=executor
+            decision, final = _plan(
+                current, sub, key, seed=seed, time_budget=time_budget, executor=executor
             )
-            if result.sequence is None:
-                raise MentalsimError(f"no removal sequence exists for objects {sub.ids}")
-            sequence = result.sequence
-            finite = result.runs > 0
-            decisions.append(
-                ClusterDecision(
-                    sub.ids, key, "plan", sequence, _plan_matrix(sequence, sub.ids).tolist(),
-                    plan_complete=result.nominal.complete if result.nominal else None,
-                    expected_damage=result.expected_damage if finite else None,
-                    damage_std=result.damage_std if finite else None,
-                    lost_per_run=result.lost_per_run if finite else None,
-                    runs=result.runs,
-                )
+        else:
+            decision, final, reason = _predicted(
+                current, sub, key, champion, seed=seed, time_budget=time_budget,
+                verify=mode == "auto" and time_budget >= VERIFY_BUDGET,
+                executor=executor, visibility=visibility,
             )  # fmt: skip
-            final = result.final_poses
+            if reason is not None:
+                rejected.append(reason)
+        decisions.append(decision)
         removed = set(group)
         left = [o for o in current.objects if o.id not in removed]
         if left:
@@ -159,15 +239,15 @@ def decide(
                 o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o for o in left
             )
     methods = {d.method for d in decisions}
+    reasons = [
+        f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental simulation"
+    ] if missing else []  # fmt: skip
+    checks = [d.verified for d in decisions if d.verified is not None]
     return Decision(
         sequence=[i for d in decisions for i in d.sequence],
         method=methods.pop() if len(methods) == 1 else "mixed",
         clusters=decisions,
-        fallback=(
-            f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental "
-            "simulation"
-            if missing
-            else None
-        ),
+        fallback="; ".join(reasons + rejected) or None,
         seconds=time.perf_counter() - start,
+        verified=all(checks) if checks else None,
     )

@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
+from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
+
 MAX_OBJECTS = 12
 
 
@@ -69,6 +71,23 @@ class ClusterPublic(BaseModel):
         None, description="plan: objects lost (or not removable) per run under noise"
     )
     runs: int | None = Field(None, description="plan: runs under noise behind these figures")
+    model_sequence: list[str] | None = Field(
+        None,
+        description="the champion's predicted order; differs from sequence when verification "
+        "rejected it",
+    )
+    verified: bool | None = Field(
+        None,
+        description="auto: whether the predicted order passed its nominal simulation (no lost "
+        f"object, at most {VERIFY_COST_PER_NODE:g} a node); null: not simulated (mode=model, no "
+        f"model, budget < {VERIFY_BUDGET:g} s)",
+    )
+    simulated_cost: float | None = Field(
+        None, description="auto: summed node costs of the predicted order, simulated nominally"
+    )
+    simulated_lost: list[str] | None = Field(
+        None, description="auto: objects the predicted order lost out of the workspace"
+    )
 
 
 class SequencePublic(BaseModel):
@@ -77,8 +96,16 @@ class SequencePublic(BaseModel):
     model_version: int | None  # of the first cluster decided by a model
     object_set: str  # of the whole scene
     clusters: list[ClusterPublic]
-    fallback: str | None
+    fallback: str | None = Field(
+        description="why a cluster was planned in auto mode: no model, or the model's order "
+        "failed its simulation"
+    )
     seconds: float
+    verified: bool | None = Field(
+        None,
+        description="auto: every predicted order that was simulated passed; false: one was "
+        "rejected and planned instead; null: none was simulated",
+    )
     expected_damage: float | None = Field(
         None, description="summed over the clusters, when every cluster was planned"
     )

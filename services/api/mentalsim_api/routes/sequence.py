@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
-from mentalsim.sequencing import decide
+from mentalsim.sequencing import VERIFY_BUDGET, decide
 from mentalsim.training import object_set_key
 from mentalsim_api.deps import StateDep
 from mentalsim_api.schemas import Message, SceneIn, SequencePublic
@@ -28,13 +28,21 @@ def post_sequence(
     state: StateDep,
     mode: Literal["auto", "plan", "model"] = "auto",
     budget: Annotated[
-        float, Query(gt=0, le=600, description="seconds of robust planning per cluster")
+        float,
+        Query(
+            gt=0,
+            le=600,
+            description="seconds per cluster: of verifying the model's order (auto, from "
+            f"{VERIFY_BUDGET:g} s) and of robust planning",
+        ),
     ] = DEFAULT_BUDGET,
 ) -> SequencePublic:
     """The removal sequence of a scene: predicted by the champion of its object set, or, without
     one (``mode=auto``) or on request (``mode=plan``), planned by mental simulation: the order
     with the least expected damage under perception noise, with that damage and its lost
-    objects."""
+    objects. ``mode=auto`` simulates the predicted order once and plans instead if it loses an
+    object or costs more than 2.0 a node (``verified``, ``fallback``); ``mode=model`` only
+    predicts."""
     scene = parse_scene(scene_in.to_scene_json())
     decision = decide(
         scene, mode=mode, champions=state.champions, time_budget=budget,
@@ -52,4 +60,5 @@ def post_sequence(
         seconds=decision.seconds,
         expected_damage=sum(c.expected_damage for c in decision.clusters) if planned else None,
         lost_per_run=sum(c.lost_per_run for c in decision.clusters) if planned else None,
+        verified=decision.verified,
     )
