@@ -278,6 +278,19 @@ def _cmd_bench_planner(args) -> int:
     return _print_report(report, args.json)
 
 
+def _cmd_bench_strategy(args) -> int:
+    from mentalsim.robust import DEFAULT_BUDGET
+    from mentalsim.strategy_benchmark import SCENARIOS, SEED, champion_paths, run_benchmark
+
+    models = champion_paths(args.model, (args.scenario,) if args.scenario else SCENARIOS)
+    report = run_benchmark(
+        models=models, scenes_per_scenario=args.scenes, draws=args.draws,
+        seed=SEED if args.seed is None else args.seed, budget=args.budget or DEFAULT_BUDGET,
+        progress=not args.json,
+    )  # fmt: skip
+    return _print_report(report, args.json)
+
+
 def _cmd_reproduce(args) -> int:
     from mentalsim.report import write_report
     from mentalsim.reproduction import FULL, QUICK, SCENARIOS, Config, live_factory, run
@@ -423,6 +436,24 @@ def _build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--seed", type=int, default=0)
     planner.add_argument("--json", action="store_true")
     planner.set_defaults(func=_cmd_bench_planner)
+
+    strategy = benches.add_parser(
+        "strategy", help="damage of the champion (model, verified auto), planner and baselines"
+    )
+    strategy.add_argument(
+        "--model", action="append", default=[], metavar="SCENARIO=FILE|DIR",
+        help="a scenario's champion JSON, or a directory of <object set key>.json "
+        "(default: the shipped champions); repeatable",
+    )  # fmt: skip
+    strategy.add_argument(
+        "--scenario", choices=("logistics", "supermarket"), help="(default: both)"
+    )
+    strategy.add_argument("--scenes", type=_positive, default=20, help="scenes per scenario")
+    strategy.add_argument("--draws", type=_positive, default=5, help="noise draws per scene")
+    strategy.add_argument("--seed", type=int, help="scene seed (default: the held-out one)")
+    strategy.add_argument("--budget", type=_seconds, help="seconds per robust plan (1.5)")
+    strategy.add_argument("--json", action="store_true")
+    strategy.set_defaults(func=_cmd_bench_strategy)
 
     features = benches.add_parser("features", help="feature extraction time per scene")
     features.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")
