@@ -9,7 +9,8 @@ uses those repetitions to answer:
 1. **candidates**: the sequence and the runner-up of the nominal plan and of each noisy
    repetition, planned in parallel on the available cores for as long as a share
    (``PLANNING_SHARE``) of the time budget allows, and later whenever a single candidate is
-   left standing;
+   left standing; and the nearest-first and highest-first orders
+   (:data:`mentalsim.damage.BASELINES`), so that the answer is not worse than those;
 2. **scoring**: the candidates are carried out (:func:`mentalsim.damage.execute_many`, the very
    removal the planner simulates) under fresh draws, every candidate under the same draws
    (common random numbers), orders that begin alike sharing the simulation of their common
@@ -41,7 +42,7 @@ import numpy as np
 
 from mentalsim.clustering import plan_scene
 from mentalsim.cost import DEFAULT_WEIGHTS, LOST_COST
-from mentalsim.damage import execute, execute_many
+from mentalsim.damage import BASELINES, execute, execute_many
 from mentalsim.errors import SceneError
 from mentalsim.noise import NOISELESS, Noise, NoiseDraw
 from mentalsim.planner import PlanResult, plan
@@ -54,6 +55,7 @@ _REPETITION_STREAM, _FRESH_STREAM = 1, 2
 _BUDGET_MARGIN = 0.08  # share of the budget kept free: runs take longer than estimated
 _MIN_RUNS_TO_DROP = 3  # runs a candidate and the leader need before one can be dropped
 _MIN_RUNS_TO_ANSWER = 3  # runs a candidate needs to be the answer (else: the nominal plan's)
+_BASELINE_CANDIDATES = ("nearest_first", "highest_first")
 MAX_REPETITIONS = 20  # noisy plans proposing candidates, however long the budget
 MAX_RUNS = 30  # runs per candidate, however long the budget
 ENOUGH_RUNS = 8  # runs of the last candidate standing after which the race ends
@@ -367,6 +369,11 @@ class _Race:
 
     def run(self) -> RobustPlan:
         self._submit_plan(None)
+        scene = self.scene
+        if self.active is not None:
+            scene = scene.with_objects(scene.object(i) for i in self.active)
+        for name in _BASELINE_CANDIDATES:  # orders that need no search: never worse than these
+            self._propose(BASELINES[name](scene, np.random.default_rng(0)), name.replace("_", "-"))
         while True:
             self._fill()
             if not self.pending:
