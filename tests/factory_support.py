@@ -64,7 +64,7 @@ def fresh_database(kind: str, tmp_path: Path):
     """A migrated, empty database: SQLite in ``tmp_path`` or a new PostgreSQL database."""
     if kind == "sqlite":
         url = f"sqlite:///{tmp_path / 'factory.db'}"
-        migrate(url)
+        migrate(url, shipped_champions=False)
         yield url
         return
     name = f"mentalsim_test_{uuid.uuid4().hex[:10]}"
@@ -72,7 +72,7 @@ def fresh_database(kind: str, tmp_path: Path):
         admin.execute(f'CREATE DATABASE "{name}"')
     url = postgres_url(name).replace("postgresql://", "postgresql+psycopg://", 1)
     try:
-        migrate(url)
+        migrate(url, shipped_champions=False)
         yield url
     finally:
         with psycopg.connect(postgres_admin(), autocommit=True) as admin:

@@ -229,7 +229,7 @@ def test_bad_arguments_give_a_one_line_error(tmp_path, args, message):
 def test_a_factory_counts_as_running_only_with_fresh_worker_heartbeats(tmp_path):
     url = f"sqlite:///{tmp_path / 'factory.db'}"
     assert not live_factory(f"sqlite:///{tmp_path / 'missing' / 'none.db'}")
-    migrate(url)
+    migrate(url, shipped_champions=False)
     assert not live_factory(url)
     engine = make_engine(url)
     with make_sessions(engine).begin() as session:

@@ -42,7 +42,7 @@ def train_champion(database_url: str, name: str = "bench"):
     """A champion trained on really planned logistics scenes (3 base scenes x 2 variants x 3
     repetitions, planned in this process): the model the API benchmark and tests serve.
     Returns the trainer's outcome."""
-    migrate(database_url)
+    migrate(database_url, shipped_champions=False)
     engine = make_engine(database_url)
     sessions = make_sessions(engine)
     scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], 3, seed=4, variants=2)

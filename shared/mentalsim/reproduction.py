@@ -610,7 +610,7 @@ def run(
         say(f"  the full run (80 x 5 x 100, both scenarios): estimated {_clock(estimate_full)}")
         say(f"  database {url}" + ("" if local else " (a running factory does the work)"))
 
-        migrate(url)
+        migrate(url, shipped_champions=False)
         engine = make_engine(url)
         sessions = make_sessions(engine)
         if local:

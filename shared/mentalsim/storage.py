@@ -32,6 +32,7 @@ from sqlalchemy import (
     text,
 )
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
 
 JOB_STATES = ("queued", "running", "done", "failed")
@@ -255,12 +256,31 @@ def make_sessions(engine: Engine) -> sessionmaker:
     return sessionmaker(engine, expire_on_commit=False)
 
 
-def migrate(url: str) -> None:
-    """Bring the database at ``url`` to the newest schema (Alembic ``upgrade head``)."""
+def migrate(url: str, *, shipped_champions: bool = True) -> None:
+    """Bring the database at ``url`` to the newest schema (Alembic ``upgrade head``).
+
+    A database created here starts with the shipped champions (:mod:`mentalsim.shipped`)
+    unless ``shipped_champions`` is false (an experiment that must start from no model).
+    """
     from alembic import command
     from alembic.config import Config
+    from alembic.runtime.migration import MigrationContext
 
-    config = Config()
-    config.set_main_option("script_location", str(Path(__file__).parent / "migrations"))
-    config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
-    command.upgrade(config, "head")
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            new = MigrationContext.configure(connection).get_current_revision() is None
+        config = Config()
+        config.set_main_option("script_location", str(Path(__file__).parent / "migrations"))
+        config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+        command.upgrade(config, "head")
+        if new and shipped_champions:
+            from mentalsim import shipped
+
+            try:
+                with make_sessions(engine).begin() as session:
+                    shipped.install(session)
+            except IntegrityError:
+                pass  # another process created the database and installed them meanwhile
+    finally:
+        engine.dispose()

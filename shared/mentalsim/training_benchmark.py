@@ -122,7 +122,7 @@ def run_benchmark(
 
     with tempfile.TemporaryDirectory(prefix="mentalsim-bench-") as directory:
         url = f"sqlite:///{Path(directory) / 'bench.db'}"
-        migrate(url)
+        migrate(url, shipped_champions=False)
         engine = make_engine(url)
         sessions = make_sessions(engine)
         start = time.perf_counter()

@@ -1,0 +1,67 @@
+"""Shipped champions: learned strategies trained at full size, that a new registry starts with.
+
+The learned strategy is what the system exists for (Section 4): a fresh install should answer
+``POST /v1/sequence`` with a good learned order before it has run any campaign of its own.
+``data/champions/`` holds one RPC model file per object set of the built-in scenarios
+(``<object set key>.json``, :meth:`mentalsim.ranking.RPCRanker.load`) and ``index.json``
+with what each was trained on and how (the command that re-derives it without planning again).
+
+:func:`install` puts them into a registry as the champions of object sets that have no model
+yet; :func:`mentalsim.storage.migrate` does so when it creates a database. A campaign's model
+then replaces a shipped champion only through the gate (Algorithm 4), on the campaign's own
+test scenes, like any other champion.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from mentalsim.errors import MentalsimError
+
+DIRECTORY = Path(__file__).parent / "data" / "champions"
+INDEX = "index.json"
+
+
+def entries(directory: Path = DIRECTORY) -> list[dict[str, Any]]:
+    """The shipped champions of ``directory``'s index (none if it has no index)."""
+    path = directory / INDEX
+    if not path.exists():
+        return []
+    try:
+        index = json.loads(path.read_text())
+        return [dict(entry) for entry in index["champions"]]
+    except (ValueError, KeyError, TypeError) as error:
+        raise MentalsimError(f"{path}: not a shipped-champion index ({error})") from None
+
+
+def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
+    """Make each shipped champion the champion of its object set, where the registry has no
+    model of that object set yet; returns the new versions. Call inside a transaction."""
+    from mentalsim.ranking import RPCRanker
+    from mentalsim.storage import Model
+
+    versions = []
+    for entry in entries(directory):
+        key = entry["object_set"]
+        if session.scalar(select(Model.version).where(Model.object_set == key).limit(1)):
+            continue
+        model = RPCRanker.load(directory / entry["file"])  # checks the file before it serves
+        row = Model(
+            object_set=key,
+            campaign_id=None,
+            status="champion",
+            reason=f"shipped champion: {entry['trained_on']}",
+            parent_version=None,
+            training_scenes=int(entry["training_scenes"]),
+            metrics={"shipped": True, **entry.get("metrics", {})},
+            model=model.to_dict(),
+        )
+        session.add(row)
+        session.flush()
+        versions.append(row.version)
+    return versions
