@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -215,3 +217,14 @@ def test_pruned_pair_regrets_never_exceed_the_exhaustive_ones_on_generated_scene
     for s in (scene, other):
         pruned, full = plan(s), plan(s, exhaustive=True)
         assert np.all(np.array(pruned.pair_regret) <= np.array(full.pair_regret) + 1e-6)
+
+
+def test_a_repetition_whose_noisy_world_does_not_settle_fails_alone():
+    # a generated shelf scene (full-size supermarket run, variant of job 61) whose can rolls off
+    # the shelf in some draws of perception noise while the scene settles
+    path = Path(__file__).parent / "data" / "supermarket_rolling_can_scene.json"
+    scene = parse_scene(json.loads(path.read_text()))
+    result = plan_repetitions(scene, 25, seed=1, processes=2)
+    assert result.unsettled == [22, 24]
+    assert len(result.plans) == 23 and sorted(result.numbers + result.unsettled) == list(range(25))
+    assert result.to_dict()["repetitions"] == 25

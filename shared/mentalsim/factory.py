@@ -141,7 +141,7 @@ def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> Wo
         processes=1,
     )
     samples = []
-    for repetition, p in enumerate(result.plans):
+    for repetition, p in zip(result.numbers, result.plans, strict=True):
         samples.append(
             {
                 "repetition": repetition,

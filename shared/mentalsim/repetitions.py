@@ -3,7 +3,9 @@
 R plans of the same scene, each with its own noise drawn from ``SeedSequence([seed, r])`` so the
 result does not depend on how repetitions are spread over processes. The first-ranked sequences
 give a histogram (Figs. 11-12, centre) and the pairwise preference weights w_ij (Eq. 4.5).
-Repetitions run in forked processes: pybullet holds the GIL while stepping, so threads would not
+A repetition whose noisy world does not settle inside the workspace (an object rolls off) is a
+failed repetition, listed in ``Repetitions.unsettled``, not a failed scene. Repetitions run in
+forked processes: pybullet holds the GIL while stepping, so threads would not
 help (``../shared/notes/pybullet-facts.md``); forking (not spawning) keeps the API usable from a
 plain script without a ``__main__`` guard.
 """
@@ -21,8 +23,9 @@ from tqdm import tqdm
 
 from mentalsim.clustering import plan_scene
 from mentalsim.cost import DEFAULT_WEIGHTS
+from mentalsim.errors import SceneError
 from mentalsim.metrics import preference_weights
-from mentalsim.noise import Noise
+from mentalsim.noise import NOISELESS, Noise
 from mentalsim.planner import PlanResult
 from mentalsim.scene import Scene
 
@@ -33,6 +36,8 @@ class Repetitions:
 
     labels: list[str]  # the scene's objects in canonical label order
     plans: list[PlanResult]
+    numbers: list[int]  # the repetition number of each plan
+    unsettled: list[int]  # repetitions whose noisy world did not settle: failed repetitions
 
     @property
     def sequences(self) -> list[list[str]]:
@@ -55,7 +60,8 @@ class Repetitions:
         w = self.weights()
         return {
             "labels": self.labels,
-            "repetitions": len(self.plans),
+            "repetitions": len(self.plans) + len(self.unsettled),
+            "unsettled": self.unsettled,
             "feasible": len(self.sequences),
             "frequencies": [{"sequence": s, "count": c} for s, c in self.frequencies()],
             "preference_weights": [[None if np.isnan(v) else float(v) for v in row] for row in w],
@@ -63,11 +69,17 @@ class Repetitions:
         }
 
 
-def _plan_one(job) -> PlanResult:
+def _plan_one(job) -> PlanResult | None:
+    """One repetition; None if its noisy world does not settle (a failed repetition)."""
     scene, seed, repetition, noise, weights, exhaustive = job
     entropy = seed if isinstance(seed, tuple) else (seed,)
     rng = np.random.default_rng(np.random.SeedSequence([*entropy, repetition]))
-    return plan_scene(scene, rng=rng, noise=noise, weights=weights, exhaustive=exhaustive)
+    try:
+        return plan_scene(scene, rng=rng, noise=noise, weights=weights, exhaustive=exhaustive)
+    except SceneError:
+        if noise == NOISELESS:
+            raise  # the scene as given is not stable: the caller's error
+        return None
 
 
 def default_processes() -> int:
@@ -109,4 +121,14 @@ def plan_repetitions(
                 for result in pool.map(_plan_one, jobs):
                     plans.append(result)
                     bar.update()
-    return Repetitions(labels=scene.ids, plans=plans)
+    if all(p is None for p in plans):
+        raise SceneError(
+            f"the scene is not stable under noise: in none of {repetitions} repetitions did it "
+            "settle inside the workspace"
+        )
+    return Repetitions(
+        labels=scene.ids,
+        plans=[p for p in plans if p is not None],
+        numbers=[r for r, p in enumerate(plans) if p is not None],
+        unsettled=[r for r, p in enumerate(plans) if p is None],
+    )
