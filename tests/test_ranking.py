@@ -102,6 +102,67 @@ def test_pair_classifiers_match_scikit_learn_logistic_regression_on_unmerged_row
         np.testing.assert_allclose(model.intercept_[pair], reference.intercept_[0], atol=1e-5)
 
 
+def test_pair_classifiers_match_scikit_learn_with_per_pair_weights():
+    X, Y = make_repeated_scenes(
+        n_scenes=30, repetitions=20, n_features=4, n_labels=3, random_state=1
+    )
+    rng = np.random.default_rng(6)
+    weight = rng.uniform(0.5, 2.0, size=len(X))
+    pair_weight = rng.uniform(0.0, 5.0, size=(len(X), 3)) * (rng.random((len(X), 3)) > 0.3)
+    model = RPCRanker(C=0.5, tol=1e-10).fit(X, Y, weight, pair_weight=pair_weight)
+    scaler = StandardScaler().fit(X, sample_weight=weight)  # the standardisation: sample weights
+    np.testing.assert_allclose(model.mean_, scaler.mean_)
+    for pair, (i, j) in enumerate(zip(*np.triu_indices(3, k=1), strict=True)):
+        reference = LogisticRegression(C=0.5, tol=1e-12, max_iter=10_000)
+        reference.fit(
+            scaler.transform(X), Y[:, i] < Y[:, j], sample_weight=weight * pair_weight[:, pair]
+        )
+        np.testing.assert_allclose(model.coef_[pair], reference.coef_[0], atol=1e-5)
+        np.testing.assert_allclose(model.intercept_[pair], reference.intercept_[0], atol=1e-5)
+
+
+def test_per_pair_weights_of_all_ones_give_exactly_the_unweighted_model():
+    X, Y, groups = _grouped_scenes(noise=1.0)
+    ones = np.ones((len(X), 6))
+    plain, weighted = RPCRanker(C=0.3).fit(X, Y), RPCRanker(C=0.3).fit(X, Y, pair_weight=ones)
+    assert weighted.to_dict() == plain.to_dict()
+    cv = RPCRankerCV(Cs=[0.01, 0.1, 1.0], cv=4)
+    plain, weighted = (
+        clone(cv).fit(X, Y, groups=groups),
+        cv.fit(X, Y, pair_weight=ones, groups=groups),
+    )
+    np.testing.assert_array_equal(weighted.scores_, plain.scores_)
+    assert weighted.to_dict() == plain.to_dict()
+
+
+def test_a_pair_weight_of_zero_makes_that_pairs_classifier_ignore_those_rows():
+    X, Y, _ = _grouped_scenes(noise=1.0)
+    ignored = np.arange(len(X)) % 2 == 0
+    pair_weight = np.ones((len(X), 6))
+    pair_weight[ignored, 0] = 0.0  # pair (0, 1) ignores the even rows
+    flipped = Y.copy()
+    flipped[ignored] = 5 - Y[ignored]  # the even rows' rankings reversed: every pair flips
+    model = RPCRanker(C=0.3).fit(X, Y, pair_weight=pair_weight)
+    other = RPCRanker(C=0.3).fit(X, flipped, pair_weight=pair_weight)
+    np.testing.assert_allclose(other.coef_[0], model.coef_[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(other.intercept_[0], model.intercept_[0], rtol=1e-12)
+    assert np.abs(other.coef_[1:] - model.coef_[1:]).max() > 0.1  # the other pairs saw it
+
+
+def test_cross_validation_weighs_every_folds_pairs_with_their_pair_weights():
+    X, Y, groups = _grouped_scenes(noise=1.0)
+    pair_weight = np.random.default_rng(2).uniform(0.1, 10.0, size=(len(X), 6))
+    cv = RPCRankerCV(Cs=[0.1, 1.0], cv=3).fit(X, Y, pair_weight=pair_weight, groups=groups)
+    for f, (train, test) in enumerate(group_folds(groups, 3)):
+        for k, C in enumerate([0.1, 1.0]):
+            fold = RPCRanker(C=C).fit(X[train], Y[train], pair_weight=pair_weight[train])
+            assert cv.scores_[f, k] == pytest.approx(fold.score(X[test], Y[test]), abs=1e-12)
+    assert (
+        cv.scores_.tolist()
+        != RPCRankerCV(Cs=[0.1, 1.0], cv=3).fit(X, Y, groups=groups).scores_.tolist()
+    )
+
+
 @pytest.mark.parametrize("weights", ["training", np.full((4, 4), 0.7)])
 def test_json_round_trip_predicts_identically(tmp_path, weights):
     rng = np.random.default_rng(5)
@@ -283,6 +344,9 @@ def test_invalid_training_data_is_rejected_with_a_clear_message(X, Y, message):
         ({}, {"sample_weight": [1, -1, 1, 1]}, "sample_weight must be finite, non-negative"),
         ({}, {"sample_weight": [1, 1]}, r"sample_weight must have shape \(4,\)"),
         ({}, {"label_names": ["a", "b"]}, "label_names must hold 3 names, got 2"),
+        ({}, {"pair_weight": np.ones((4, 2))}, r"pair_weight must have shape \(4, 3\), one column"),
+        ({}, {"pair_weight": np.full((4, 3), -1.0)}, "pair_weight must be finite and non-negative"),
+        ({}, {"pair_weight": [[0, 1, 1]] * 4}, r"gives label pair \(0, 1\) no sample of positive"),
     ],
 )
 def test_invalid_parameters_are_rejected_with_a_clear_message(params, fit_kwargs, message):

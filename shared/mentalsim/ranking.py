@@ -80,11 +80,12 @@ class RPCRanker(BaseEstimator):
 
     Each base classifier minimises scikit-learn's ``LogisticRegression(C=C)`` objective
     ``C * sum_s sample_weight_s * log_loss_s + ||coef||^2 / 2`` (intercept not penalised) on
-    standardised features, by Newton's method. Identical feature rows are merged into one row
-    carrying their summed weight and the weighted fraction of "i before j": the same
-    objective, so repeated scenes with different rankings (R planning repetitions) make the
-    classifier estimate the preference probability. A pair whose outcome never varies in the
-    training data predicts that outcome with probability exactly 1.
+    standardised features, by Newton's method; with ``pair_weight`` the sample weight of pair
+    k's classifier is ``sample_weight_s * pair_weight_sk``. Identical feature rows are merged
+    into one row carrying their summed weight and the weighted fraction of "i before j" (per
+    pair): the same objective, so repeated scenes with different rankings (R planning
+    repetitions) make the classifier estimate the preference probability. A pair whose
+    outcome never varies in the training data predicts that outcome with probability exactly 1.
 
     Parameters
     ----------
@@ -100,7 +101,7 @@ default=None
         "training" uses ``preference_weights_``.
     tol : float, default=1e-6
         A pair's Newton iteration stops when every component of the gradient of its objective,
-        divided by ``C * sum(sample_weight)``, is below ``tol``.
+        divided by ``C`` times the pair's summed sample weight, is below ``tol``.
     max_iter : int, default=100
         Maximum number of Newton iterations.
 
@@ -159,6 +160,7 @@ default=None
         Y: ArrayLike,
         sample_weight: ArrayLike | None = None,
         *,
+        pair_weight: ArrayLike | None = None,
         label_names: Sequence[str] | None = None,
         feature_names: Sequence[str] | None = None,
     ) -> RPCRanker:
@@ -172,7 +174,13 @@ default=None
             Rankings: ``Y[s, j]`` is the position of label j in sample s, 1 = first; every
             row a permutation of 1..n_labels.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weight per sample; samples of weight 0 are ignored.
+            Non-negative weight per sample; samples of weight 0 are ignored. It also weighs
+            the standardisation and ``preference_weights_``.
+        pair_weight : array-like of shape (n_samples, n_pairs), default=None
+            Non-negative multiplier of ``sample_weight`` per sample and label pair, pairs in
+            the order of ``numpy.triu_indices(n_labels, 1)``: pair k's classifier weighs
+            sample s by ``sample_weight[s] * pair_weight[s, k]`` (0: it ignores the sample).
+            None: all ones (the same fit).
         label_names : sequence of str of length n_labels, default=None
         feature_names : sequence of str of length n_features, default=None
 
@@ -181,28 +189,32 @@ default=None
         self : RPCRanker
         """
         self._check_params()
-        X, Y, weight, _ = self._check_training_data(X, Y, sample_weight, label_names, feature_names)
+        X, Y, weight, _ = self._check_training_data(
+            X, Y, sample_weight, pair_weight, label_names, feature_names
+        )
         with _one_blas_thread():
             self._fit_pairs(_merge(X, Y, weight), C=float(self.C))
         self.cross_validation_ = None
         return self
 
-    def _check_training_data(self, X, Y, sample_weight, label_names, feature_names):
-        """``X``, ``Y`` and weights of the samples of positive weight, and which samples those
-        are (a mask); sets the names and ``n_features_in_``."""
+    def _check_training_data(self, X, Y, sample_weight, pair_weight, label_names, feature_names):
+        """``X``, ``Y`` and the weights (``sample_weight``, and ``pair_weight`` times it as
+        columns) of the samples of positive sample weight, and which samples those are (a
+        mask); sets the names and ``n_features_in_``."""
         X = _check_features(X)
         Y = check_ranks(Y, name="Y")
         if Y.ndim != 2 or len(Y) != len(X):
             raise RankingInputError(
                 f"Y must have shape ({len(X)}, n_labels) to match X, got shape {Y.shape}"
             )
-        weight = _check_sample_weight(sample_weight, len(X))
+        sample = _check_sample_weight(sample_weight, len(X))
+        weight = _Weights(sample, sample[:, None] * _check_pair_weight(pair_weight, Y.shape))
         self.label_names_ = _check_names(label_names, Y.shape[1], "label_names") or [
             str(label) for label in range(Y.shape[1])
         ]
         self.feature_names_in_ = _check_names(feature_names, X.shape[1], "feature_names")
         self.n_features_in_ = X.shape[1]
-        kept = weight > 0
+        kept = sample > 0
         return X[kept], Y[kept], weight[kept], kept
 
     def _fit_pairs(
@@ -221,7 +233,7 @@ default=None
             return None
         params, self.n_iter_ = _fit_logistic(
             (data.rows - data.mean) / data.scale,
-            data.weight,
+            data.weight[:, varies],
             data.fraction[:, varies],
             C=C,
             tol=float(self.tol),
@@ -527,6 +539,7 @@ class RPCRankerCV(RPCRanker):
         Y: ArrayLike,
         sample_weight: ArrayLike | None = None,
         *,
+        pair_weight: ArrayLike | None = None,
         groups: ArrayLike | None = None,
         label_names: Sequence[str] | None = None,
         feature_names: Sequence[str] | None = None,
@@ -535,8 +548,8 @@ class RPCRankerCV(RPCRanker):
 
         Parameters
         ----------
-        X, Y, sample_weight, label_names, feature_names
-            As for :meth:`RPCRanker.fit`.
+        X, Y, sample_weight, pair_weight, label_names, feature_names
+            As for :meth:`RPCRanker.fit`; every fold's fit weighs its samples and pairs so.
         groups : array-like of shape (n_samples,), default=None
             Group of each sample (e.g. its base scene); at least two groups. None: samples
             with identical features form a group (the repetitions of one scene).
@@ -547,7 +560,7 @@ class RPCRankerCV(RPCRanker):
         """
         self._check_params()
         X, Y, weight, kept = self._check_training_data(
-            X, Y, sample_weight, label_names, feature_names
+            X, Y, sample_weight, pair_weight, label_names, feature_names
         )
         if groups is None:
             groups = _unique_rows(X)[1]
@@ -581,7 +594,7 @@ class RPCRankerCV(RPCRanker):
                 for k, C in enumerate(grid):
                     start = fold_model._fit_pairs(merged, C=float(C), start=start)
                     scores[f, k] = scoring(
-                        fold_model, X[test], Y[test], sample_weight=weight[test],
+                        fold_model, X[test], Y[test], sample_weight=weight.sample[test],
                         groups=groups[test],
                     )  # fmt: skip
             self.Cs_, self.scores_ = grid, scores
@@ -647,6 +660,22 @@ def _check_sample_weight(sample_weight: ArrayLike | None, n_samples: int) -> np.
     return weight
 
 
+def _check_pair_weight(pair_weight: ArrayLike | None, shape: tuple[int, int]) -> np.ndarray:
+    n_samples, n_labels = shape
+    n_pairs = n_labels * (n_labels - 1) // 2
+    if pair_weight is None:
+        return np.ones((n_samples, n_pairs))
+    weight = np.asarray(pair_weight, dtype=float)
+    if weight.shape != (n_samples, n_pairs):
+        raise RankingInputError(
+            f"pair_weight must have shape ({n_samples}, {n_pairs}), one column per label pair, "
+            f"got shape {weight.shape}"
+        )
+    if not np.isfinite(weight).all() or (weight < 0).any():
+        raise RankingInputError("pair_weight must be finite and non-negative")
+    return weight
+
+
 def _check_names(names: Sequence[str] | None, count: int, what: str) -> list[str] | None:
     if names is None:
         return None
@@ -668,33 +697,50 @@ def _unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True)
+class _Weights:
+    """Training weights per sample (standardisation, Eq. 4.5) and per sample and label pair
+    (the pair classifiers: the sample weight times the pair weight)."""
+
+    sample: np.ndarray  # (n_samples,)
+    pair: np.ndarray  # (n_samples, n_pairs)
+
+    def __getitem__(self, index) -> _Weights:
+        return _Weights(self.sample[index], self.pair[index])
+
+
+@dataclass(frozen=True)
 class _Merged:
     """Training samples with identical feature rows merged (the rows of one repeated scene)."""
 
     rows: np.ndarray  # (n_rows, n_features), distinct
-    weight: np.ndarray  # (n_rows,), summed sample weight
-    fraction: np.ndarray  # (n_rows, n_pairs), weighted fraction of samples ranking i before j
-    always: np.ndarray  # (n_pairs,), label i came first in every sample
-    never: np.ndarray  # (n_pairs,), in no sample
-    mean: np.ndarray  # (n_features,), standardisation
+    weight: np.ndarray  # (n_rows, n_pairs), summed weight of each pair's classifier
+    fraction: np.ndarray  # (n_rows, n_pairs), its weighted fraction of samples ranking i before j
+    always: np.ndarray  # (n_pairs,), label i came first in every sample the pair weighs
+    never: np.ndarray  # (n_pairs,), in none of them
+    mean: np.ndarray  # (n_features,), standardisation (sample weights)
     scale: np.ndarray
-    preference_weights: np.ndarray  # (n_labels, n_labels), Eq. 4.5
+    preference_weights: np.ndarray  # (n_labels, n_labels), Eq. 4.5 (sample weights)
 
 
-def _merge(X: np.ndarray, Y: np.ndarray, weight: np.ndarray) -> _Merged:
+def _merge(X: np.ndarray, Y: np.ndarray, weight: _Weights) -> _Merged:
     first, second = np.triu_indices(Y.shape[1], k=1)
     before = Y[:, first] < Y[:, second]
     rows, group = _unique_rows(X)
-    row_weight = np.bincount(group, weights=weight)
-    fraction = (
-        np.column_stack([np.bincount(group, weights=weight * column) for column in before.T])
-        / row_weight[:, None]
+    pair_weight = np.column_stack([np.bincount(group, weights=w) for w in weight.pair.T])
+    wins = np.column_stack(
+        [np.bincount(group, weights=w * b) for w, b in zip(weight.pair.T, before.T, strict=True)]
     )
-    mean, scale = _standardisation(rows, row_weight)
-    w = preference_weights(ranks_to_order(Y), Y.shape[1], sample_weight=weight)
-    return _Merged(
-        rows, row_weight, fraction, before.all(axis=0), ~before.any(axis=0), mean, scale, w
-    )
+    fraction = np.divide(wins, pair_weight, out=np.zeros_like(wins), where=pair_weight > 0)
+    counted = weight.pair > 0
+    always, never = (before | ~counted).all(axis=0), ~(before & counted).any(axis=0)
+    if (always & never).any():
+        k = int(np.flatnonzero(always & never)[0])
+        raise RankingInputError(
+            f"pair_weight gives label pair ({first[k]}, {second[k]}) no sample of positive weight"
+        )
+    mean, scale = _standardisation(rows, np.bincount(group, weights=weight.sample))
+    w = preference_weights(ranks_to_order(Y), Y.shape[1], sample_weight=weight.sample)
+    return _Merged(rows, pair_weight, fraction, always, never, mean, scale, w)
 
 
 def _standardisation(rows: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -722,42 +768,46 @@ def _fit_logistic(
 ) -> tuple[np.ndarray, int]:
     """Ridge logistic regression for every column of ``target`` at once, by Newton's method.
 
-    Minimises, per column k, ``C sum_u weight_u CE(target_uk, sigmoid(X_u coef_k + b_k)) +
-    ||coef_k||^2 / 2`` divided by ``C sum(weight)``, with CE the cross-entropy against the
-    fraction ``target_uk`` in [0, 1]. Each Newton step solves the exact (n_features + 1)-square
-    Hessian of every unconverged column, with a backtracking (Armijo) line search per column.
+    Minimises, per column k, ``C sum_u weight_uk CE(target_uk, sigmoid(X_u coef_k + b_k)) +
+    ||coef_k||^2 / 2`` divided by ``C sum_u weight_uk``, with CE the cross-entropy against the
+    fraction ``target_uk`` in [0, 1] (``weight`` has a column per column of ``target``). Each
+    Newton step solves the exact (n_features + 1)-square Hessian of every unconverged column,
+    with a backtracking (Armijo) line search per column.
     Returns the parameters, one row ``(coef_k, b_k)`` per column, and the iterations. The
     iteration starts from ``start`` (such rows) or else from the best constant model.
     """
     n_pairs = target.shape[1]
     design = np.column_stack([X, np.ones(len(X))])
-    share = weight / weight.sum()
-    ridge = np.full(design.shape[1], 1.0 / (C * weight.sum()))
-    ridge[-1] = 0.0  # the intercept is not penalised
+    total = weight.sum(axis=0)
+    share = weight / total
+    ridge = np.repeat(1.0 / (C * total)[:, None], design.shape[1], axis=1)
+    ridge[:, -1] = 0.0  # the intercept is not penalised
+    diagonal = np.arange(design.shape[1])
 
     def objective(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = design @ params.T
-        return share @ (_softplus(z) - target * z) + 0.5 * (ridge * params**2).sum(axis=1), z
+        loss = (share * (_softplus(z) - target * z)).sum(axis=0)
+        return loss + 0.5 * (ridge * params**2).sum(axis=1), z
 
     if start is None:
         params = np.zeros((n_pairs, design.shape[1]))
-        mean = np.clip(share @ target, 1e-6, 1 - 1e-6)
+        mean = np.clip((share * target).sum(axis=0), 1e-6, 1 - 1e-6)
         params[:, -1] = np.log(mean / (1 - mean))  # the best constant model
     else:
         params = np.array(start, dtype=float)
     loss, z = objective(params)
     for iteration in range(max_iter):
         p = expit(z)
-        gradient = ((p - target) * share[:, None]).T @ design + ridge * params
+        gradient = ((p - target) * share).T @ design + ridge * params
         active = np.abs(gradient).max(axis=1) > tol
         if not active.any():
             return params, iteration
-        root = np.sqrt(p[:, active] * (1.0 - p[:, active]) * share[:, None])
-        hessian = np.empty((len(root.T), len(ridge), len(ridge)))
+        root = np.sqrt(p[:, active] * (1.0 - p[:, active]) * share[:, active])
+        hessian = np.empty((len(root.T), len(diagonal), len(diagonal)))
         for k, r in enumerate(root.T):
             scaled = design * r[:, None]
             hessian[k] = scaled.T @ scaled  # numpy makes this one symmetric rank-k update
-        hessian += np.diag(ridge)
+        hessian[:, diagonal, diagonal] += ridge[active]
         step = np.zeros_like(params)
         step[active] = -np.linalg.solve(hessian, gradient[active][:, :, None])[:, :, 0]
         slope = (gradient * step).sum(axis=1)
