@@ -212,6 +212,16 @@ def test_models_are_listed_and_a_promotion_is_served_without_a_restart(client, t
     engine.dispose()
 
 
+def test_a_campaign_with_an_unknown_training_policy_is_a_422(client):
+    for field, detail in (
+        ("rejected_samples", "rejected_samples: Input should be 'discard' or 'keep'"),
+        ("pair_weights", "pair_weights: Input should be 'none' or 'regret'"),
+    ):
+        body = {"name": "p", "scenario": "logistics", field: "maybe"}
+        response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})
+        assert response.status_code == 422 and response.json()["detail"] == detail
+
+
 def test_campaign_progress_and_jobs_are_readable(client):
     campaign = client.get("/v1/campaigns/api").json()
     assert campaign["evaluations"][0]["training_scenes"] == 2

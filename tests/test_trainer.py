@@ -16,6 +16,7 @@ import pytest
 from sqlalchemy import select, update
 
 from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
+from mentalsim.campaigns import learning_curve
 from mentalsim.cli import main
 from mentalsim.ranking import group_folds
 from mentalsim.storage import (
@@ -144,6 +145,64 @@ def test_a_retrain_after_a_rejected_batch_trains_without_its_samples(sessions):
     assert all(s.batch == 0 for s in data.scenes if s.sequences)
 
 
+def _three_batches(sessions, policy: str) -> int:
+    """:func:`_two_batches` and a third batch of 6 scenes, the training labels of batch 1
+    reversed (its model is rejected), trained batch by batch under ``policy``."""
+    campaign = synthetic_campaign(
+        sessions, f"three-{policy}", scenes=42, variants=3, repetitions=10, initial=12, batch=24,
+        n_features=16, rejected_samples=policy,
+    )  # fmt: skip
+    _shuffle_training_labels(sessions, campaign, 1)
+    outcomes = [retrain(sessions, campaign, batch) for batch in range(3)]
+    assert [o.promoted for o in outcomes[:2]] == [True, False]
+    return campaign
+
+
+def test_the_keep_samples_policy_trains_later_models_on_a_rejected_batchs_samples(tmp_path):
+    # the discard policy does not; two databases, so that each has its own champion
+    trained = {}
+    for policy in ("keep", "discard"):
+        with fresh_database("sqlite", tmp_path / policy) as url:
+            engine = make_engine(url)
+            sessions = make_sessions(engine)
+            campaign = _three_batches(sessions, policy)
+            with sessions() as session:
+                data = load_campaign_data(session, campaign, up_to_batch=2)
+                last = session.scalars(select(Evaluation).where(Evaluation.batch == 2)).one()
+                flagged = session.scalars(select(Sample.rejected).distinct()).all()
+            trained[policy] = {s.index for s in data.split("train")}, last.training_scenes
+            assert sorted(flagged) == ([False] if policy == "keep" else [False, True])
+            engine.dispose()
+    batch_1 = set(range(12, 36))
+    keep, discard = trained["keep"], trained["discard"]
+    assert batch_1 & keep[0] and not batch_1 & discard[0]
+    assert keep[1] == len(keep[0]) == 28 and discard[1] == len(discard[0]) == 12
+
+
+def test_a_batch_of_test_scenes_only_scores_the_champion_without_refitting(sessions):
+    campaign = synthetic_campaign(
+        sessions, "tests-only", scenes=15, variants=2, repetitions=5, initial=12, batch=1,
+        n_features=16,
+    )  # fmt: skip
+    outcomes = [retrain(sessions, campaign, batch) for batch in range(4)]
+    with sessions() as session:
+        splits = dict(session.execute(select(Scene.index, Scene.split)).all())
+        curve = learning_curve(session, "tests-only")["evaluations"]
+        models = session.scalars(select(Model.version)).all()
+    champion = outcomes[0].version
+    for outcome, entry in zip(outcomes[1:], curve[1:], strict=True):
+        test_only = splits[11 + outcome.batch] == "test"
+        assert outcome.retrained is entry["retrained"] is not test_only
+        if test_only:  # the champion again, on one more test scene
+            assert outcome.promoted and outcome.version == entry["model_version"] == champion
+            assert outcome.median == outcome.champion_median
+            assert entry["test_scenes"] == curve[outcome.batch - 1]["test_scenes"] + 1
+            assert "training set unchanged" in outcome.reason
+        champion = outcome.version if outcome.promoted else champion
+    assert any(splits[i] == "test" for i in (12, 13, 14))
+    assert len(models) == 1 + sum(o.retrained for o in outcomes[1:])  # no model for it
+
+
 def test_rollback_makes_an_earlier_model_the_champion_again(sessions, monkeypatch, capsys):
     campaign = _two_batches(sessions)
     v1 = retrain(sessions, campaign, 0).version
@@ -176,7 +235,8 @@ def _planned(sessions):
 
 def test_every_training_variant_weighs_one_however_often_it_was_planned(sessions):
     data = _planned(sessions)
-    X, _, weight, _ = training_rows(data)
+    X, _, weight, _, pair_weight = training_rows(data)
+    assert pair_weight is None  # every pair alike
     variant = np.unique(X, axis=0, return_inverse=True)[1]  # the variants' features differ
     assert variant.max() + 1 == sum(len(s.features) for s in data.split("train")) == 24 * 3
     np.testing.assert_allclose(np.bincount(variant, weights=weight), 1.0, rtol=1e-12)
@@ -198,7 +258,7 @@ def test_duplicating_every_sample_of_a_training_set_leaves_the_fitted_model_unch
 
 def test_no_base_scene_falls_on_both_sides_of_a_cross_validation_fold(sessions):
     data = _planned(sessions)
-    X, _, _, groups = training_rows(data)
+    X, _, _, groups, _ = training_rows(data)
     folds = group_folds(groups, FOLDS)
     assert len(folds) == FOLDS
     held_out = []
@@ -219,6 +279,41 @@ def test_the_trainer_stores_the_cross_validated_c_with_its_model(sessions):
     assert record["scoring"] == "median_tau_w"
     best = int(np.argmax(np.mean(record["scores"], axis=0)))
     assert record["Cs"][best] == champion.C
+
+
+def test_damage_aware_weights_a_pair_whose_inversion_drops_a_box_weighs_more(
+    sessions, stacked_boxes
+):
+    # than a pair whose inversion costs nothing: the regrets of the planner's own search
+    from factory_support import plan_here
+    from mentalsim.factory import CampaignSpec
+
+    spec = CampaignSpec(name="stack", scenario="logistics", object_set=[], repetitions=2)
+    plan_here(sessions, spec, [[stacked_boxes]])
+    with sessions() as session:
+        data = load_campaign_data(session, 1, up_to_batch=0)
+    (scene,) = data.split("train")
+    assert scene.regrets[0] is not None  # stored by the worker with the features
+    rows = training_rows(data, "regret")
+    slot = {object_id: k for k, object_id in enumerate(stacked_boxes.ids)}
+    pairs = list(zip(*np.triu_indices(4, k=1), strict=True))
+    stacked = pairs.index(tuple(sorted((slot["top"], slot["bottom"]))))
+    apart = pairs.index(tuple(sorted((slot["barrel"], slot["bottle"]))))
+    top_first = rows.Y[:, slot["top"]] < rows.Y[:, slot["bottom"]]
+    assert top_first.any()
+    weights = rows.pair_weight[top_first]
+    assert (weights[:, stacked] > 5 * weights[:, apart]).all()
+    assert (rows.weight @ rows.pair_weight).sum() == pytest.approx(rows.weight.sum() * 6)
+    assert training_rows(data).pair_weight is None  # "none": every pair alike
+
+
+def test_variants_planned_without_regrets_weigh_one_on_every_pair(sessions):
+    data = _planned(sessions)  # synthetic rows: no Features.pair_regret
+    rows = training_rows(data, "regret")
+    np.testing.assert_allclose(rows.pair_weight, 1.0, rtol=1e-14)
+    plain, weighted = fit_ranker(data), fit_ranker(data, "regret")
+    assert weighted.C_ == plain.C_
+    np.testing.assert_allclose(weighted.coef_, plain.coef_, rtol=1e-9, atol=1e-12)
 
 
 def _rename_features(sessions, campaign_id: int, batches: tuple[int, ...]) -> None:
@@ -281,6 +376,31 @@ def test_campaign_create_names_a_bad_option_in_one_line(sessions, monkeypatch, c
     assert "--max-scenes (5) must not be below --initial (10)" in capsys.readouterr().err
     assert main(["campaign", "show", "nothing"]) == 2
     assert "no campaign 'nothing'" in capsys.readouterr().err
+    for option, message in (
+        ("--rejected-samples", "--rejected-samples must be discard or keep, got 'maybe'"),
+        ("--pair-weights", "--pair-weights must be none or regret, got 'maybe'"),
+    ):
+        assert main(["campaign", "create", "c", "--scenario", "logistics", option, "maybe"]) == 2
+        error = capsys.readouterr().err
+        assert error.count("\n") == 1 and message in error
+
+
+def test_campaign_show_names_the_training_policy(sessions, monkeypatch, capsys):
+    from mentalsim.storage import Campaign
+
+    synthetic_campaign(sessions, "kept", scenes=3, variants=1, repetitions=2, initial=3,
+                       rejected_samples="keep")  # fmt: skip
+    old = synthetic_campaign(sessions, "old", scenes=3, variants=1, repetitions=2, initial=3)
+    with sessions.begin() as session:  # as a campaign made before the policies had names
+        row = session.get(Campaign, old)
+        row.params = {
+            k: v for k, v in row.params.items() if k not in ("rejected_samples", "pair_weights")
+        }
+    monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
+    assert main(["campaign", "show", "kept"]) == 0
+    assert "policy: rejected batches' samples keep, pair weights none" in capsys.readouterr().out
+    assert main(["campaign", "show", "old"]) == 0
+    assert "policy: rejected batches' samples discard, pair weights none" in capsys.readouterr().out
 
 
 def _trainer(env, log: Path) -> subprocess.Popen:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import Any
 
 from sqlalchemy import case, func, select
@@ -27,8 +27,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import MentalsimError
 from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, mark_sent
-from mentalsim.storage import Campaign, Evaluation, Job, Scene, Training, Variant
-from mentalsim.training import Outcome, retrain, scene_split
+from mentalsim.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
+from mentalsim.training import Outcome, Policy, retrain, scene_split
 
 log = logging.getLogger("mentalsim.trainer")
 
@@ -55,6 +55,7 @@ def check_spec(spec: CampaignSpec) -> None:
         )
     if spec.batch < 1 or spec.variants < 1 or spec.repetitions < 1:
         raise CampaignError("--batch, --variants and --repetitions must be positive")
+    Policy.named(spec.rejected_samples, spec.pair_weights)
 
 
 def batch_range(params: dict[str, Any], batch: int) -> range:
@@ -217,7 +218,11 @@ def _feed(sessions: sessionmaker, campaign: Campaign, batch: int, send: Send | N
 
 
 def _describe(campaign: Campaign, o: Outcome) -> str:
-    verdict = f"promoted v{o.version}" if o.promoted else "rejected, champion kept"
+    verdict = (
+        (f"promoted v{o.version}" if o.retrained else f"kept v{o.version}")
+        if o.promoted
+        else "rejected, champion kept"
+    )
     median = "-" if o.median is None else f"{o.median:.3f}"
     return (
         f"campaign {campaign.name}: batch {o.batch} trained on {o.training_scenes} scenes in "
@@ -239,10 +244,23 @@ def find_campaign(session: Session, campaign_name: str) -> Campaign:
 
 
 def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
-    """The campaign's evaluations in batch order: tau_w against the number of training scenes."""
+    """The campaign's evaluations in batch order: tau_w against the number of training scenes.
+
+    ``retrained`` says whether the evaluated model was fitted after that batch; it is False
+    when the training set was the champion's (the champion was scored again) or no model could
+    be fitted. ``policy`` is the campaign's training policy (:class:`mentalsim.training.Policy`).
+    """
     campaign = find_campaign(session, campaign_name)
     rows = session.scalars(
         select(Evaluation).where(Evaluation.campaign_id == campaign.id).order_by(Evaluation.batch)
+    ).all()
+    metrics = dict(
+        session.execute(
+            select(Model.version, Model.metrics).where(
+                Model.campaign_id == campaign.id,
+                Model.version.in_({e.model_version for e in rows} - {None}),
+            )
+        ).all()
     )
     running = session.scalars(
         select(Training.batch).where(
@@ -254,6 +272,7 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
         "scenario": campaign.scenario,
         "object_set": campaign.object_set,
         "params": campaign.params,
+        "policy": asdict(Policy.of(campaign.params)) if "initial" in campaign.params else None,
         "state": campaign_state(session, campaign) if "initial" in campaign.params else None,
         "trainings_not_finished": list(running),
         "evaluations": [
@@ -266,6 +285,7 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
                 "tau_w_q3": e.q3,
                 "champion_tau_w_median": e.champion_median,
                 "promoted": e.promoted,
+                "retrained": metrics.get(e.model_version, {}).get("batch") == e.batch,
                 "model_version": e.model_version,
                 "seconds": e.seconds,
             }

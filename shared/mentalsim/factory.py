@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import timedelta
 from typing import Any
 
@@ -54,12 +54,17 @@ class CampaignSpec:
     batch: int = 5
     max_scenes: int = 80
     types: list[str] | None = None
+    #: The training policy (:class:`mentalsim.training.Policy`); None: its default.
+    rejected_samples: str | None = None
+    pair_weights: str | None = None
 
 
 def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
     """The campaign named ``spec.name``, created from ``spec`` if it does not exist yet; its
-    variants' features are computed in the feature encoding that is the default now."""
+    variants' features are computed in the feature encoding that is the default now, and a
+    trained campaign's policy options left None get the defaults of now."""
     from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
+    from mentalsim.training import Policy
 
     campaign = session.scalar(select(Campaign).where(Campaign.name == spec.name))
     if campaign is not None:
@@ -84,6 +89,7 @@ def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
                 "max_scenes": spec.max_scenes,
                 "types": list(spec.types) if spec.types else None,
             }
+            | asdict(Policy.named(spec.rejected_samples, spec.pair_weights))
         ),
     )
     session.add(campaign)

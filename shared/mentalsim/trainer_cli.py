@@ -39,6 +39,8 @@ def _cmd_campaign_create(args) -> int:
         batch=args.batch,
         max_scenes=args.max_scenes,
         types=args.types.split(",") if args.types else None,
+        rejected_samples=args.rejected_samples,
+        pair_weights=args.pair_weights,
     )
     campaign = create_campaign(
         sessions, spec, send=partial(send_jobs, producer(settings)), progress=sys.stderr.isatty()
@@ -46,7 +48,8 @@ def _cmd_campaign_create(args) -> int:
     print(
         f"campaign {campaign.name}: {args.initial} initial scenes of {campaign.object_set} queued "
         f"({args.initial * args.variants} jobs); the trainer plans up to {args.max_scenes} "
-        f"scenes in batches of {args.batch}"
+        f"scenes in batches of {args.batch}; rejected batches' samples: "
+        f"{campaign.params['rejected_samples']}, pair weights: {campaign.params['pair_weights']}"
     )
     return 0
 
@@ -65,14 +68,25 @@ def _cmd_campaign_show(args) -> int:
         evaluated = sum(b["evaluated"] for b in curve["state"]["batches"].values())
         print(f"batches: {len(curve['state']['batches'])} enqueued, {evaluated} evaluated "
               f"of {curve['state']['total_batches']}")  # fmt: skip
+    if curve["policy"]:
+        print(f"policy: rejected batches' samples {curve['policy']['rejected_samples']}, "
+              f"pair weights {curve['policy']['pair_weights']}")  # fmt: skip
     print("batch  train  test  tau_w median [Q1, Q3]   champion  verdict")
     for e in curve["evaluations"]:
         median = _number(e["tau_w_median"])
         quartiles = f"[{_number(e['tau_w_q1'])}, {_number(e['tau_w_q3'])}]"
-        verdict = f"promoted v{e['model_version']}" if e["promoted"] else "rejected"
+        verdict = _verdict(e)
         print(f"{e['batch']:5d}  {e['training_scenes']:5d}  {e['test_scenes']:4d}  {median:>12} "
               f"{quartiles:<16} {_number(e['champion_tau_w_median']):>8}  {verdict}")  # fmt: skip
     return 0
+
+
+def _verdict(evaluation) -> str:
+    if not evaluation["promoted"]:
+        return "rejected" if evaluation["model_version"] is not None else "no model"
+    if evaluation["retrained"]:
+        return f"promoted v{evaluation['model_version']}"
+    return f"kept v{evaluation['model_version']} (training set unchanged)"
 
 
 def _number(value) -> str:
@@ -158,6 +172,16 @@ def add_commands(commands, *, positive, scale) -> None:
     create.add_argument("--seed", type=int, default=0)
     create.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
     create.add_argument("--types", help="comma-separated object types (default: the scenario's)")
+    create.add_argument(
+        "--rejected-samples", metavar="discard|keep",
+        help="samples of a batch whose model the gate rejects: discard them from later trainings "
+        "(Algorithm 4 line 8) or keep them (default: mentalsim.training.DEFAULT_REJECTED_SAMPLES)",
+    )  # fmt: skip
+    create.add_argument(
+        "--pair-weights", metavar="none|regret",
+        help="weigh every pairwise example alike, or by the planner's regret of its inversion "
+        "(default: mentalsim.training.DEFAULT_PAIR_WEIGHTS)",
+    )  # fmt: skip
     create.set_defaults(func=_cmd_campaign_create)
     show = actions.add_parser("show", help="a campaign's learning curve (tau_w per batch)")
     show.add_argument("name", help="campaign name")

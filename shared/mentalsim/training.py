@@ -11,8 +11,13 @@ most frequent over all its samples) as reference and its own preference weights 
 ``tau_w`` (Eq. 4.8-4.10), averaged per scene; the evaluation keeps the median and quartiles
 over the test scenes. The current champion of the object set is evaluated on the same test
 scenes; the new model is promoted if ``tau_w`` did not drop (new median >= champion median),
-otherwise it is stored as rejected and the batch's samples are marked rejected (kept for
-audit, excluded from training and tests).
+otherwise it is stored as rejected, and what happens to the batch's samples is the campaign's
+:class:`Policy`: ``discard`` marks them rejected (kept for audit, excluded from later training
+and tests: Algorithm 4 line 8), ``keep`` leaves them in the pool. When the training set is the
+champion's own (a batch of test scenes only), the fit would reproduce the champion: it is not
+refitted, only scored on the grown test set. With the ``regret`` pair weights every pairwise
+training example weighs what getting that pair wrong costs in the planner's own search
+(beyond the paper, :func:`training_rows`).
 
 Crash safety: fitting and evaluating happen outside any transaction; one transaction then
 stores the model, the evaluation, the status flips and the rejections. A trainer killed before
@@ -21,13 +26,15 @@ that commit leaves only a ``trainings`` row in state ``running`` and the old cha
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import socket
 import time
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from sqlalchemy import select, update
@@ -60,9 +67,59 @@ _SPLIT_STREAM = 2024  # keeps the split's random stream apart from scene generat
 CS = tuple(float(c) for c in np.logspace(-3, 2, 8))
 FOLDS = 5
 
+#: What happens to the samples of a batch whose model the gate rejected: ``discard`` leaves
+#: them out of every later training and test (Algorithm 4 line 8), ``keep`` rejects only the
+#: model and trains later models on them too.
+REJECTED_SAMPLES = ("discard", "keep")
+DEFAULT_REJECTED_SAMPLES = "discard"
+#: Weights of the pairwise training examples: ``none`` weighs every pair alike (the paper),
+#: ``regret`` by what getting the pair wrong costs in the planner's search (:func:`training_rows`).
+PAIR_WEIGHTS = ("none", "regret")
+DEFAULT_PAIR_WEIGHTS = "none"
+#: Damage units per unit of pair weight: ``1 + regret / REGRET_SCALE`` before normalisation, so
+#: a pair whose inversion costs nothing weighs 1 and one that drops a box
+#: (``planner.REGRET_CAP`` = 40) weighs 41.
+REGRET_SCALE = 1.0
+
 
 class ModelError(MentalsimError):
     """A model version does not exist or cannot take the requested status."""
+
+
+@dataclass(frozen=True)
+class Policy:
+    """How a trained campaign trains (``campaigns.params``): ``rejected_samples`` (one of
+    :data:`REJECTED_SAMPLES`) and ``pair_weights`` (one of :data:`PAIR_WEIGHTS`)."""
+
+    rejected_samples: str = DEFAULT_REJECTED_SAMPLES
+    pair_weights: str = DEFAULT_PAIR_WEIGHTS
+
+    @classmethod
+    def of(cls, params: dict[str, Any]) -> Policy:
+        """The policy of a campaign's ``params``; campaigns made before the policies had names
+        discard rejected samples and weigh every pair alike."""
+        return cls(params.get("rejected_samples", "discard"), params.get("pair_weights", "none"))
+
+    @classmethod
+    def named(cls, rejected_samples: str | None = None, pair_weights: str | None = None) -> Policy:
+        """The policy of these names (None: the default); a :class:`PolicyError` names an
+        unknown one."""
+        default = cls()
+        policy = cls(
+            default.rejected_samples if rejected_samples is None else rejected_samples,
+            default.pair_weights if pair_weights is None else pair_weights,
+        )
+        for option, value, known in (
+            ("rejected-samples", policy.rejected_samples, REJECTED_SAMPLES),
+            ("pair-weights", policy.pair_weights, PAIR_WEIGHTS),
+        ):
+            if value not in known:
+                raise PolicyError(f"--{option} must be {' or '.join(known)}, got {value!r}")
+        return policy
+
+
+class PolicyError(MentalsimError):
+    """A training policy has an unknown value."""
 
 
 def object_set_key(types: Iterable[str]) -> str:
@@ -87,6 +144,8 @@ class SceneData:
     batch: int
     features: list[np.ndarray] = field(default_factory=list)  # per variant, (n_features,)
     sequences: list[np.ndarray] = field(default_factory=list)  # per variant, (m, n_labels)
+    # per variant, (n_labels, n_labels): Features.pair_regret in label slots; None: not known
+    regrets: list[np.ndarray | None] = field(default_factory=list)
 
 
 @dataclass
@@ -124,11 +183,14 @@ def load_campaign_data(
     if not rows:
         return CampaignData([], [], [])
     variant_ids = [r.variant_id for r in rows]
-    values = dict(
-        session.execute(
-            select(Features.variant_id, Features.values).where(Features.variant_id.in_(variant_ids))
-        ).all()
-    )
+    values, regrets = {}, {}
+    for variant_id, vector, regret in session.execute(
+        select(Features.variant_id, Features.values, Features.pair_regret).where(
+            Features.variant_id.in_(variant_ids)
+        )
+    ):
+        values[variant_id] = vector
+        regrets[variant_id] = None if regret is None else np.asarray(regret, dtype=float)
     sequences: dict[int, list[list[str]]] = {}
     kept = [Scene.campaign_id == campaign_id, Scene.batch <= up_to_batch]
     if not include_rejected:
@@ -154,44 +216,107 @@ def load_campaign_data(
         position = {object_id: k for k, object_id in enumerate(r.labels)}
         scene.features.append(np.asarray(values[r.variant_id], dtype=float))
         scene.sequences.append(np.array([[position[o] for o in s] for s in found], dtype=np.int64))
+        scene.regrets.append(regrets[r.variant_id])
     return CampaignData(labels, list(names), list(scenes.values()))
 
 
-def training_rows(data: CampaignData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The training set of the training scenes: ``X, Y, sample_weight, groups``.
+class Rows(NamedTuple):
+    """The training set of :func:`training_rows`, in the arguments of ``RPCRankerCV.fit``."""
+
+    X: np.ndarray  # (n_rows, n_features)
+    Y: np.ndarray  # (n_rows, n_labels), rankings
+    weight: np.ndarray  # (n_rows,), sample_weight
+    groups: np.ndarray  # (n_rows,), base scene index
+    pair_weight: np.ndarray | None  # (n_rows, n_pairs) or None: every pair alike
+
+
+def training_rows(data: CampaignData, pair_weights: str = "none") -> Rows:
+    """The training set of the training scenes.
 
     One row per distinct (variant, sequence): the variant's features, the sequence as ranking,
     its share of the variant's samples as weight (every variant weighs 1 in all, however often
     it was planned) and the base scene's index as group.
+
+    ``pair_weights="regret"`` (damage-aware training, beyond the paper) adds a weight per row
+    and label pair: for the pair (i, j) with i before j in the row's sequence it is
+    ``1 + pair_regret[j][i] / REGRET_SCALE``, what removing j before i costs more than the best
+    order in the variant's nominal exhaustive search (``Features.pair_regret``), so a pair
+    whose inversion costs nothing weighs 1 and one whose inversion drops a box up to 41. A
+    variant without regrets (planned before they were stored) weighs 1 on every pair. The
+    weights are then divided by their mean over the rows (weighted by ``weight``) and pairs:
+    the total weight stays that of the unweighted rows, so the C grid keeps its meaning.
     """
-    X, Y, weight, groups = [], [], [], []
+    if pair_weights not in PAIR_WEIGHTS:
+        raise PolicyError(f"pair_weights must be {' or '.join(PAIR_WEIGHTS)}, got {pair_weights!r}")
+    n = len(data.labels)
+    first, second = np.triu_indices(n, k=1)
+    X, Y, weight, groups, pair_weight = [], [], [], [], []
     for scene in data.split("train"):
-        for features, sequences in zip(scene.features, scene.sequences, strict=True):
+        for features, sequences, regret in zip(
+            scene.features, scene.sequences, _regrets(scene), strict=True
+        ):
             distinct, counts = np.unique(sequences, axis=0, return_counts=True)
+            ranks = order_to_ranks(distinct)
             X.append(np.broadcast_to(features, (len(distinct), len(features))))
-            Y.append(order_to_ranks(distinct))
+            Y.append(ranks)
             weight.append(counts / len(sequences))
             groups.append(np.full(len(distinct), scene.index))
+            if regret is None:
+                pair_weight.append(np.ones((len(distinct), len(first))))
+            else:  # the regret of each pair the other way round than in the row's sequence
+                before = ranks[:, first] < ranks[:, second]
+                reverse = np.where(before, regret[second, first], regret[first, second])
+                pair_weight.append(1.0 + np.maximum(reverse, 0.0) / REGRET_SCALE)
     if not X:
         raise ModelError("no training scene has planned samples yet")
-    return np.concatenate(X), np.concatenate(Y), np.concatenate(weight), np.concatenate(groups)
+    weight = np.concatenate(weight)
+    rows = Rows(np.concatenate(X), np.concatenate(Y), weight, np.concatenate(groups), None)
+    if pair_weights == "none":
+        return rows
+    pair_weight = np.concatenate(pair_weight)
+    return rows._replace(pair_weight=pair_weight / (weight @ pair_weight).mean() * weight.sum())
 
 
-def fit_ranker(data: CampaignData) -> RPCRankerCV:
+def _regrets(scene: SceneData) -> list[np.ndarray | None]:
+    return scene.regrets or [None] * len(scene.features)
+
+
+def fit_ranker(data: CampaignData, pair_weights: str = "none") -> RPCRankerCV:
     """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6), its
     ridge strength C chosen from :data:`CS` by cross-validation over the training base scenes
     (:data:`FOLDS` folds) on the median tau_w of the held-out scenes (:func:`tau_w_scorer`).
 
     The rows are :func:`training_rows`: each variant weighs 1, so the regularisation does not
-    depend on the number of planning repetitions.
+    depend on the number of planning repetitions; ``pair_weights`` as there.
     """
-    X, Y, weight, groups = training_rows(data)
-    if len(np.unique(groups)) < 2:
+    rows = training_rows(data, pair_weights)
+    if len(np.unique(rows.groups)) < 2:
         raise ModelError("choosing C by cross-validation needs at least 2 training scenes")
     model = RPCRankerCV(Cs=CS, cv=FOLDS, scoring=tau_w_scorer(data), voting="soft")
     return model.fit(
-        X, Y, weight, groups=groups, label_names=data.labels, feature_names=data.feature_names
-    )
+        rows.X, rows.Y, rows.weight, pair_weight=rows.pair_weight, groups=rows.groups,
+        label_names=data.labels, feature_names=data.feature_names,
+    )  # fmt: skip
+
+
+def training_set_key(data: CampaignData, pair_weights: str = "none") -> str:
+    """A digest of everything :func:`fit_ranker` sees (the training scenes' features,
+    sequences and, with regret weights, regrets; the labels, feature names and the C search):
+    two training sets with one key give one model. Stored with every model."""
+    digest = hashlib.sha256()
+    setup = [data.labels, data.feature_names, pair_weights, REGRET_SCALE, list(CS), FOLDS]
+    digest.update(json.dumps(setup).encode())
+    for scene in data.split("train"):
+        digest.update(np.int64(scene.index).tobytes())
+        for features, sequences, regret in zip(
+            scene.features, scene.sequences, _regrets(scene), strict=True
+        ):
+            digest.update(np.int64(len(sequences)).tobytes())
+            digest.update(np.ascontiguousarray(features, dtype=float).tobytes())
+            digest.update(np.ascontiguousarray(sequences, dtype=np.int64).tobytes())
+            if pair_weights == "regret":
+                digest.update(b"-" if regret is None else regret.tobytes())
+    return digest.hexdigest()
 
 
 def tau_w_scorer(data: CampaignData):
@@ -272,7 +397,8 @@ def current_champion(session: Session, object_set: str | Iterable[str]) -> RPCRa
 
 @dataclass(frozen=True)
 class Outcome:
-    """What :func:`retrain` recorded for a batch (or found already recorded)."""
+    """What :func:`retrain` recorded for a batch (or found already recorded). ``retrained`` is
+    False when the training set was the champion's: ``version`` is then the champion's."""
 
     batch: int
     version: int | None
@@ -282,6 +408,7 @@ class Outcome:
     training_scenes: int
     seconds: float
     reason: str
+    retrained: bool = True
 
 
 def gate(new: Score, old: Score | None, champion: int | None) -> tuple[bool, str]:
@@ -346,26 +473,34 @@ def _mark_failed(sessions: sessionmaker, training_id: int, error: str) -> None:
 
 def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause):
     with sessions() as session:
+        policy = Policy.of(session.get(Campaign, campaign_id).params)
         data = load_campaign_data(session, campaign_id, up_to_batch=batch)
         champion = champion_row(session, key)
         champion_version = None if champion is None else champion.version
         champion_model = None if champion is None else RPCRanker.from_dict(champion.model)
+        champion_set = None if champion is None else champion.metrics.get("training_set")
     references = reference_rankings(data)
     n_train = len(data.split("train"))
-    try:
-        model = fit_ranker(data)
-    except ModelError as error:
-        model, reason = None, str(error)
-    new = score(model, references) if model is not None else Score(None, None, None, [])
+    training_set = training_set_key(data, policy.pair_weights)
     old = (
         score(champion_model, references)
         if champion_model is not None and data.labels and _compatible(champion_model, data)
         else None
     )
-    if model is not None:
-        promoted, reason = gate(new, old, champion_version)
+    retrained = not (n_train and old is not None and champion_set == training_set)
+    if not retrained:  # the fit would give the champion again: score it on the new test scenes
+        model, new, promoted = None, old, True
+        reason = f"training set unchanged: champion v{champion_version} kept, not refitted"
     else:
-        promoted = False
+        try:
+            model = fit_ranker(data, policy.pair_weights)
+        except ModelError as error:
+            model, reason = None, str(error)
+        new = score(model, references) if model is not None else Score(None, None, None, [])
+        if model is not None:
+            promoted, reason = gate(new, old, champion_version)
+        else:
+            promoted = False
     if pause:
         time.sleep(pause)
     seconds = time.perf_counter() - start
@@ -375,8 +510,8 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         current = champion_row(session, key, lock=True)
         if (None if current is None else current.version) != champion_version:
             return None  # rolled back or promoted meanwhile: compare again
-        version = None
-        if promoted and current is not None:  # retired first: one champion per object set
+        version = None if retrained else champion_version
+        if promoted and retrained and current is not None:  # retired first: one champion
             current.status = "retired"
             session.flush()
         if model is not None:
@@ -394,15 +529,17 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
                     "tau_w_q3": new.q3,
                     "test_scenes": len(references),
                     "champion_tau_w_median": None if old is None else old.median,
+                    "pair_weights": policy.pair_weights,
+                    "training_set": training_set,
                 },
                 model=model.to_dict(),
             )
             session.add(row)
             session.flush()
             version = row.version
-        if promoted and current is not None:
+        if promoted and retrained and current is not None:
             current.reason = f"replaced by v{version}"
-        if not promoted and model is not None:
+        if not promoted and model is not None and policy.rejected_samples == "discard":
             session.execute(
                 update(Sample)
                 .where(
@@ -437,7 +574,7 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         )
     return Outcome(
         batch, version, promoted, new.median, None if old is None else old.median,
-        n_train, seconds, reason,
+        n_train, seconds, reason, retrained,
     )  # fmt: skip
 
 

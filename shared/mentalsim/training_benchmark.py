@@ -48,13 +48,16 @@ def synthetic_campaign(
     batch: int = 5,
     noise: float = 0.5,
     n_features: int = _N_FEATURES,
+    rejected_samples: str | None = None,
 ) -> int:
     """Store a trained campaign of ``scenes`` planned synthetic scenes (all jobs done); returns
     its id. ``noise`` is the Gumbel scale of the rule: 0 = every repetition agrees; fewer
-    ``n_features`` than Table 1's 194 make the rule learnable from a handful of scenes."""
+    ``n_features`` than Table 1's 194 make the rule learnable from a handful of scenes;
+    ``rejected_samples`` the campaign's policy (None: the default)."""
     spec = CampaignSpec(
         name=name, scenario="logistics", object_set=OBJECT_SET, variants=variants,
         repetitions=repetitions, seed=seed, initial=initial, batch=batch, max_scenes=scenes,
+        rejected_samples=rejected_samples,
     )  # fmt: skip
     rule = np.random.default_rng(np.random.SeedSequence([seed, _RULE_STREAM]))
     per_object = min(_OBJECT_FEATURES, n_features // len(LABELS))

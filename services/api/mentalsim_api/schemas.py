@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
+from mentalsim.training import PAIR_WEIGHTS, REJECTED_SAMPLES
+
 MAX_OBJECTS = 12
 
 
@@ -98,6 +100,16 @@ class CampaignCreate(BaseModel):
     variants: Annotated[StrictInt, Field(ge=1, le=100)] = 5
     repetitions: Annotated[StrictInt, Field(ge=1, le=1000)] = 100
     seed: Annotated[StrictInt, Field(ge=0, le=2**31)] = 0
+    rejected_samples: Literal[REJECTED_SAMPLES] | None = Field(
+        None,
+        description="samples of a batch whose model the gate rejects: left out of later "
+        "trainings (discard, Algorithm 4 line 8) or kept; null: the trainer's default",
+    )
+    pair_weights: Literal[PAIR_WEIGHTS] | None = Field(
+        None,
+        description="pairwise examples weigh alike (none) or by the planner's regret of their "
+        "inversion (regret); null: the trainer's default",
+    )
 
 
 class ScenesEnqueue(BaseModel):

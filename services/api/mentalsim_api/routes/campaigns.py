@@ -42,7 +42,8 @@ def post_campaign(body: CampaignCreate, state: StateDep) -> dict[str, Any]:
     spec = CampaignSpec(
         name=body.name, scenario=body.scenario, object_set=[], variants=body.variants,
         repetitions=body.repetitions, seed=body.seed, initial=body.initial, batch=body.batch,
-        max_scenes=body.max_scenes,
+        max_scenes=body.max_scenes, rejected_samples=body.rejected_samples,
+        pair_weights=body.pair_weights,
     )  # fmt: skip
     campaign = create_campaign(
         state.sessions, spec, send=partial(send_jobs, producer(state.settings))
