@@ -180,3 +180,22 @@ def plan_here(sessions, spec, groups) -> None:
         jobs = enqueue_scenes(session, get_or_create_campaign(session, spec), groups)
     for job in jobs:
         execute_job(sessions, job, worker="test", max_attempts=1, heartbeat=60, stale_after=60)
+
+
+def run_campaign_here(sessions, spec) -> None:
+    """Create a trained campaign and run it to its end in this process: every queued job
+    planned as a worker would, and the trainer's loop ticked (``campaigns.tick``) as the
+    trainer service does, so every batch is retrained and gated."""
+    from mentalsim.campaigns import create_campaign, pending_work, tick
+    from mentalsim.factory import execute_job
+
+    create_campaign(sessions, spec, send=None)
+    while True:
+        with sessions() as session:
+            queued = session.scalars(select(Job.id).where(Job.status == "queued")).all()
+        for job in queued:
+            execute_job(sessions, job, worker="test", max_attempts=1, heartbeat=60, stale_after=60)
+        tick(sessions, send=None)
+        with sessions() as session:
+            if not pending_work(session):
+                return

@@ -18,7 +18,8 @@ from sqlalchemy import select, update
 from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
 from mentalsim.campaigns import learning_curve
 from mentalsim.cli import main
-from mentalsim.ranking import group_folds
+from mentalsim.metrics import order_to_ranks
+from mentalsim.ranking import RPCRanker, group_folds
 from mentalsim.storage import (
     Evaluation,
     Features,
@@ -36,6 +37,7 @@ from mentalsim.training import (
     current_champion,
     fit_ranker,
     load_campaign_data,
+    regret_bounds,
     retrain,
     rollback,
     scene_split,
@@ -305,6 +307,11 @@ def test_damage_aware_weights_a_pair_whose_inversion_drops_a_box_weighs_more(
     assert (weights[:, stacked] > 5 * weights[:, apart]).all()
     assert (rows.weight @ rows.pair_weight).sum() == pytest.approx(rows.weight.sum() * 6)
     assert training_rows(data).pair_weight is None  # "none": every pair alike
+    # and an order that pulls the bottom box out first does at least that much more damage
+    planned = RPCRanker().fit(rows.X[:1], rows.Y[:1])
+    wrong = [slot[o] for o in ("bottom", "top", "barrel", "bottle")]
+    bottom_first = RPCRanker().fit(rows.X[:1], order_to_ranks([wrong]))
+    assert regret_bounds(bottom_first, [scene])[0] >= 10.0 > regret_bounds(planned, [scene])[0]
 
 
 def test_variants_planned_without_regrets_weigh_one_on_every_pair(sessions):

@@ -388,12 +388,15 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         name = f"fig14_{scenario}.png"
         line = fig14_figure(curve, scenario, out / name)
         evaluations = curve["evaluations"]
-        promoted = sum(e["promoted"] for e in evaluations)
+        fitted = [e for e in evaluations if e.get("retrained", True)]  # older runs: all fitted
+        promoted = sum(e["promoted"] for e in fitted)
         slope = "-" if line is None else f"{line['slope']:+.4f} per scene"
         last = next((e for e in reversed(evaluations) if e["tau_w_median"] is not None), None)
         final = "-" if last is None else f"{last['tau_w_median']:.3f}"
         lines += [f"### {scenario}", "", f"![Fig. 14 {scenario}]({name})", "",
-                  f"{len(evaluations)} retrains, {promoted} promoted; best-fit slope {slope}; "
+                  f"{len(evaluations)} evaluations, {len(fitted)} models fitted, {promoted} of "
+                  f"them promoted (a batch of test scenes only scores the champion again); "
+                  f"best-fit slope {slope}; "
                   f"last median τ_w {final}.", ""]  # fmt: skip
 
     lines += [

@@ -375,18 +375,33 @@ def tendencies(sessions, campaign_id: int, *, apart: float = _APART) -> dict[str
 
 
 def _fig13_task(task) -> list[dict[str, Any]]:
-    """Fig. 13 for one scenario, number of scenes and samples per variant: ``splits`` random
-    2:1 splits, one fit each, scored with the four voting/weight configurations."""
-    from mentalsim.training import fit_ranker, load_campaign_data, reference_rankings, score
+    """Fig. 13 for one scenario, number of scenes and samples per variant (:func:`fig13_rows`
+    on the campaign's data, trained with its pair weights)."""
+    from mentalsim.storage import Campaign
+    from mentalsim.training import Policy, load_campaign_data
 
     campaign_id, size, samples, splits, seed = task
     key = ("fig13", campaign_id)
     if key not in _CHILD:
         with _child_sessions()() as session:
-            _CHILD[key] = load_campaign_data(
-                session, campaign_id, up_to_batch=10**9, include_rejected=True
+            _CHILD[key] = (
+                load_campaign_data(session, campaign_id, up_to_batch=10**9, include_rejected=True),
+                Policy.of(session.get(Campaign, campaign_id).params).pair_weights,
             )
-    data = _CHILD[key]
+    data, pair_weights = _CHILD[key]
+    return fig13_rows(data, size, samples, splits, seed, pair_weights=pair_weights)
+
+
+def fig13_rows(
+    data, size: int, samples: int, splits: int, seed: int, *, pair_weights: str = "none"
+) -> list[dict[str, Any]]:
+    """Fig. 13 (Section 6.2.6) on a campaign's data (``training.CampaignData``, every sample):
+    the first ``size`` scenes with samples, ``splits`` random 2:1 splits of them, one fit each
+    on ``samples`` samples per training variant, scored (median tau_w over the test scenes) with
+    the four voting/weight configurations; one row per split and configuration, with the mean
+    of the test variants' :func:`~mentalsim.training.regret_bounds` (None without regrets)."""
+    from mentalsim.training import fit_ranker, reference_rankings, regret_bounds, score
+
     usable = [s for s in data.scenes if s.sequences][:size]
     out = []
     if len(usable) < 3:
@@ -402,12 +417,13 @@ def _fig13_task(task) -> list[dict[str, Any]]:
             for k, s in enumerate(usable)
         ]
         split_data = replace(data, scenes=scenes)
-        model = fit_ranker(split_data)
+        model = fit_ranker(split_data, pair_weights)
         references = reference_rankings(split_data)
         for voting in ("soft", "binary"):
             for weights in (None, "training"):
                 model.set_params(voting=voting, preference_weights=weights)
                 result = score(model, references)
+                bounds = regret_bounds(model, [scene for scene, _, _ in references])
                 out.append(
                     {
                         "scenes": len(usable),
@@ -416,6 +432,7 @@ def _fig13_task(task) -> list[dict[str, Any]]:
                         "voting": voting,
                         "weights": weights is not None,
                         "tau_w": result.median,
+                        "regret": float(bounds.mean()) if len(bounds) else None,
                     }
                 )
     return out

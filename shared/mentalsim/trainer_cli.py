@@ -1,5 +1,5 @@
 """Trainer commands of ``mentalsim``: ``campaign create|show``, ``trainer``,
-``model list|rollback`` and ``bench trainer``."""
+``model list|rollback``, ``dataset export|replay`` and ``bench trainer``."""
 
 from __future__ import annotations
 
@@ -129,6 +129,65 @@ def _cmd_model_rollback(args) -> int:
     return 0
 
 
+def _cmd_dataset_export(args) -> int:
+    from mentalsim.datasets import export_campaign, write_dataset
+
+    _, sessions = _sessions()
+    with sessions() as session:
+        dataset = export_campaign(session, args.campaign, features=not args.no_features)
+    size = write_dataset(dataset, args.out)
+    samples = sum(len(v["samples"]["repetition"]) for s in dataset["scenes"] for v in s["variants"])
+    print(f"wrote {args.out}: campaign {args.campaign}, {len(dataset['scenes'])} scenes, "
+          f"{samples} samples, {size / 1e6:.2f} MB")  # fmt: skip
+    return 0
+
+
+def _cmd_dataset_replay(args) -> int:
+    from mentalsim.datasets import read_dataset, replay
+
+    result = replay(
+        read_dataset(args.file),
+        rejected_samples=args.rejected_samples,
+        pair_weights=args.pair_weights,
+        encoding=args.encoding,
+        batch=args.batch,
+        splits=args.splits,
+        model_out=args.model_out,
+        progress=sys.stderr.isatty() and not args.json,
+    )
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    policy = result["policy"]
+    print(f"replay of {result['campaign']} ({result['scenario']}, {result['scenes']} scenes): "
+          f"rejected samples {policy['rejected_samples']}, pair weights "
+          f"{policy['pair_weights']}, features {policy['feature_encoding']}, batches of "
+          f"{policy['batch']}")  # fmt: skip
+    print("batch  planned  train  tau_w median  champion  verdict")
+    for b in result["batches"]:
+        print(f"{b['batch']:5d}  {b['scenes_planned']:7d}  {b['training_scenes']:5d}  "
+              f"{_number(b['tau_w_median']):>12}  {_number(b['champion_tau_w_median']):>8}  "
+              f"{_verdict(b)}")  # fmt: skip
+    final, fig13 = result["final"], result["fig13"]
+    slope = "-" if result["fig14_slope"] is None else f"{result['fig14_slope']:+.4f} per scene"
+    share = "-" if result["promoted_share"] is None else f"{100 * result['promoted_share']:.0f} %"
+    print(f"Fig. 14 slope: {slope}; fitted models promoted after the initial batch: {share}")
+    print(f"final champion: v{final['model_version']}, {final['training_scenes']} training "
+          f"scenes, tau_w median {_number(final['tau_w_median'])} (the gate's test scenes), "
+          f"{_number(final.get('tau_w_median_all_test_scenes'))} (all test scenes)")  # fmt: skip
+    if final.get("regret_variants"):
+        lost = 100 * final["regret_bound_lost_share"]
+        print(f"its orders on the {final['regret_variants']} test variants: at least "
+              f"{final['regret_bound_mean']:.3f} more damage than the best on average, "
+              f"{lost:.0f} % at least 20 more (as a lost object)")  # fmt: skip
+    if fig13:
+        print(f"Fig. 13 at {fig13['scenes']} scenes: tau_w median {_number(fig13['tau_w_median'])}"
+              f" over {fig13['splits']} random 2:1 splits (soft voting)")  # fmt: skip
+    if args.model_out:
+        print(f"wrote the final champion to {args.model_out}")
+    return 0
+
+
 def _cmd_bench_trainer(args) -> int:
     from mentalsim.training_benchmark import run_benchmark
 
@@ -187,6 +246,28 @@ def add_commands(commands, *, positive, scale) -> None:
     show.add_argument("name", help="campaign name")
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=_cmd_campaign_show)
+
+    dataset = commands.add_parser("dataset", help="planned data sets: export, replay")
+    datasets = dataset.add_subparsers(dest="action", required=True, metavar="ACTION")
+    export = datasets.add_parser("export", help="a campaign's plans as a compact file")
+    export.add_argument("--campaign", required=True, help="campaign name (in DATABASE_URL)")
+    export.add_argument("--out", required=True, help="output file (gzip JSON, e.g. X.json.gz)")
+    export.add_argument(
+        "--no-features", action="store_true", help="leave the features out (replay computes them)"
+    )
+    export.set_defaults(func=_cmd_dataset_export)
+    again = datasets.add_parser("replay", help="train on a data set batch by batch, as the trainer")
+    again.add_argument("file", help="a data set written by dataset export")
+    again.add_argument("--rejected-samples", metavar="discard|keep", help="(default: recorded)")
+    again.add_argument("--pair-weights", metavar="none|regret", help="(default: recorded)")
+    again.add_argument("--encoding", metavar="paper|linear", help="features (default: recorded)")
+    again.add_argument("--batch", type=positive, help="scenes per retrain (default: recorded)")
+    again.add_argument(
+        "--splits", type=int, default=5, help="Fig. 13 point: random 2:1 splits (0: none)"
+    )
+    again.add_argument("--model-out", help="write the final champion's model JSON here")
+    again.add_argument("--json", action="store_true")
+    again.set_defaults(func=_cmd_dataset_replay)
 
     trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
     trainer.set_defaults(func=_cmd_trainer)

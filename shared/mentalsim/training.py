@@ -375,6 +375,20 @@ def score(model: RPCRanker, references) -> Score:
     return Score(median, q1, q3, per_scene)
 
 
+def regret_bounds(model: RPCRanker, scenes: list[SceneData]) -> np.ndarray:
+    """How much damage the model's orders do at least, per variant of ``scenes`` that has pair
+    regrets: the largest ``pair_regret[a][b]`` over the pairs (a before b) of the predicted
+    order, a lower bound on how much more than the best order it does in the variant's
+    nominal exhaustive search (``cost.LOST_COST`` = 20 or more: as bad as losing an object)."""
+    known = [(f, r) for s in scenes for f, r in zip(s.features, _regrets(s), strict=True)
+             if r is not None]  # fmt: skip
+    if not known:
+        return np.zeros(0)
+    ranks = model.predict(np.array([f for f, _ in known]))
+    before = ranks[:, :, None] < ranks[:, None, :]  # [v, a, b]: a before b
+    return np.where(before, np.array([r for _, r in known]), 0.0).max(axis=(1, 2))
+
+
 def _compatible(model: RPCRanker, data: CampaignData) -> bool:
     """Whether ``model`` ranks these labels from these features (names: one encoding)."""
     return model.label_names_ == data.labels and model.feature_names_in_ == data.feature_names

@@ -1,0 +1,158 @@
+"""Planned data sets: a real campaign exported to a file and replayed through the trainer."""
+
+from __future__ import annotations
+
+import gzip
+import json
+
+import pytest
+from sqlalchemy import select, update
+
+from factory_support import fresh_database, run_campaign_here
+from mentalsim.campaigns import learning_curve
+from mentalsim.cli import main
+from mentalsim.datasets import export_campaign, load_dataset, read_dataset, replay, write_dataset
+from mentalsim.factory import CampaignSpec
+from mentalsim.features import feature_names
+from mentalsim.ranking import RPCRanker
+from mentalsim.simulation_statistics import campaign_table2
+from mentalsim.storage import Sample, Scene, Variant, make_engine, make_sessions
+from mentalsim.training_benchmark import synthetic_campaign
+
+#: A real trained campaign: 5 shelf scenes x 2 variants x 3 repetitions, retrained after the 3
+#: initial scenes and after each further scene.
+SPEC = CampaignSpec(
+    name="tiny", scenario="supermarket", object_set=[], variants=2, repetitions=3, seed=1,
+    initial=3, batch=1, max_scenes=5,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory):
+    """The live campaign's database URL, its learning curve and its exported file."""
+    tmp = tmp_path_factory.mktemp("datasets")
+    with fresh_database("sqlite", tmp) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        run_campaign_here(sessions, SPEC)
+        path = tmp / "tiny.json.gz"
+        with sessions() as session:
+            curve = learning_curve(session, "tiny")
+            write_dataset(export_campaign(session, "tiny"), path)
+        yield url, curve, path
+        engine.dispose()
+
+
+def test_a_replay_evaluates_every_batch_as_the_live_trainer_did(planned, tmp_path, capsys):
+    url, curve, _ = planned
+    path, model = tmp_path / "again.json.gz", tmp_path / "champion.json"
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("DATABASE_URL", url)
+        assert main(["dataset", "export", "--campaign", "tiny", "--out", str(path)]) == 0
+    assert "5 scenes, 30 samples" in capsys.readouterr().out
+    assert main(["dataset", "replay", str(path), "--json", "--model-out", str(model)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    fields = ("training_scenes", "tau_w_median", "champion_tau_w_median", "promoted", "retrained")
+    live = [{k: e[k] for k in ("batch", *fields)} for e in curve["evaluations"]]
+    assert [{k: b[k] for k in ("batch", *fields)} for b in result["batches"]] == live
+    assert len(live) == 3 and result["policy"]["rejected_samples"] == "discard"
+    champion = RPCRanker.load(model)
+    assert champion.feature_names_in_ == feature_names(4, "paper")
+    assert result["final"]["model_version"] is not None and result["fig13"]["splits"] == 5
+
+
+def test_an_exported_campaign_loads_back_with_its_table_2(planned, tmp_path):
+    url, _, path = planned
+    engine = make_engine(url)
+    with make_sessions(engine)() as session:
+        before = campaign_table2(session, "tiny")
+    engine.dispose()
+    with fresh_database("sqlite", tmp_path) as copy:
+        engine = make_engine(copy)
+        sessions = make_sessions(engine)
+        load_dataset(sessions, read_dataset(path))
+        with sessions() as session:
+            assert campaign_table2(session, "tiny") == before
+            sequences = session.scalars(select(Sample.sequence)).all()
+        engine.dispose()
+    assert len(sequences) == 30 and all(len(s) == 4 for s in sequences)
+
+
+def test_a_replay_in_another_encoding_and_batch_size_computes_the_features_again(planned):
+    dataset = read_dataset(planned[2])
+    result = replay(dataset, encoding="linear", batch=2, splits=0)
+    assert result["policy"] == {
+        "rejected_samples": "discard", "pair_weights": "none", "feature_encoding": "linear",
+        "batch": 2,
+    }  # fmt: skip
+    assert [b["scenes_planned"] for b in result["batches"]] == [3, 5]
+    assert result["fig13"] is None
+
+
+def _rejected_batch(sessions) -> int:
+    """A synthetic campaign of three batches whose second batch's training labels are
+    reversed: its model is rejected."""
+    campaign = synthetic_campaign(
+        sessions, "three", scenes=42, variants=3, repetitions=10, initial=12, batch=24,
+        n_features=16,
+    )  # fmt: skip
+    with sessions.begin() as session:
+        rows = session.execute(
+            select(Sample.id, Sample.sequence)
+            .join(Variant, Variant.id == Sample.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(Scene.batch == 1, Scene.split == "train")
+        ).all()
+        for sample_id, sequence in rows:
+            session.execute(
+                update(Sample).where(Sample.id == sample_id).values(sequence=sequence[::-1])
+            )
+    return campaign
+
+
+def test_keep_and_discard_replays_train_on_other_scenes_after_a_rejected_batch(tmp_path):
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        _rejected_batch(sessions)
+        with sessions() as session:
+            dataset = export_campaign(session, "three")
+        engine.dispose()
+    keep, discard = (replay(dataset, rejected_samples=p, splits=0) for p in ("keep", "discard"))
+    for result in (keep, discard):
+        assert [b["promoted"] for b in result["batches"][:2]] == [True, False]
+    assert keep["batches"][2]["training_scenes"] == 28  # 8 + 16 + 4: batch 1's kept
+    assert discard["batches"][2]["training_scenes"] == 12  # 8 + 4
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--rejected-samples", "maybe"], "--rejected-samples must be discard or keep"),
+        (["--pair-weights", "maybe"], "--pair-weights must be none or regret"),
+        (["--encoding", "maybe"], "unknown feature encoding 'maybe'"),
+        (["--splits", "-1"], "--splits must be 0 or more, got -1"),
+    ],
+)
+def test_bad_replay_options_are_one_line_errors(planned, capsys, args, message):
+    assert main(["dataset", "replay", str(planned[2]), *args]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and message in error
+
+
+def test_bad_files_are_one_line_errors(tmp_path, capsys):
+    plain = tmp_path / "plain.json"
+    plain.write_text("{}")
+    other = tmp_path / "other.json.gz"
+    other.write_bytes(gzip.compress(b'{"format": "something else"}'))
+    newer = tmp_path / "newer.json.gz"
+    newer.write_bytes(gzip.compress(b'{"format": "mentalsim.dataset", "format_version": 9}'))
+    for path, message in (
+        (tmp_path / "missing.json.gz", "cannot read data set"),
+        (plain, "cannot read data set"),
+        (other, "is not a mentalsim data set"),
+        (newer, "format_version 9 is not supported"),
+    ):
+        assert main(["dataset", "replay", str(path)]) == 2
+        error = capsys.readouterr().err
+        assert error.count("\n") == 1 and message in error
