@@ -17,6 +17,7 @@ from mentalsim.features import feature_names
 from mentalsim.ranking import RPCRanker
 from mentalsim.simulation_statistics import campaign_table2
 from mentalsim.storage import Sample, Scene, Variant, make_engine, make_sessions
+from mentalsim.training import DEFAULT_PAIR_WEIGHTS, DEFAULT_REJECTED_SAMPLES
 from mentalsim.training_benchmark import synthetic_campaign
 
 #: A real trained campaign: 5 shelf scenes x 2 variants x 3 repetitions, retrained after the 3
@@ -55,7 +56,7 @@ def test_a_replay_evaluates_every_batch_as_the_live_trainer_did(planned, tmp_pat
     fields = ("training_scenes", "tau_w_median", "champion_tau_w_median", "promoted", "retrained")
     live = [{k: e[k] for k in ("batch", *fields)} for e in curve["evaluations"]]
     assert [{k: b[k] for k in ("batch", *fields)} for b in result["batches"]] == live
-    assert len(live) == 3 and result["policy"]["rejected_samples"] == "discard"
+    assert len(live) == 3 and result["policy"]["rejected_samples"] == DEFAULT_REJECTED_SAMPLES
     champion = RPCRanker.load(model)
     assert champion.feature_names_in_ == feature_names(4, "paper")
     assert result["final"]["model_version"] is not None and result["fig13"]["splits"] == 5
@@ -82,8 +83,8 @@ def test_a_replay_in_another_encoding_and_batch_size_computes_the_features_again
     dataset = read_dataset(planned[2])
     result = replay(dataset, encoding="linear", batch=2, splits=0)
     assert result["policy"] == {
-        "rejected_samples": "discard", "pair_weights": "none", "feature_encoding": "linear",
-        "batch": 2,
+        "rejected_samples": DEFAULT_REJECTED_SAMPLES, "pair_weights": DEFAULT_PAIR_WEIGHTS,
+        "feature_encoding": "linear", "batch": 2,
     }  # fmt: skip
     assert [b["scenes_planned"] for b in result["batches"]] == [3, 5]
     assert result["fig13"] is None

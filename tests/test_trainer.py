@@ -112,7 +112,7 @@ def test_a_batch_with_shuffled_labels_lowers_tau_w_and_is_rejected(kind, tmp_pat
     with fresh_database(kind, tmp_path) as url:
         engine = make_engine(url)
         sessions = make_sessions(engine)
-        campaign = _two_batches(sessions)
+        campaign = _two_batches(sessions, rejected_samples="discard")
         first = retrain(sessions, campaign, 0)
         assert first.promoted and first.version is not None
         _shuffle_training_labels(sessions, campaign, 1)
@@ -135,10 +135,10 @@ def test_a_batch_with_shuffled_labels_lowers_tau_w_and_is_rejected(kind, tmp_pat
         engine.dispose()
 
 
-def test_a_retrain_after_a_rejected_batch_trains_without_its_samples(sessions):
+def test_a_discarding_retrain_after_a_rejected_batch_trains_without_its_samples(sessions):
     from mentalsim.training import load_campaign_data
 
-    campaign = _two_batches(sessions)
+    campaign = _two_batches(sessions, rejected_samples="discard")
     retrain(sessions, campaign, 0)
     _shuffle_training_labels(sessions, campaign, 1)
     retrain(sessions, campaign, 1)
@@ -184,7 +184,7 @@ def test_the_keep_samples_policy_trains_later_models_on_a_rejected_batchs_sample
 def test_a_batch_of_test_scenes_only_scores_the_champion_without_refitting(sessions):
     campaign = synthetic_campaign(
         sessions, "tests-only", scenes=15, variants=2, repetitions=5, initial=12, batch=1,
-        n_features=16,
+        n_features=16, rejected_samples="discard",  # after a rejection: the champion's set
     )  # fmt: skip
     outcomes = [retrain(sessions, campaign, batch) for batch in range(4)]
     with sessions() as session:

@@ -203,7 +203,7 @@ def fig14_figure(curve: dict[str, Any], scenario: str, path: Path) -> dict[str, 
         if line is not None:
             ax.plot([line["x0"], line["x1"]], [line["y0"], line["y1"]], "k--", lw=1,
                     label=f"least squares, slope {line['slope']:+.4f}/scene")  # fmt: skip
-    ax.set_xlabel("scenes planned (2:1 training/test; a rejected batch is not trained on)")
+    ax.set_xlabel("scenes planned (2:1 training/test)")
     ax.set_ylabel("τ_w")
     ax.set_ylim(-1.05, 1.05)
     ax.set_title(f"{scenario}: self-supervised loop (Algorithm 4)", fontsize=10)
@@ -382,7 +382,8 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
               "batch, placed at the number of base scenes planned so far: the new model's "
               "median τ_w over the campaign's test scenes so far, the Q1-Q3 envelope over "
               "those scenes, promoted if τ_w did not drop below the champion's on the same "
-              "scenes (a rejected batch's samples are then left out of later trainings). The "
+              "scenes (under the campaign's `discard` policy a rejected batch's samples are "
+              "then left out of later trainings, under `keep` they stay). The "
               "paper's envelope is over 10 random splits per point instead.", ""]  # fmt: skip
     for scenario, curve in results["fig14"].items():
         name = f"fig14_{scenario}.png"

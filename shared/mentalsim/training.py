@@ -69,9 +69,10 @@ FOLDS = 5
 
 #: What happens to the samples of a batch whose model the gate rejected: ``discard`` leaves
 #: them out of every later training and test (Algorithm 4 line 8), ``keep`` rejects only the
-#: model and trains later models on them too.
+#: model and trains later models on them too. ``keep`` by default: on replayed runs its final
+#: champions trained on more scenes and their orders did less damage (docs/trainer.md).
 REJECTED_SAMPLES = ("discard", "keep")
-DEFAULT_REJECTED_SAMPLES = "discard"
+DEFAULT_REJECTED_SAMPLES = "keep"
 #: Weights of the pairwise training examples: ``none`` weighs every pair alike (the paper),
 #: ``regret`` by what getting the pair wrong costs in the planner's search (:func:`training_rows`).
 PAIR_WEIGHTS = ("none", "regret")
