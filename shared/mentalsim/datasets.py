@@ -71,8 +71,10 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
         .order_by(Scene.index, Variant.variant)
     ).all()
     variant_ids = [variant.id for _, variant in rows]
-    stored = {f.variant_id: f for f in session.scalars(select(Features).where(
-        Features.variant_id.in_(variant_ids)))}  # fmt: skip
+    stored = {
+        f.variant_id: f
+        for f in session.scalars(select(Features).where(Features.variant_id.in_(variant_ids)))
+    }
     samples: dict[int, list[Sample]] = {}
     for sample in session.scalars(
         select(Sample)
@@ -87,8 +89,11 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
             scene.index,
             {"index": scene.index, "split": scene.split, "batch": scene.batch, "variants": []},
         )
-        found = stored.get(variant.id)
-        labels = found.labels if found is not None else _scene_labels(variant.scene_json)
+        found, planned = stored.get(variant.id), samples.get(variant.id, [])
+        if found is not None:
+            labels = found.labels
+        else:  # no features: a failed job's variant, or samples of a work without features
+            labels = _scene_labels(variant.scene_json) if planned else []
         record: dict[str, Any] = {"variant": variant.variant, "scene": variant.scene_json,
                                   "labels": labels}  # fmt: skip
         if found is not None:
@@ -97,7 +102,7 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
             if features:
                 record["features"] = found.values
             record["pair_regret"] = found.pair_regret
-        record["samples"] = _sample_columns(samples.get(variant.id, []), labels)
+        record["samples"] = _sample_columns(planned, labels)
         entry["variants"].append(record)
     return {
         "format": FORMAT,
