@@ -203,7 +203,7 @@ def fig14_figure(curve: dict[str, Any], scenario: str, path: Path) -> dict[str, 
         if line is not None:
             ax.plot([line["x0"], line["x1"]], [line["y0"], line["y1"]], "k--", lw=1,
                     label=f"least squares, slope {line['slope']:+.4f}/scene")  # fmt: skip
-    ax.set_xlabel("scenes planned (2:1 training/test; a rejected batch is not trained on)")
+    ax.set_xlabel("scenes planned (2:1 training/test)")
     ax.set_ylabel("τ_w")
     ax.set_ylim(-1.05, 1.05)
     ax.set_title(f"{scenario}: self-supervised loop (Algorithm 4)", fontsize=10)
@@ -382,18 +382,22 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
               "batch, placed at the number of base scenes planned so far: the new model's "
               "median τ_w over the campaign's test scenes so far, the Q1-Q3 envelope over "
               "those scenes, promoted if τ_w did not drop below the champion's on the same "
-              "scenes (a rejected batch's samples are then left out of later trainings). The "
+              "scenes (under the campaign's `discard` policy a rejected batch's samples are "
+              "then left out of later trainings, under `keep` they stay). The "
               "paper's envelope is over 10 random splits per point instead.", ""]  # fmt: skip
     for scenario, curve in results["fig14"].items():
         name = f"fig14_{scenario}.png"
         line = fig14_figure(curve, scenario, out / name)
         evaluations = curve["evaluations"]
-        promoted = sum(e["promoted"] for e in evaluations)
+        fitted = [e for e in evaluations if e.get("retrained", True)]  # older runs: all fitted
+        promoted = sum(e["promoted"] for e in fitted)
         slope = "-" if line is None else f"{line['slope']:+.4f} per scene"
         last = next((e for e in reversed(evaluations) if e["tau_w_median"] is not None), None)
         final = "-" if last is None else f"{last['tau_w_median']:.3f}"
         lines += [f"### {scenario}", "", f"![Fig. 14 {scenario}]({name})", "",
-                  f"{len(evaluations)} retrains, {promoted} promoted; best-fit slope {slope}; "
+                  f"{len(evaluations)} evaluations, {len(fitted)} models fitted, {promoted} of "
+                  f"them promoted (a batch of test scenes only scores the champion again); "
+                  f"best-fit slope {slope}; "
                   f"last median τ_w {final}.", ""]  # fmt: skip
 
     lines += [

@@ -1,5 +1,5 @@
 """Trainer commands of ``mentalsim``: ``campaign create|show``, ``trainer``,
-``model list|rollback`` and ``bench trainer``."""
+``model list|rollback``, ``dataset export|replay`` and ``bench trainer``."""
 
 from __future__ import annotations
 
@@ -39,6 +39,8 @@ def _cmd_campaign_create(args) -> int:
         batch=args.batch,
         max_scenes=args.max_scenes,
         types=args.types.split(",") if args.types else None,
+        rejected_samples=args.rejected_samples,
+        pair_weights=args.pair_weights,
     )
     campaign = create_campaign(
         sessions, spec, send=partial(send_jobs, producer(settings)), progress=sys.stderr.isatty()
@@ -46,7 +48,8 @@ def _cmd_campaign_create(args) -> int:
     print(
         f"campaign {campaign.name}: {args.initial} initial scenes of {campaign.object_set} queued "
         f"({args.initial * args.variants} jobs); the trainer plans up to {args.max_scenes} "
-        f"scenes in batches of {args.batch}"
+        f"scenes in batches of {args.batch}; rejected batches' samples: "
+        f"{campaign.params['rejected_samples']}, pair weights: {campaign.params['pair_weights']}"
     )
     return 0
 
@@ -65,14 +68,25 @@ def _cmd_campaign_show(args) -> int:
         evaluated = sum(b["evaluated"] for b in curve["state"]["batches"].values())
         print(f"batches: {len(curve['state']['batches'])} enqueued, {evaluated} evaluated "
               f"of {curve['state']['total_batches']}")  # fmt: skip
+    if curve["policy"]:
+        print(f"policy: rejected batches' samples {curve['policy']['rejected_samples']}, "
+              f"pair weights {curve['policy']['pair_weights']}")  # fmt: skip
     print("batch  train  test  tau_w median [Q1, Q3]   champion  verdict")
     for e in curve["evaluations"]:
         median = _number(e["tau_w_median"])
         quartiles = f"[{_number(e['tau_w_q1'])}, {_number(e['tau_w_q3'])}]"
-        verdict = f"promoted v{e['model_version']}" if e["promoted"] else "rejected"
+        verdict = _verdict(e)
         print(f"{e['batch']:5d}  {e['training_scenes']:5d}  {e['test_scenes']:4d}  {median:>12} "
               f"{quartiles:<16} {_number(e['champion_tau_w_median']):>8}  {verdict}")  # fmt: skip
     return 0
+
+
+def _verdict(evaluation) -> str:
+    if not evaluation["promoted"]:
+        return "rejected" if evaluation["model_version"] is not None else "no model"
+    if evaluation["retrained"]:
+        return f"promoted v{evaluation['model_version']}"
+    return f"kept v{evaluation['model_version']} (training set unchanged)"
 
 
 def _number(value) -> str:
@@ -112,6 +126,65 @@ def _cmd_model_rollback(args) -> int:
     with sessions.begin() as session:
         row = rollback(session, args.version)
         print(f"model v{row.version} is the champion of {row.object_set} again ({row.reason})")
+    return 0
+
+
+def _cmd_dataset_export(args) -> int:
+    from mentalsim.datasets import export_campaign, write_dataset
+
+    _, sessions = _sessions()
+    with sessions() as session:
+        dataset = export_campaign(session, args.campaign, features=not args.no_features)
+    size = write_dataset(dataset, args.out)
+    samples = sum(len(v["samples"]["repetition"]) for s in dataset["scenes"] for v in s["variants"])
+    print(f"wrote {args.out}: campaign {args.campaign}, {len(dataset['scenes'])} scenes, "
+          f"{samples} samples, {size / 1e6:.2f} MB")  # fmt: skip
+    return 0
+
+
+def _cmd_dataset_replay(args) -> int:
+    from mentalsim.datasets import read_dataset, replay
+
+    result = replay(
+        read_dataset(args.file),
+        rejected_samples=args.rejected_samples,
+        pair_weights=args.pair_weights,
+        encoding=args.encoding,
+        batch=args.batch,
+        splits=args.splits,
+        model_out=args.model_out,
+        progress=sys.stderr.isatty() and not args.json,
+    )
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    policy = result["policy"]
+    print(f"replay of {result['campaign']} ({result['scenario']}, {result['scenes']} scenes): "
+          f"rejected samples {policy['rejected_samples']}, pair weights "
+          f"{policy['pair_weights']}, features {policy['feature_encoding']}, batches of "
+          f"{policy['batch']}")  # fmt: skip
+    print("batch  planned  train  tau_w median  champion  verdict")
+    for b in result["batches"]:
+        print(f"{b['batch']:5d}  {b['scenes_planned']:7d}  {b['training_scenes']:5d}  "
+              f"{_number(b['tau_w_median']):>12}  {_number(b['champion_tau_w_median']):>8}  "
+              f"{_verdict(b)}")  # fmt: skip
+    final, fig13 = result["final"], result["fig13"]
+    slope = "-" if result["fig14_slope"] is None else f"{result['fig14_slope']:+.4f} per scene"
+    share = "-" if result["promoted_share"] is None else f"{100 * result['promoted_share']:.0f} %"
+    print(f"Fig. 14 slope: {slope}; fitted models promoted after the initial batch: {share}")
+    print(f"final champion: v{final['model_version']}, {final['training_scenes']} training "
+          f"scenes, tau_w median {_number(final['tau_w_median'])} (the gate's test scenes), "
+          f"{_number(final.get('tau_w_median_all_test_scenes'))} (all test scenes)")  # fmt: skip
+    if final.get("regret_variants"):
+        lost = 100 * final["regret_bound_lost_share"]
+        print(f"its orders on the {final['regret_variants']} test variants: at least "
+              f"{final['regret_bound_mean']:.3f} more damage than the best on average, "
+              f"{lost:.0f} % at least 20 more (as a lost object)")  # fmt: skip
+    if fig13:
+        print(f"Fig. 13 at {fig13['scenes']} scenes: tau_w median {_number(fig13['tau_w_median'])}"
+              f" over {fig13['splits']} random 2:1 splits (soft voting)")  # fmt: skip
+    if args.model_out:
+        print(f"wrote the final champion to {args.model_out}")
     return 0
 
 
@@ -158,11 +231,43 @@ def add_commands(commands, *, positive, scale) -> None:
     create.add_argument("--seed", type=int, default=0)
     create.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
     create.add_argument("--types", help="comma-separated object types (default: the scenario's)")
+    create.add_argument(
+        "--rejected-samples", metavar="discard|keep",
+        help="samples of a batch whose model the gate rejects: discard them from later trainings "
+        "(Algorithm 4 line 8) or keep them (default: mentalsim.training.DEFAULT_REJECTED_SAMPLES)",
+    )  # fmt: skip
+    create.add_argument(
+        "--pair-weights", metavar="none|regret",
+        help="weigh every pairwise example alike, or by the planner's regret of its inversion "
+        "(default: mentalsim.training.DEFAULT_PAIR_WEIGHTS)",
+    )  # fmt: skip
     create.set_defaults(func=_cmd_campaign_create)
     show = actions.add_parser("show", help="a campaign's learning curve (tau_w per batch)")
     show.add_argument("name", help="campaign name")
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=_cmd_campaign_show)
+
+    dataset = commands.add_parser("dataset", help="planned data sets: export, replay")
+    datasets = dataset.add_subparsers(dest="action", required=True, metavar="ACTION")
+    export = datasets.add_parser("export", help="a campaign's plans as a compact file")
+    export.add_argument("--campaign", required=True, help="campaign name (in DATABASE_URL)")
+    export.add_argument("--out", required=True, help="output file (gzip JSON, e.g. X.json.gz)")
+    export.add_argument(
+        "--no-features", action="store_true", help="leave the features out (replay computes them)"
+    )
+    export.set_defaults(func=_cmd_dataset_export)
+    again = datasets.add_parser("replay", help="train on a data set batch by batch, as the trainer")
+    again.add_argument("file", help="a data set written by dataset export")
+    again.add_argument("--rejected-samples", metavar="discard|keep", help="(default: recorded)")
+    again.add_argument("--pair-weights", metavar="none|regret", help="(default: recorded)")
+    again.add_argument("--encoding", metavar="paper|linear", help="features (default: recorded)")
+    again.add_argument("--batch", type=positive, help="scenes per retrain (default: recorded)")
+    again.add_argument(
+        "--splits", type=int, default=5, help="Fig. 13 point: random 2:1 splits (0: none)"
+    )
+    again.add_argument("--model-out", help="write the final champion's model JSON here")
+    again.add_argument("--json", action="store_true")
+    again.set_defaults(func=_cmd_dataset_replay)
 
     trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
     trainer.set_defaults(func=_cmd_trainer)
