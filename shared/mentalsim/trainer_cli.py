@@ -129,6 +129,19 @@ def _cmd_model_rollback(args) -> int:
     return 0
 
 
+def _cmd_model_install_shipped(args) -> int:
+    from mentalsim import shipped
+
+    _, sessions = _sessions()
+    with sessions.begin() as session:
+        versions = shipped.install(session)
+    if not versions:
+        print("nothing to install: every shipped champion's object set has models already")
+    for version in versions:
+        print(f"installed the shipped champion as v{version}")
+    return 0
+
+
 def _cmd_dataset_export(args) -> int:
     from mentalsim.datasets import export_campaign, write_dataset
 
@@ -281,3 +294,7 @@ def add_commands(commands, *, positive, scale) -> None:
     back = models.add_parser("rollback", help="make an earlier version the champion again")
     back.add_argument("version", type=positive, help="model version (see model list)")
     back.set_defaults(func=_cmd_model_rollback)
+    ship = models.add_parser(
+        "install-shipped", help="the shipped champions, for object sets without a model yet"
+    )
+    ship.set_defaults(func=_cmd_model_install_shipped)

@@ -1,0 +1,99 @@
+"""Shipped champions: a new registry starts with them, and a campaign replaces one only by the
+gate."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+from sqlalchemy import select
+
+from factory_support import fresh_database
+from mentalsim import shipped
+from mentalsim.storage import Model, make_engine, make_sessions
+from mentalsim.training import (
+    current_champion,
+    fit_ranker,
+    load_campaign_data,
+    object_set_key,
+    retrain,
+)
+from mentalsim.training_benchmark import OBJECT_SET, synthetic_campaign
+
+
+@pytest.fixture
+def sessions(tmp_path):
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        yield make_sessions(engine)
+        engine.dispose()
+
+
+def _campaign(sessions, name="night"):
+    return synthetic_campaign(
+        sessions, name, scenes=24, variants=2, repetitions=6, initial=24, batch=1, n_features=16
+    )
+
+
+def _ship(sessions, campaign, directory, *, reversed_labels=False):
+    """Ship a champion fitted on every scene of ``campaign`` (its test scenes too, so it ranks
+    them well), or, ``reversed_labels``, on every scene's orders reversed (it ranks them badly)."""
+    with sessions() as session:
+        data = load_campaign_data(session, campaign, up_to_batch=0)
+    scenes = [replace(s, split="train") for s in data.scenes]
+    if reversed_labels:
+        scenes = [replace(s, sequences=[q[:, ::-1] for q in s.sequences]) for s in scenes]
+    model = fit_ranker(replace(data, scenes=scenes))
+    directory.mkdir(exist_ok=True)
+    model.save(directory / "model.json")
+    key = object_set_key(OBJECT_SET)
+    index = {"champions": [{"object_set": key, "file": "model.json", "training_scenes": 24,
+                            "trained_on": "a test's scenes"}]}  # fmt: skip
+    (directory / shipped.INDEX).write_text(json.dumps(index))
+    with sessions.begin() as session:
+        return shipped.install(session, directory)
+
+
+def test_a_fresh_registry_serves_the_shipped_champions(sessions, tmp_path):
+    campaign = _campaign(sessions)  # its data only trains the shipped model here
+    (version,) = _ship(sessions, campaign, tmp_path / "champions")
+    with sessions() as session:
+        row = session.get(Model, version)
+        assert row.status == "champion" and row.reason.startswith("shipped champion")
+        assert current_champion(session, OBJECT_SET) is not None
+    with sessions.begin() as session:
+        assert shipped.install(session, tmp_path / "champions") == []  # once per object set
+
+
+def test_a_campaigns_model_does_not_replace_a_better_shipped_champion(sessions, tmp_path):
+    campaign = _campaign(sessions)
+    (version,) = _ship(sessions, campaign, tmp_path / "champions")
+    outcome = retrain(sessions, campaign, 0)
+    assert not outcome.promoted and f"champion v{version}" in outcome.reason
+    with sessions() as session:
+        champion = session.scalar(select(Model).where(Model.status == "champion"))
+        assert champion.version == version
+
+
+def test_a_campaigns_model_replaces_a_worse_shipped_champion_through_the_gate(sessions, tmp_path):
+    campaign = _campaign(sessions)
+    (version,) = _ship(sessions, campaign, tmp_path / "champions", reversed_labels=True)
+    outcome = retrain(sessions, campaign, 0)
+    assert outcome.promoted and outcome.champion_median is not None  # compared, then promoted
+    with sessions() as session:
+        assert session.get(Model, version).status == "retired"
+        assert session.get(Model, outcome.version).status == "champion"
+
+
+def test_migrate_installs_the_shipped_champions_only_into_a_database_it_creates(tmp_path):
+    from mentalsim.storage import migrate
+
+    url = f"sqlite:///{tmp_path / 'new.db'}"
+    migrate(url)
+    migrate(url)  # an existing registry is left alone
+    engine = make_engine(url)
+    with make_sessions(engine)() as session:
+        keys = sorted(session.scalars(select(Model.object_set)))
+    engine.dispose()
+    assert keys == sorted(entry["object_set"] for entry in shipped.entries())
