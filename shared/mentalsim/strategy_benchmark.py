@@ -19,7 +19,8 @@ could not remove per run, means over the scenes of the per-scene means, and the 
 ``model`` to ``planner`` and to ``nearest_first`` and of ``auto`` to ``planner``.
 
 The champions are JSON models (:meth:`mentalsim.ranking.RPCRanker.load`) of each scenario's
-object set, ``CHAMPIONS/<object set key>.json`` by default. Scenes are processed two at a time
+object set, the shipped champions by default (``mentalsim.shipped.DIRECTORY/<object set
+key>.json``). Scenes are processed two at a time
 in forked processes; the robust plans (the planner's, and ``auto``'s where it falls back) run
 in one thread of their scene's process within their time budget, so their answers also depend
 on how many runs the budget allowed.
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from mentalsim import shipped
 from mentalsim.damage import BASELINES, execute_many
 from mentalsim.errors import MentalsimError, SceneError
 from mentalsim.generation import generate_scenes
@@ -47,7 +49,6 @@ from mentalsim.training import object_set_key
 
 SCENARIOS = ("logistics", "supermarket")
 STRATEGIES = ("model", "auto", "planner", *BASELINES)
-CHAMPIONS = Path(__file__).parent / "data" / "champions"  # the shipped champions
 SEED = 1013  # held-out scenes: campaigns and reproductions generate from small seeds (0..7)
 RUN_CAP = 50.0  # a run's cost is capped here
 _DRAW_STREAM, _ORDER_STREAM = 1, 2
@@ -57,7 +58,7 @@ _PROCESSES = 2
 
 def champion_paths(models: list[str], scenarios=SCENARIOS) -> dict[str, Path]:
     """The model file of each scenario from ``--model`` values: ``SCENARIO=FILE`` or a
-    directory of ``<object set key>.json`` files (default :data:`CHAMPIONS`).
+    directory of ``<object set key>.json`` files (default: the shipped champions).
 
     Raises
     ------
@@ -65,7 +66,7 @@ def champion_paths(models: list[str], scenarios=SCENARIOS) -> dict[str, Path]:
         Naming the value that is neither, or the first model file that is missing.
     """
     files: dict[str, Path] = {}
-    directory = CHAMPIONS
+    directory = shipped.DIRECTORY
     for value in models:
         name, _, path = value.partition("=")
         if path and name in BUILTIN_SCENARIOS:
