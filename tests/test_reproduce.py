@@ -168,9 +168,28 @@ def test_damage_is_measured_for_every_strategy_on_test_scenes(run):
     for entry in summary.values():
         assert entry["executions"] == 2 * len(test)
         assert entry["mean"] >= 3.0  # three removals with passive objects, each costs >= 1
-        assert entry["ci95"] >= 0.0
+        low, high = entry["capped_ci95"]
+        assert low <= entry["capped_mean"] <= high
     for r in damage["runs"]:
         assert all(sorted(o) == sorted(damage["runs"][0]["orders"][0]) for o in r["orders"])
+
+
+def test_a_fall_worth_a_hundred_nodes_is_capped_and_the_interval_is_over_scenes():
+    from mentalsim.reproduction import RUN_CAP, summarise_damage
+
+    def scene(index, strategy, costs):
+        n = len(costs)
+        return {"scene": index, "strategy": strategy, "costs": costs, "lost": [0] * n,
+                "failures": [0] * n, "orders": [[]] * n}  # fmt: skip
+
+    runs = [scene(0, "planner", [3.0, 3.0]), scene(1, "planner", [5.0, 5.0]),
+            scene(0, "random", [3.0, 2499.5]), scene(1, "random", [5.0, 5.0])]  # fmt: skip
+    summary = summarise_damage(runs)
+    assert summary["random"]["mean"] == pytest.approx((3 + 2499.5 + 10) / 4)
+    assert summary["random"]["capped_mean"] == pytest.approx(((3 + RUN_CAP) / 2 + 5) / 2)
+    low, high = summary["planner"]["capped_ci95"]
+    assert (low, high) == pytest.approx((3.0, 5.0))  # two scenes resampled: 3, 4 or 5
+    assert summary["random"]["worse_than_planner_scenes"] == 1
 
 
 def test_the_planner_order_damages_less_than_a_random_order(run):

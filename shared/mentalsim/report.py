@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 from mentalsim.overview import best_fit_line  # noqa: E402
 from mentalsim.planner import PRUNE_CATEGORIES  # noqa: E402
+from mentalsim.reproduction import RUN_CAP, summarise_damage  # noqa: E402
 
 _PRUNE_TITLES = {
     "total": "pruned",
@@ -215,20 +216,20 @@ def fig14_figure(curve: dict[str, Any], scenario: str, path: Path) -> dict[str, 
 
 
 def damage_figure(damage: dict[str, Any], path: Path) -> None:
-    """Mean sequence cost per strategy and scenario with 95 % confidence intervals."""
+    """Capped mean sequence cost per strategy and scenario with 95 % intervals (bootstrapped
+    over the test scenes)."""
     scenarios = list(damage)
     fig, axes = plt.subplots(1, len(scenarios), figsize=(6 * len(scenarios), 3.8), squeeze=False)
     for ax, scenario in zip(axes[0], scenarios, strict=True):
-        summary = damage[scenario]["summary"]
+        summary = summarise_damage(damage[scenario]["runs"])
         names = [s for s in _STRATEGY_TITLES if s in summary]
-        means = [summary[s]["mean"] for s in names]
-        ci = [summary[s]["ci95"] for s in names]
-        low = [min(c, m - 1.0) for c, m in zip(ci, means, strict=True)]  # a log axis: keep > 0
-        ax.bar(range(len(names)), means, yerr=[low, ci], capsize=4,
+        means = [summary[s]["capped_mean"] for s in names]
+        low = [m - summary[s]["capped_ci95"][0] for s, m in zip(names, means, strict=True)]
+        high = [summary[s]["capped_ci95"][1] - m for s, m in zip(names, means, strict=True)]
+        ax.bar(range(len(names)), means, yerr=[low, high], capsize=4,
                color=[f"C{k}" for k in range(len(names))])  # fmt: skip
-        ax.set_yscale("log")
         ax.set_xticks(range(len(names)), [s.replace("_", "\n") for s in names], fontsize=8)
-        ax.set_ylabel("mean sequence cost, 95% CI (log)")
+        ax.set_ylabel(f"mean cost, runs capped at {RUN_CAP:g}, 95% CI")
         ax.set_title(f"{scenario}: executed with fresh noise on test scenes", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -408,7 +409,9 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         "strategy on a scene draws the same noise. Learned = the final champion's RPC "
         "prediction from the scene's features; planner = the most frequent first-ranked "
         "sequence of the scene's stored plans; random draws a new order each execution. "
-        "Cost = sum of node costs (1 per node when nothing moves); CI = 1.96 std/√n.",
+        f"Cost = sum of node costs (1 per node when nothing moves), each run capped at "
+        f"{RUN_CAP:g} (one object rolling across the floor does not decide a mean); the 95 % "
+        "interval is bootstrapped over the test scenes; the uncapped mean beside it.",
         "",
     ]
     if results["damage"]:
@@ -416,14 +419,16 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         lines += ["![damage](damage.png)", ""]
     for scenario, entry in results["damage"].items():
         lines += [f"### {scenario}", "",
-                  "| strategy | test scenes | executions | mean cost ± std | 95% CI | "
-                  "− planner (per scene) | scenes worse than planner | lost objects/run |",
-                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for strategy, s in entry["summary"].items():
+                  f"| strategy | test scenes | executions | mean cost, capped at {RUN_CAP:g} | "
+                  "95% CI (scenes) | uncapped mean | − planner (per scene) | "
+                  "scenes worse than planner | lost objects/run |",
+                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for strategy, s in summarise_damage(entry["runs"]).items():
             diff = s["minus_planner_mean"]
+            low, high = s["capped_ci95"]
             lines.append(
                 f"| {_STRATEGY_TITLES[strategy]} | {s['scenes']} | {s['executions']} | "
-                f"{s['mean']:.3f} ± {s['std']:.3f} | ± {s['ci95']:.3f} | "
+                f"{s['capped_mean']:.3f} | {low:.3f}-{high:.3f} | {s['mean']:.3f} | "
                 f"{'-' if diff is None else f'{diff:+.3f}'} | {s['worse_than_planner_scenes']} | "
                 f"{s['lost_per_execution']:.2f} |"
             )

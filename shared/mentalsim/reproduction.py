@@ -506,27 +506,44 @@ def _damage_tasks(sessions, number: int, campaign_id: int, config: Config) -> li
     return tasks
 
 
-def _summarise_damage(runs: list[dict[str, Any]]) -> dict[str, Any]:
+RUN_CAP = 50.0  # a damage run's cost is capped here: one fall does not decide a mean
+_BOOTSTRAP = 2000  # resamples of the test scenes for the 95 % intervals
+
+
+def summarise_damage(runs: list[dict[str, Any]], *, seed: int = 0) -> dict[str, Any]:
+    """Per strategy: the mean cost of its executions with each run capped at ``RUN_CAP`` and
+    uncapped, a 95 % interval of the capped mean bootstrapped over the test scenes (the runs
+    of one scene are not independent), lost objects per run, and per scene against the
+    planner."""
     out: dict[str, Any] = {}
+    rng = np.random.default_rng(seed)
     for strategy in STRATEGIES:
-        mine = [r for r in runs if r["strategy"] == strategy]
-        costs = np.array([c for r in mine for c in r["costs"]], dtype=float)
-        if not len(costs):
+        mine = sorted((r for r in runs if r["strategy"] == strategy), key=lambda r: r["scene"])
+        if not mine:
             continue
-        std = float(np.std(costs, ddof=1)) if len(costs) > 1 else 0.0
+        costs = np.array([c for r in mine for c in r["costs"]], dtype=float)
+        capped = [float(np.mean(np.minimum(r["costs"], RUN_CAP))) for r in mine]
+        means = rng.choice(capped, size=(_BOOTSTRAP, len(capped))).mean(axis=1)
+        low, high = np.percentile(means, [2.5, 97.5])
         out[strategy] = {
             "executions": len(costs),
             "scenes": len(mine),
+            "capped_mean": float(np.mean(capped)),
+            "capped_ci95": [float(low), float(high)],
             "mean": float(np.mean(costs)),
-            "std": std,
-            "ci95": 1.96 * std / np.sqrt(len(costs)),
+            "std": float(np.std(costs, ddof=1)) if len(costs) > 1 else 0.0,
+            "median_scene": float(np.median(capped)),
             "lost_per_execution": float(np.mean([x for r in mine for x in r["lost"]])),
             "failures_per_execution": float(np.mean([x for r in mine for x in r["failures"]])),
         }
-    planner = {r["scene"]: np.mean(r["costs"]) for r in runs if r["strategy"] == "planner"}
-    for strategy, entry in out.items():  # per scene: the strategy's mean minus the planner's
+    planner = {
+        r["scene"]: np.mean(np.minimum(r["costs"], RUN_CAP))
+        for r in runs
+        if r["strategy"] == "planner"
+    }
+    for strategy, entry in out.items():  # per scene: the strategy's capped mean minus the planner's
         diffs = [
-            np.mean(r["costs"]) - planner[r["scene"]]
+            np.mean(np.minimum(r["costs"], RUN_CAP)) - planner[r["scene"]]
             for r in runs
             if r["strategy"] == strategy and r["scene"] in planner
         ]
@@ -694,7 +711,7 @@ def run(
                     runs.append(result)
                     bar.update()
             runs.sort(key=lambda r: (r["scene"], STRATEGIES.index(r["strategy"])))
-            damage[scenario] = {"summary": _summarise_damage(runs), "runs": runs}
+            damage[scenario] = {"summary": summarise_damage(runs), "runs": runs}
         phases["damage"] = time.perf_counter() - t
         engine.dispose()
     finally:
