@@ -9,6 +9,7 @@ import pytest
 from sqlalchemy import select, update
 
 from factory_support import fresh_database, run_campaign_here
+from mentalsim import shipped
 from mentalsim.campaigns import learning_curve
 from mentalsim.cli import main
 from mentalsim.datasets import export_campaign, load_dataset, read_dataset, replay, write_dataset
@@ -17,7 +18,7 @@ from mentalsim.features import feature_names
 from mentalsim.ranking import RPCRanker
 from mentalsim.simulation_statistics import campaign_table2
 from mentalsim.storage import Sample, Scene, Variant, make_engine, make_sessions
-from mentalsim.training import DEFAULT_PAIR_WEIGHTS, DEFAULT_REJECTED_SAMPLES
+from mentalsim.training import DEFAULT_PAIR_WEIGHTS, DEFAULT_REJECTED_SAMPLES, current_champion
 from mentalsim.training_benchmark import synthetic_campaign
 
 #: A real trained campaign: 5 shelf scenes x 2 variants x 3 repetitions, retrained after the 3
@@ -60,6 +61,25 @@ def test_a_replay_evaluates_every_batch_as_the_live_trainer_did(planned, tmp_pat
     champion = RPCRanker.load(model)
     assert champion.feature_names_in_ == feature_names(4, "paper")
     assert result["final"]["model_version"] is not None and result["fig13"]["splits"] == 5
+
+
+def test_a_shipped_replay_champion_is_what_a_fresh_registry_serves(planned, tmp_path, capsys):
+    _, _, path = planned
+    directory = tmp_path / "champions"
+    assert main(["dataset", "replay", str(path), "--splits", "0", "--ship", str(directory)]) == 0
+    assert "shipped the final champion as" in capsys.readouterr().out
+    (entry,) = shipped.entries(directory)
+    assert entry["command"].startswith(f"mentalsim dataset replay {path} ")
+    assert entry["policy"]["rejected_samples"] == DEFAULT_REJECTED_SAMPLES
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        with sessions.begin() as session:
+            (version,) = shipped.install(session, directory)
+        with sessions() as session:
+            model = current_champion(session, entry["object_set"])
+            assert model.to_dict() == RPCRanker.load(directory / entry["file"]).to_dict()
+        engine.dispose()
 
 
 def test_an_exported_campaign_loads_back_with_its_table_2(planned, tmp_path):

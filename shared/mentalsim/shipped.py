@@ -39,6 +39,26 @@ def entries(directory: Path = DIRECTORY) -> list[dict[str, Any]]:
         raise MentalsimError(f"{path}: not a shipped-champion index ({error})") from None
 
 
+def ship(
+    model_path: Path, object_set: str, entry: dict[str, Any], directory: Path = DIRECTORY
+) -> Path:
+    """Ship the model file ``model_path`` as the champion of ``object_set`` (its registry key):
+    copy it to ``directory/<key>.json`` and record ``entry`` (``training_scenes``,
+    ``trained_on``, ``command``, ``metrics``) in the index, replacing that object set's entry."""
+    from mentalsim.ranking import RPCRanker
+
+    RPCRanker.load(model_path)  # only a model that loads is shipped
+    directory.mkdir(parents=True, exist_ok=True)
+    target = directory / f"{object_set}.json"
+    if Path(model_path).resolve() != target.resolve():
+        target.write_text(Path(model_path).read_text())
+    kept = [e for e in entries(directory) if e["object_set"] != object_set]
+    record = {"object_set": object_set, "file": target.name, **entry}
+    champions = sorted([*kept, record], key=lambda e: e["object_set"])
+    (directory / INDEX).write_text(json.dumps({"champions": champions}, indent=2) + "\n")
+    return target
+
+
 def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
     """Make each shipped champion the champion of its object set, where the registry has no
     model of that object set yet; returns the new versions. Call inside a transaction."""

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import sys
+import tempfile
+from pathlib import Path
 
 
 def _sessions():
@@ -158,16 +160,23 @@ def _cmd_dataset_export(args) -> int:
 def _cmd_dataset_replay(args) -> int:
     from mentalsim.datasets import read_dataset, replay
 
-    result = replay(
-        read_dataset(args.file),
-        rejected_samples=args.rejected_samples,
-        pair_weights=args.pair_weights,
-        encoding=args.encoding,
-        batch=args.batch,
-        splits=args.splits,
-        model_out=args.model_out,
-        progress=sys.stderr.isatty() and not args.json,
-    )
+    dataset = read_dataset(args.file)
+    with tempfile.TemporaryDirectory(prefix="mentalsim-ship-") as scratch:
+        shipping = args.ship is not None
+        model_out = args.model_out or (Path(scratch) / "model.json" if shipping else None)
+        result = replay(
+            dataset,
+            rejected_samples=args.rejected_samples,
+            pair_weights=args.pair_weights,
+            encoding=args.encoding,
+            batch=args.batch,
+            splits=args.splits,
+            model_out=model_out,
+            progress=sys.stderr.isatty() and not args.json,
+        )
+        if shipping:
+            shipped_to = _ship(args, dataset, result, model_out)
+            result["shipped"] = str(shipped_to)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -198,7 +207,44 @@ def _cmd_dataset_replay(args) -> int:
               f" over {fig13['splits']} random 2:1 splits (soft voting)")  # fmt: skip
     if args.model_out:
         print(f"wrote the final champion to {args.model_out}")
+    if shipping:
+        print(f"shipped the final champion as {shipped_to}")
     return 0
+
+
+def _ship(args, dataset, result, model_path) -> Path:
+    """Ship the replay's final champion (``mentalsim.shipped.ship``) with what made it."""
+    from mentalsim import shipped
+    from mentalsim.errors import MentalsimError
+    from mentalsim.training import object_set_key
+
+    final, policy, info = result["final"], result["policy"], dataset["campaign"]
+    if final["model_version"] is None:
+        raise MentalsimError(f"{args.file}: the replay trained no model, nothing to ship")
+    params = info["params"]
+    command = (
+        f"mentalsim dataset replay {args.file} --rejected-samples {policy['rejected_samples']} "
+        f"--pair-weights {policy['pair_weights']} --encoding {policy['feature_encoding']} "
+        f"--batch {policy['batch']} --splits {args.splits} --ship"
+    )
+    directory = Path(args.ship) if args.ship else shipped.DIRECTORY
+    fig13 = result["fig13"] or {}
+    entry = {
+        "training_scenes": final["training_scenes"],
+        "trained_on": (
+            f"{info['name']}: {result['scenes']} {info['scenario']} scenes x "
+            f"{params['variants']} variants x {params['repetitions']} repetitions, "
+            f"final champion v{final['model_version']} of the replay"
+        ),
+        "command": command,
+        "policy": policy,
+        "metrics": {
+            "tau_w_median_all_test_scenes": final.get("tau_w_median_all_test_scenes"),
+            "regret_bound_mean": final.get("regret_bound_mean"),
+            "fig13_tau_w_median": fig13.get("tau_w_median"),
+        },
+    }
+    return shipped.ship(Path(model_path), object_set_key(info["object_set"]), entry, directory)
 
 
 def _cmd_bench_trainer(args) -> int:
@@ -279,6 +325,11 @@ def add_commands(commands, *, positive, scale) -> None:
         "--splits", type=int, default=5, help="Fig. 13 point: random 2:1 splits (0: none)"
     )
     again.add_argument("--model-out", help="write the final champion's model JSON here")
+    again.add_argument(
+        "--ship", nargs="?", const="", metavar="DIR",
+        help="ship the final champion as DIR/<object set>.json and its index entry (default DIR: "
+        "the shipped champions, shared/mentalsim/data/champions)",
+    )  # fmt: skip
     again.add_argument("--json", action="store_true")
     again.set_defaults(func=_cmd_dataset_replay)
 
