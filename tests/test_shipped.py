@@ -11,6 +11,7 @@ from sqlalchemy import select
 
 from factory_support import fresh_database
 from mentalsim import shipped
+from mentalsim.campaigns import learning_curve
 from mentalsim.storage import Model, make_engine, make_sessions
 from mentalsim.training import (
     current_champion,
@@ -74,6 +75,8 @@ def test_a_campaigns_model_does_not_replace_a_better_shipped_champion(sessions, 
     with sessions() as session:
         champion = session.scalar(select(Model).where(Model.status == "champion"))
         assert champion.version == version
+        (evaluation,) = learning_curve(session, "night")["evaluations"]
+    assert evaluation["champion_version"] == version and evaluation["champion_shipped"]
 
 
 def test_a_campaigns_model_replaces_a_worse_shipped_champion_through_the_gate(sessions, tmp_path):
@@ -84,6 +87,24 @@ def test_a_campaigns_model_replaces_a_worse_shipped_champion_through_the_gate(se
     with sessions() as session:
         assert session.get(Model, version).status == "retired"
         assert session.get(Model, outcome.version).status == "champion"
+        (evaluation,) = learning_curve(session, "night")["evaluations"]
+    assert evaluation["champion_version"] == version and evaluation["champion_shipped"]
+
+
+def test_campaign_show_says_whether_the_shipped_champion_was_beaten(sessions, tmp_path, capsys):
+    from mentalsim.cli import main
+
+    campaign = _campaign(sessions)
+    (version,) = _ship(sessions, campaign, tmp_path / "champions")
+    retrain(sessions, campaign, 0)
+    with sessions() as session:
+        url = session.get_bind().url.render_as_string(hide_password=False)
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("DATABASE_URL", url)
+        assert main(["campaign", "show", "night"]) == 0
+    out = capsys.readouterr().out
+    assert f"rejected (against shipped v{version})" in out
+    assert f"the shipped champion v{version}: not beaten yet" in out
 
 
 def test_migrate_installs_the_shipped_champions_only_into_a_database_it_creates(tmp_path):

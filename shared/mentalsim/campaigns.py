@@ -248,19 +248,34 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
 
     ``retrained`` says whether the evaluated model was fitted after that batch; it is False
     when the training set was the champion's (the champion was scored again) or no model could
-    be fitted. ``policy`` is the campaign's training policy (:class:`mentalsim.training.Policy`).
+    be fitted. ``champion_version`` is the champion the model was compared with, and
+    ``champion_shipped`` whether that was a shipped champion (:mod:`mentalsim.shipped`), not a
+    campaign's model. ``policy`` is the campaign's training policy
+    (:class:`mentalsim.training.Policy`).
     """
     campaign = find_campaign(session, campaign_name)
     rows = session.scalars(
         select(Evaluation).where(Evaluation.campaign_id == campaign.id).order_by(Evaluation.batch)
     ).all()
-    metrics = dict(
-        session.execute(
-            select(Model.version, Model.metrics).where(
-                Model.campaign_id == campaign.id,
-                Model.version.in_({e.model_version for e in rows} - {None}),
+    models = {
+        m.version: m
+        for m in session.scalars(
+            select(Model).where(Model.version.in_({e.model_version for e in rows} - {None}))
+        )
+    }
+    metrics = {v: m.metrics for v, m in models.items() if m.campaign_id == campaign.id}
+    fitted = {e.batch: metrics.get(e.model_version, {}).get("batch") == e.batch for e in rows}
+    compared = {
+        e.batch: (models[e.model_version].parent_version if fitted[e.batch] else e.model_version)
+        for e in rows
+        if e.model_version in models
+    }
+    shipped = set(
+        session.scalars(
+            select(Model.version).where(
+                Model.version.in_(set(compared.values()) - {None}), Model.campaign_id.is_(None)
             )
-        ).all()
+        )
     )
     running = session.scalars(
         select(Training.batch).where(
@@ -285,8 +300,10 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
                 "tau_w_q3": e.q3,
                 "champion_tau_w_median": e.champion_median,
                 "promoted": e.promoted,
-                "retrained": metrics.get(e.model_version, {}).get("batch") == e.batch,
+                "retrained": fitted[e.batch],
                 "model_version": e.model_version,
+                "champion_version": compared.get(e.batch),
+                "champion_shipped": compared.get(e.batch) in shipped,
                 "seconds": e.seconds,
             }
             for e in rows

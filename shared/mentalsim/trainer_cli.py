@@ -78,8 +78,21 @@ def _cmd_campaign_show(args) -> int:
         median = _number(e["tau_w_median"])
         quartiles = f"[{_number(e['tau_w_q1'])}, {_number(e['tau_w_q3'])}]"
         verdict = _verdict(e)
+        if e["champion_version"] is not None and e["retrained"]:
+            shipped = " shipped" if e["champion_shipped"] else ""
+            verdict += f" (against{shipped} v{e['champion_version']})"
         print(f"{e['batch']:5d}  {e['training_scenes']:5d}  {e['test_scenes']:4d}  {median:>12} "
               f"{quartiles:<16} {_number(e['champion_tau_w_median']):>8}  {verdict}")  # fmt: skip
+    against = [e for e in curve["evaluations"] if e["champion_shipped"] and e["retrained"]]
+    if against:
+        beaten = [e for e in against if e["promoted"]]
+        print(
+            f"the shipped champion v{against[0]['champion_version']}: beaten at batch "
+            f"{beaten[0]['batch']} by v{beaten[0]['model_version']}"
+            if beaten
+            else f"the shipped champion v{against[0]['champion_version']}: not beaten yet "
+            f"({len(against)} model(s) scored below it on the campaign's test scenes)"
+        )
     return 0
 
 
