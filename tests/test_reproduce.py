@@ -229,6 +229,32 @@ def test_same_seed_gives_the_same_numbers(run, tmp_path):
             _assert_close(other[key], results[key])
 
 
+def test_a_reproduction_from_an_exported_data_set_plans_nothing_and_trains_again(run, tmp_path):
+    out, results, _ = run
+    dataset = tmp_path / "run.json.gz"
+    env = os.environ | {"DATABASE_URL": f"sqlite:///{out / 'reproduce.db'}"}
+    name = Config(scenarios=("logistics",), scenes=4, variants=1, repetitions=3).campaign_name(
+        "logistics"
+    )
+    export = subprocess.run(
+        [sys.executable, "-m", "mentalsim.cli", "dataset", "export", "--campaign", name,
+         "--out", str(dataset)], capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert export.returncode == 0, export.stderr
+    again = _reproduce("--dataset", str(dataset), "--splits", "3", "--executions", "2",
+                       "--out", str(tmp_path / "again"))  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    other = json.loads((tmp_path / "again" / "results.json").read_text())
+    _assert_close(other["table2"], results["table2"])  # the same plans, none made again
+    with sqlite3.connect(tmp_path / "again" / "reproduce.db") as db:
+        assert db.execute("SELECT count(*) FROM samples").fetchone()[0] == 12
+        assert db.execute("SELECT count(*) FROM evaluations").fetchone()[0] == len(
+            results["fig14"]["logistics"]["evaluations"]
+        )
+    wrong = _reproduce("--dataset", str(tmp_path / "missing.json.gz"), "--out", str(tmp_path))
+    assert wrong.returncode == 2 and "cannot read data set" in wrong.stderr
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -307,10 +307,20 @@ def _cmd_reproduce(args) -> int:
     for name in sizes:
         if getattr(args, name) is not None:
             sizes[name] = getattr(args, name)
+    scenarios = (args.scenario,) if args.scenario else None
+    batch, seed, datasets = args.batch, args.seed, None
+    if args.dataset:  # the plans come from the files: their sizes, seed and batches
+        from mentalsim.datasets import read_dataset
+        from mentalsim.reproduction import dataset_config
+
+        datasets = [read_dataset(path) for path in args.dataset]
+        scenarios, planned = dataset_config(datasets)
+        sizes |= {k: planned[k] for k in ("scenes", "variants", "repetitions")}
+        batch, seed = planned["batch"], planned["seed"]
     config = Config(
-        scenarios=(args.scenario,) if args.scenario else SCENARIOS,
-        batch=args.batch,
-        seed=args.seed,
+        scenarios=tuple(scenarios) if scenarios else SCENARIOS,
+        batch=batch,
+        seed=seed,
         processes=args.processes or 0,
         quick=args.quick,
         **sizes,
@@ -327,7 +337,12 @@ def _cmd_reproduce(args) -> int:
             from mentalsim.queue import producer, send_jobs
 
             database_url, send = settings.database_url, partial(send_jobs, producer(settings))
-    results = run(config, out, database_url=database_url, send=send, progress=sys.stderr.isatty())
+    if datasets and database_url:
+        raise MentalsimError("--dataset runs here, not in a running factory: unset DATABASE_URL")
+    results = run(
+        config, out, database_url=database_url, send=send, datasets=datasets,
+        progress=sys.stderr.isatty(),
+    )  # fmt: skip
     report = write_report(results, out)
     print(f"wrote {report}, {out / 'results.json'} and the figures")
     return 0
@@ -399,6 +414,11 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--report-only", action="store_true", help="only redraw the report from DIR/results.json"
     )
+    r.add_argument(
+        "--dataset", action="append", metavar="FILE",
+        help="plan nothing: the campaign's plans come from this data set (dataset export), "
+        "trained under today's default policy; its sizes, seed and batch; repeatable",
+    )  # fmt: skip
     r.set_defaults(func=_cmd_reproduce)
 
     from mentalsim import factory_cli

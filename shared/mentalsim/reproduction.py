@@ -210,6 +210,53 @@ def live_factory(url: str) -> bool:
     return bool(alive)
 
 
+def dataset_config(datasets: list[dict[str, Any]]) -> tuple[list[str], dict[str, int]]:
+    """The scenarios and the sizes, seed and batch of a run whose plans come from
+    ``datasets`` (:mod:`mentalsim.datasets`), one per scenario, all of one size."""
+    scenarios, sizes = [], set()
+    for dataset in datasets:
+        info = dataset["campaign"]
+        params = info["params"]
+        if "initial" not in params:
+            raise ReproductionError(f"data set {info['name']!r} was not a trained campaign")
+        if info["scenario"] in scenarios:
+            raise ReproductionError(f"two data sets of the {info['scenario']} scenario")
+        scenarios.append(info["scenario"])
+        sizes.add((params["max_scenes"], params["variants"], params["repetitions"],
+                   params["batch"], params["seed"]))  # fmt: skip
+    if len(sizes) != 1:
+        raise ReproductionError(
+            "data sets of different sizes, seeds or batches: reproduce them one at a time"
+        )
+    ((scenes, variants, repetitions, batch, seed),) = sizes
+    return scenarios, {"scenes": scenes, "variants": variants, "repetitions": repetitions,
+                       "batch": batch, "seed": seed}  # fmt: skip
+
+
+def _load_datasets(sessions, config: Config, datasets: list[dict[str, Any]]) -> None:
+    """Store each data set as its scenario's campaign, unless an interrupted run did already,
+    with today's default training policy and feature encoding; its batches are then trained
+    by the loop as if they had just been planned."""
+    from mentalsim.datasets import load_dataset
+    from mentalsim.features import DEFAULT_ENCODING
+    from mentalsim.storage import Campaign
+    from mentalsim.training import Policy
+
+    for dataset in datasets:
+        info = dataset["campaign"]
+        name = config.campaign_name(info["scenario"])
+        if info["name"] != name:
+            raise ReproductionError(
+                f"data set {info['name']!r} is not a campaign of this run ({name!r}): "
+                "it was not made by mentalsim reproduce with these sizes"
+            )
+        with sessions() as session:
+            if session.scalar(select(Campaign.id).where(Campaign.name == name)) is not None:
+                continue
+        params = info["params"] | asdict(Policy.named(None, None))
+        load_dataset(sessions, dataset, params | {"feature_encoding": DEFAULT_ENCODING})
+
+
 def _create_campaigns(sessions, config: Config, send) -> dict[str, int]:
     from mentalsim.campaigns import create_campaign
     from mentalsim.factory import CampaignSpec
@@ -602,6 +649,7 @@ def run(
     *,
     database_url: str | None = None,
     send=None,
+    datasets: list[dict[str, Any]] | None = None,
     progress: bool = True,
     say=_SAY,
 ) -> dict[str, Any]:
@@ -609,7 +657,9 @@ def run(
 
     ``database_url`` and ``send``: a running factory's database and a sender of job ids to its
     broker (its workers and trainer do the planning and training); by default a SQLite
-    database ``out/reproduce.db`` and local processes.
+    database ``out/reproduce.db`` and local processes. ``datasets``: planned data sets
+    (:func:`mentalsim.datasets.read_dataset`, see :func:`dataset_config`) whose plans are
+    used instead of planning, trained under today's defaults (local runs only).
     """
     from mentalsim.factory import reap_stale_jobs
     from mentalsim.storage import Job, make_engine, make_sessions, migrate
@@ -650,6 +700,8 @@ def run(
         if local:
             reap_stale_jobs(sessions, stale_after=0)  # jobs of an interrupted run: again
         t = time.perf_counter()
+        if datasets:
+            _load_datasets(sessions, config, datasets)
         campaign_ids = _create_campaigns(sessions, config, None if local else send)
         expected = len(config.scenarios) * config.scenes * config.variants
         bar = _Progress("planning", expected=expected, enabled=progress, say=say)
