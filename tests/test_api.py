@@ -389,3 +389,24 @@ def test_schemathesis_finds_no_server_error_and_no_response_outside_the_schema(
             except Exception as error:  # collect every operation's failure, then report all
                 failures.append(f"{operation.ok().label}: {error}")
     assert not failures, "\n\n".join(failures)
+
+
+def test_a_fresh_install_answers_the_readme_curl_with_the_shipped_learned_order(
+    tmp_path, monkeypatch
+):
+    from mentalsim.storage import migrate
+
+    url = f"sqlite:///{tmp_path / 'fresh.db'}"
+    migrate(url)  # as every service does on a new machine: the shipped champions come with it
+    monkeypatch.setenv("DATABASE_URL", url)
+    monkeypatch.setenv("MENTALSIM_VAR", str(tmp_path / "var"))
+    monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+    monkeypatch.setenv("REDIS_URL", "redis://127.0.0.1:1/0")
+    from mentalsim_api.main import create_app
+
+    with TestClient(create_app()) as client:
+        body = client.post("/v1/sequence", json=_scene()).json()  # the README's curl
+        predicted = client.post("/v1/sequence?mode=model", json=_scene()).json()
+    assert body["method"] == "model" and body["verified"] is True, body
+    assert predicted["method"] == "model" and predicted["sequence"] == body["sequence"]
+    assert body["sequence"].index("box_top") < body["sequence"].index("box_bottom")
