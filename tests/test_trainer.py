@@ -33,6 +33,7 @@ from mentalsim.storage import (
 )
 from mentalsim.training import (
     CS,
+    DEFAULT_PAIR_WEIGHTS,
     FOLDS,
     current_champion,
     fit_ranker,
@@ -405,7 +406,8 @@ def test_campaign_show_names_the_training_policy(sessions, monkeypatch, capsys):
         }
     monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
     assert main(["campaign", "show", "kept"]) == 0
-    assert "policy: rejected batches' samples keep, pair weights none" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"policy: rejected batches' samples keep, pair weights {DEFAULT_PAIR_WEIGHTS}" in out
     assert main(["campaign", "show", "old"]) == 0
     assert "policy: rejected batches' samples discard, pair weights none" in capsys.readouterr().out
 

@@ -333,7 +333,7 @@ def replay(
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mentalsim-replay-") as directory:
         url = f"sqlite:///{Path(directory) / 'replay.db'}"
-        migrate(url)
+        migrate(url, shipped_champions=False)  # the loop from no model, as it was run
         engine = make_engine(url)
         try:
             sessions = make_sessions(engine)

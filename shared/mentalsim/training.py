@@ -75,8 +75,10 @@ REJECTED_SAMPLES = ("discard", "keep")
 DEFAULT_REJECTED_SAMPLES = "keep"
 #: Weights of the pairwise training examples: ``none`` weighs every pair alike (the paper),
 #: ``regret`` by what getting the pair wrong costs in the planner's search (:func:`training_rows`).
+#: ``regret`` by default: on replays of both scenarios' 80-scene runs its final champions did
+#: the least damage and lost the fewest objects under noise (docs/trainer.md).
 PAIR_WEIGHTS = ("none", "regret")
-DEFAULT_PAIR_WEIGHTS = "none"
+DEFAULT_PAIR_WEIGHTS = "regret"
 #: Damage units per unit of pair weight: ``1 + regret / REGRET_SCALE`` before normalisation, so
 #: a pair whose inversion costs nothing weighs 1 and one that drops a box
 #: (``planner.REGRET_CAP`` = 40) weighs 41.
