@@ -777,7 +777,15 @@ def run(
     return {
         "config": asdict(config) | {"initial": config.initial, "processes": config.workers},
         "database": url if local else "the running factory's DATABASE_URL",
-        "mode": "local processes" if local else "factory",
+        "mode": (
+            "local processes"
+            if local and not datasets
+            else "factory"
+            if not local
+            else "plans from the data set(s) "
+            + ", ".join(d["campaign"]["name"] for d in datasets)
+            + " (nothing planned: the seconds per plan are those of the original run)"
+        ),
         "timing": {
             "seconds_per_plan": per_plan,
             "estimated_seconds": estimate,
