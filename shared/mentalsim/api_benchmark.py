@@ -40,7 +40,8 @@ def _free_port() -> int:
 
 def train_champion(database_url: str, name: str = "bench"):
     """A champion trained on really planned logistics scenes (3 base scenes x 2 variants x 3
-    repetitions, planned in this process): the model the API benchmark and tests serve.
+    repetitions, planned in this process, every pair weighed alike): the model the API
+    benchmark and tests serve.
     Returns the trainer's outcome."""
     migrate(database_url, shipped_champions=False)
     engine = make_engine(database_url)
@@ -50,6 +51,7 @@ def train_champion(database_url: str, name: str = "bench"):
         name=name, scenario="logistics",
         object_set=sorted(o.type.name for o in scenes[0][0].objects),
         variants=2, repetitions=3, initial=3, batch=3, max_scenes=3,
+        pair_weights="none",  # a fixed policy: the served model does not move with the defaults
     )  # fmt: skip
     with sessions.begin() as session:
         campaign = get_or_create_campaign(session, spec)
