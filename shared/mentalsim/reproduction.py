@@ -257,6 +257,16 @@ def _load_datasets(sessions, config: Config, datasets: list[dict[str, Any]]) -> 
         load_dataset(sessions, dataset, params | {"feature_encoding": DEFAULT_ENCODING})
 
 
+def _mode(local: bool, datasets: list[dict[str, Any]] | None) -> str:
+    """Where the plans came from, for the report."""
+    if not local:
+        return "factory"
+    if not datasets:
+        return "local processes"
+    names = ", ".join(d["campaign"]["name"] for d in datasets)
+    return f"plans from the data set(s) {names} (nothing planned here)"
+
+
 def _create_campaigns(sessions, config: Config, send) -> dict[str, int]:
     from mentalsim.campaigns import create_campaign
     from mentalsim.factory import CampaignSpec
@@ -777,15 +787,7 @@ def run(
     return {
         "config": asdict(config) | {"initial": config.initial, "processes": config.workers},
         "database": url if local else "the running factory's DATABASE_URL",
-        "mode": (
-            "local processes"
-            if local and not datasets
-            else "factory"
-            if not local
-            else "plans from the data set(s) "
-            + ", ".join(d["campaign"]["name"] for d in datasets)
-            + " (nothing planned: the seconds per plan are those of the original run)"
-        ),
+        "mode": _mode(local, datasets),
         "timing": {
             "seconds_per_plan": per_plan,
             "estimated_seconds": estimate,
