@@ -185,7 +185,9 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     def _stop(*_):
         stop["now"] = True
 
-    previous = signal.signal(signal.SIGTERM, _stop)
+    # Ctrl-C and SIGTERM only set the flag: no KeyboardInterrupt that a library on the loop's
+    # path could swallow, and the loop ends within a second, wherever it was
+    previous = {number: signal.signal(number, _stop) for number in (signal.SIGINT, signal.SIGTERM)}
     with Factory(settings, workers=workers, api=True, dashboard=True) as factory:
         if on_start is not None:
             on_start()
@@ -220,10 +222,9 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
                     print(line, flush=True)
                     break
                 time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
         finally:
             bar.close()
             print("mentalsim: stopping the factory ...", file=sys.stderr)
-            signal.signal(signal.SIGTERM, previous)
+            for number, handler in previous.items():
+                signal.signal(number, handler)
     return 0
