@@ -1,10 +1,12 @@
-"""Shared test data: small scenes built in one place."""
+"""Shared test data: small scenes built in one place, and a fresh registry database."""
 
 from __future__ import annotations
 
 import pytest
 
+from factory_support import fresh_database
 from mentalsim.scene import parse_scene
+from mentalsim.storage import make_engine, make_sessions
 
 
 def make_scene(scenario: str, *objects: tuple[str, str, list[float]]):
@@ -30,3 +32,12 @@ def stacked_boxes():
         ("barrel", "barrel", [3.3, 0.4, 0.281]),
         ("bottle", "detergent_bottle", [3.3, -0.4, 0.26]),
     )
+
+
+@pytest.fixture
+def sessions(tmp_path):
+    """Sessions of a fresh, migrated SQLite database of this test's own (no shipped champions)."""
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        yield make_sessions(engine)
+        engine.dispose()

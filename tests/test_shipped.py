@@ -9,7 +9,6 @@ from dataclasses import replace
 import pytest
 from sqlalchemy import select
 
-from factory_support import fresh_database
 from mentalsim import shipped
 from mentalsim.campaigns import learning_curve
 from mentalsim.storage import Model, make_engine, make_sessions
@@ -21,14 +20,6 @@ from mentalsim.training import (
     retrain,
 )
 from mentalsim.training_benchmark import OBJECT_SET, synthetic_campaign
-
-
-@pytest.fixture
-def sessions(tmp_path):
-    with fresh_database("sqlite", tmp_path) as url:
-        engine = make_engine(url)
-        yield make_sessions(engine)
-        engine.dispose()
 
 
 def _campaign(sessions, name="night"):

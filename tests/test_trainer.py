@@ -49,14 +49,6 @@ from mentalsim.training_benchmark import synthetic_campaign
 CLI = [sys.executable, "-m", "mentalsim.cli"]
 
 
-@pytest.fixture
-def sessions(tmp_path):
-    with fresh_database("sqlite", tmp_path) as url:
-        engine = make_engine(url)
-        yield make_sessions(engine)
-        engine.dispose()
-
-
 def _two_batches(sessions, **extra) -> int:
     """A synthetic campaign whose two batches, of 12 and 24 scenes, are planned (all jobs done),
     16 features per variant so that a few scenes teach the rule. Batch 1 holds two thirds of
