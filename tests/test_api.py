@@ -304,6 +304,13 @@ def test_a_campaign_with_an_unknown_training_policy_is_a_422(client):
         assert response.status_code == 422 and response.json()["detail"] == detail
 
 
+def test_creating_a_campaign_whose_name_is_taken_is_a_409(client):
+    body = {"name": "api", "scenario": "logistics", "initial": 3, "max_scenes": 3}
+    response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})
+    assert response.status_code == 409
+    assert response.json()["detail"] == "campaign 'api' exists already"
+
+
 def test_campaign_progress_and_jobs_are_readable(client):
     campaign = client.get("/v1/campaigns/api").json()
     assert campaign["evaluations"][0]["training_scenes"] == 2

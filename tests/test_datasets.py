@@ -9,10 +9,17 @@ import pytest
 from sqlalchemy import select, update
 
 from factory_support import fresh_database, run_campaign_here
-from mentalsim import shipped
+from mentalsim import shipped, training
 from mentalsim.campaigns import learning_curve
 from mentalsim.cli import main
-from mentalsim.datasets import export_campaign, load_dataset, read_dataset, replay, write_dataset
+from mentalsim.datasets import (
+    export_campaign,
+    fit,
+    load_dataset,
+    read_dataset,
+    replay,
+    write_dataset,
+)
 from mentalsim.factory import CampaignSpec
 from mentalsim.features import feature_names
 from mentalsim.ranking import RPCRanker
@@ -80,6 +87,46 @@ def test_a_shipped_replay_champion_is_what_a_fresh_registry_serves(planned, tmp_
             model = current_champion(session, entry["object_set"])
             assert model.to_dict() == RPCRanker.load(directory / entry["file"]).to_dict()
         engine.dispose()
+
+
+def test_a_deployment_fit_trains_on_every_scene_and_ships_what_a_registry_serves(
+    planned, tmp_path, capsys
+):
+    _, curve, path = planned
+    directory = tmp_path / "champions"
+    assert main(["dataset", "fit", str(path), "--json", "--ship", str(directory)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    loop = max(e["training_scenes"] for e in curve["evaluations"])
+    assert result["training_scenes"] == 5 > loop  # the loop's test scenes are trained on too
+    assert result["samples"] == 30 and result["C"] in training.CS
+    (entry,) = shipped.entries(directory)
+    assert entry["command"].startswith(f"mentalsim dataset fit {path} ")
+    assert entry["training_scenes"] == 5 and entry["policy"]["pair_weights"] == DEFAULT_PAIR_WEIGHTS
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        with sessions.begin() as session:
+            shipped.install(session, directory)
+        with sessions() as session:
+            model = current_champion(session, entry["object_set"])
+            assert model.to_dict() == RPCRanker.load(directory / entry["file"]).to_dict()
+        engine.dispose()
+
+
+def test_a_fit_on_two_data_sets_keeps_their_alike_numbered_scenes_apart(planned):
+    dataset = read_dataset(planned[2])
+    once, twice = fit([dataset]), fit([dataset, dataset])
+    assert (once["training_scenes"], twice["training_scenes"]) == (5, 10)
+    assert twice["samples"] == 2 * once["samples"]
+
+
+def test_data_sets_of_different_object_sets_are_not_fitted_together(planned, tmp_path, capsys):
+    other = read_dataset(planned[2])
+    other["campaign"]["object_set"] = ["can", "can", "can", "can"]
+    write_dataset(other, tmp_path / "other.json.gz")
+    assert main(["dataset", "fit", str(planned[2]), str(tmp_path / "other.json.gz")]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "different object sets" in error
 
 
 def test_an_exported_campaign_loads_back_with_its_table_2(planned, tmp_path):

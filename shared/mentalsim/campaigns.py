@@ -23,10 +23,11 @@ from dataclasses import asdict, replace
 from typing import Any
 
 from sqlalchemy import case, func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from mentalsim.errors import MentalsimError
-from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, mark_sent
+from mentalsim.errors import ConflictError, MentalsimError
+from mentalsim.factory import CampaignSpec, enqueue_scenes, mark_sent, new_campaign
 from mentalsim.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
 from mentalsim.training import Outcome, Policy, retrain, scene_split
 
@@ -39,6 +40,10 @@ Send = Callable[[list[int]], list[int]]
 
 class CampaignError(MentalsimError):
     """A trained campaign cannot be created as asked."""
+
+
+class CampaignExistsError(CampaignError, ConflictError):
+    """A campaign of that name exists already (HTTP 409)."""
 
 
 def check_spec(spec: CampaignSpec) -> None:
@@ -76,18 +81,28 @@ def batch_count(params: dict[str, Any]) -> int:
 def create_campaign(
     sessions: sessionmaker, spec: CampaignSpec, *, send: Send | None, progress: bool = False
 ) -> Campaign:
-    """Create a trained campaign and enqueue its initial scenes (batch 0)."""
+    """Create a trained campaign and enqueue its initial scenes (batch 0), in one transaction:
+    of two concurrent creates of one name, one stores its batch and the other raises
+    :class:`CampaignExistsError`, before or after generating its scenes."""
     check_spec(spec)
     with sessions() as session:
-        if session.scalar(select(Campaign.id).where(Campaign.name == spec.name)) is not None:
-            raise CampaignError(f"campaign {spec.name!r} exists already")
+        _check_name_free(session, spec.name)
     groups, object_set = _generate(spec.scenario, spec, batch_range(_params(spec), 0), progress)
     spec = replace(spec, object_set=object_set)
-    with sessions.begin() as session:
-        campaign = get_or_create_campaign(session, spec)
-        job_ids = _store_batch(session, campaign, 0, groups)
+    try:
+        with sessions.begin() as session:
+            _check_name_free(session, spec.name)  # SQLite: this transaction holds the write lock
+            campaign = new_campaign(session, spec)  # PostgreSQL: waits for a racing insert
+            job_ids = _store_batch(session, campaign, 0, groups)
+    except IntegrityError:
+        raise CampaignExistsError(f"campaign {spec.name!r} exists already") from None
     _send(sessions, send, job_ids)
     return campaign
+
+
+def _check_name_free(session: Session, name: str) -> None:
+    if session.scalar(select(Campaign.id).where(Campaign.name == name)) is not None:
+        raise CampaignExistsError(f"campaign {name!r} exists already")
 
 
 def _params(spec: CampaignSpec) -> dict[str, Any]:

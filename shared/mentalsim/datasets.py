@@ -448,3 +448,92 @@ def _fig13(data, samples: int, splits: int, pair_weights: str) -> dict[str, Any]
         "tau_w_per_split": values,
         "regret_bound_mean": float(np.mean(regrets)) if regrets else None,
     }
+
+
+def fit(
+    datasets: list[dict[str, Any]],
+    *,
+    pair_weights: str | None = None,
+    encoding: str | None = None,
+    model_out: str | Path | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """The deployment model: one RPC fit (C by cross-validation grouped by base scene,
+    :func:`mentalsim.training.fit_ranker`) on **every** scene of ``datasets`` and every sample
+    they hold, their test scenes included.
+
+    The self-supervised loop (Algorithm 4) holds a third of its scenes out to judge each batch;
+    once the loop is over, those scenes are data too. Executed damage falls steadily with the
+    scenes trained on (``docs/trainer.md``), so a shipped champion is this fit, not the loop's
+    last champion. The data sets must be of one object set; their scenes are kept apart in
+    the folds even where two files number them alike. ``pair_weights`` and ``encoding``
+    default to today's (``training.DEFAULT_PAIR_WEIGHTS``, ``features.DEFAULT_ENCODING``).
+    """
+    from dataclasses import replace
+
+    from mentalsim.features import DEFAULT_ENCODING, check_encoding
+    from mentalsim.training import CampaignData, Policy, fit_ranker
+
+    if not datasets:
+        raise DatasetError("fitting needs at least one data set")
+    keys = {tuple(sorted(d["campaign"]["object_set"])) for d in datasets}
+    if len(keys) > 1:
+        raise DatasetError(
+            "the data sets are of different object sets: "
+            + "; ".join(",".join(k) for k in sorted(keys))
+        )
+    pair_weights = Policy.named(pair_weights=pair_weights).pair_weights
+    encoding = check_encoding(encoding or DEFAULT_ENCODING)
+    started = time.perf_counter()
+    merged: CampaignData | None = None
+    offset = 0
+    with tempfile.TemporaryDirectory(prefix="mentalsim-fit-") as directory:
+        for number, dataset in enumerate(datasets):  # a database each: one name may recur
+            data = _campaign_data(dataset, encoding, Path(directory) / f"{number}.db", progress)
+            scenes = [replace(s, index=offset + s.index, split="train") for s in data.scenes]
+            offset += 1 + max((s["index"] for s in dataset["scenes"]), default=0)
+            if merged is None:
+                merged = replace(data, scenes=scenes)
+            elif data.feature_names != merged.feature_names:
+                raise DatasetError("the data sets' variants have different features")
+            else:
+                merged.scenes += scenes
+    loaded = time.perf_counter()
+    model = fit_ranker(merged, pair_weights)
+    fitted = time.perf_counter()
+    if model_out is not None:
+        model.save(model_out)
+    trained = [s for s in merged.scenes if s.sequences]
+    return {
+        "campaigns": [d["campaign"]["name"] for d in datasets],
+        "scenario": datasets[0]["campaign"]["scenario"],
+        "object_set": list(datasets[0]["campaign"]["object_set"]),
+        "policy": {"pair_weights": pair_weights, "feature_encoding": encoding},
+        "training_scenes": len(trained),
+        "variants": sum(len(s.features) for s in trained),
+        "samples": sum(len(q) for s in trained for q in s.sequences),
+        "C": model.C_,
+        "cv_tau_w_median": float(np.max(model.scores_.mean(axis=0))),
+        "seconds": {"load": round(loaded - started, 3), "fit": round(fitted - loaded, 3)},
+    }
+
+
+def _campaign_data(dataset, encoding: str, path: Path, progress: bool):
+    """Every sample of ``dataset`` (features in ``encoding``), loaded through a database at
+    ``path`` as the trainer loads a campaign (``training.load_campaign_data``)."""
+    from mentalsim.storage import make_engine, make_sessions, migrate
+    from mentalsim.training import load_campaign_data
+
+    url = f"sqlite:///{path}"
+    migrate(url, shipped_champions=False)
+    engine = make_engine(url)
+    try:
+        sessions = make_sessions(engine)
+        params = dict(dataset["campaign"]["params"]) | {"feature_encoding": encoding}
+        campaign_id = load_dataset(sessions, dataset, params, progress=progress)
+        with sessions() as session:
+            return load_campaign_data(
+                session, campaign_id, up_to_batch=10**9, include_rejected=True
+            )
+    finally:
+        engine.dispose()

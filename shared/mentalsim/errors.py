@@ -19,3 +19,7 @@ class CalibrationError(MentalsimError, ValueError):
 
 class FeatureError(MentalsimError, ValueError):
     """An unknown scene feature encoding, or feature names of no encoding."""
+
+
+class ConflictError(MentalsimError):
+    """The request conflicts with what is stored, e.g. a name taken (the services: 409)."""

@@ -60,15 +60,19 @@ class CampaignSpec:
 
 
 def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
-    """The campaign named ``spec.name``, created from ``spec`` if it does not exist yet; its
-    variants' features are computed in the feature encoding that is the default now, and a
-    trained campaign's policy options left None get the defaults of now."""
+    """The campaign named ``spec.name``, created from ``spec`` (:func:`new_campaign`) if it does
+    not exist yet."""
+    campaign = session.scalar(select(Campaign).where(Campaign.name == spec.name))
+    return campaign if campaign is not None else new_campaign(session, spec)
+
+
+def new_campaign(session: Session, spec: CampaignSpec) -> Campaign:
+    """Add the campaign ``spec`` describes; its variants' features are computed in the feature
+    encoding that is the default now, and a trained campaign's policy options left None get
+    the defaults of now. A name taken meanwhile raises ``IntegrityError`` at the flush."""
     from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
     from mentalsim.training import Policy
 
-    campaign = session.scalar(select(Campaign).where(Campaign.name == spec.name))
-    if campaign is not None:
-        return campaign
     campaign = Campaign(
         name=spec.name,
         scenario=spec.scenario,

@@ -260,6 +260,54 @@ def _ship(args, dataset, result, model_path) -> Path:
     return shipped.ship(Path(model_path), object_set_key(info["object_set"]), entry, directory)
 
 
+def _cmd_dataset_fit(args) -> int:
+    from mentalsim import shipped
+    from mentalsim.datasets import fit, read_dataset
+    from mentalsim.training import FOLDS, object_set_key
+
+    datasets = [read_dataset(path) for path in args.files]
+    with tempfile.TemporaryDirectory(prefix="mentalsim-ship-") as scratch:
+        shipping = args.ship is not None
+        model_out = args.model_out or (Path(scratch) / "model.json" if shipping else None)
+        result = fit(
+            datasets, pair_weights=args.pair_weights, encoding=args.encoding,
+            model_out=model_out, progress=sys.stderr.isatty() and not args.json,
+        )  # fmt: skip
+        if shipping:
+            policy = result["policy"]
+            command = (
+                f"mentalsim dataset fit {' '.join(args.files)} --pair-weights "
+                f"{policy['pair_weights']} --encoding {policy['feature_encoding']} --ship"
+            )
+            entry = {
+                "training_scenes": result["training_scenes"],
+                "trained_on": (
+                    f"{' + '.join(result['campaigns'])}: every scene ({result['training_scenes']}"
+                    f" {result['scenario']} scenes, {result['samples']} samples)"
+                ),
+                "command": command,
+                "policy": {"rejected_samples": "all planned samples", **policy},
+                "metrics": {"C": result["C"], "cv_tau_w_median": result["cv_tau_w_median"]},
+            }
+            directory = Path(args.ship) if args.ship else shipped.DIRECTORY
+            key = object_set_key(result["object_set"])
+            result["shipped"] = str(shipped.ship(Path(model_out), key, entry, directory))
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    policy = result["policy"]
+    print(f"fit on {' + '.join(result['campaigns'])}: {result['training_scenes']} scenes, "
+          f"{result['variants']} variants, {result['samples']} samples; pair weights "
+          f"{policy['pair_weights']}, features {policy['feature_encoding']}")  # fmt: skip
+    print(f"C = {result['C']:.4g} by {FOLDS}-fold cross-validation over base scenes, its tau_w "
+          f"median {result['cv_tau_w_median']:.3f}; {result['seconds']['fit']:.1f} s")  # fmt: skip
+    if args.model_out:
+        print(f"wrote the model to {args.model_out}")
+    if "shipped" in result:
+        print(f"shipped it as {result['shipped']}")
+    return 0
+
+
 def _cmd_bench_trainer(args) -> int:
     from mentalsim.training_benchmark import run_benchmark
 
@@ -319,7 +367,7 @@ def add_commands(commands, *, positive, scale) -> None:
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=_cmd_campaign_show)
 
-    dataset = commands.add_parser("dataset", help="planned data sets: export, replay")
+    dataset = commands.add_parser("dataset", help="planned data sets: export, replay, fit")
     datasets = dataset.add_subparsers(dest="action", required=True, metavar="ACTION")
     export = datasets.add_parser("export", help="a campaign's plans as a compact file")
     export.add_argument("--campaign", required=True, help="campaign name (in DATABASE_URL)")
@@ -345,6 +393,18 @@ def add_commands(commands, *, positive, scale) -> None:
     )  # fmt: skip
     again.add_argument("--json", action="store_true")
     again.set_defaults(func=_cmd_dataset_replay)
+    fit = datasets.add_parser("fit", help="the deployment model: one fit on every scene")
+    fit.add_argument("files", nargs="+", metavar="FILE", help="data sets of one object set")
+    fit.add_argument("--pair-weights", metavar="none|regret", help="(default: today's)")
+    fit.add_argument("--encoding", metavar="paper|linear", help="features (default: today's)")
+    fit.add_argument("--model-out", help="write the model JSON here")
+    fit.add_argument(
+        "--ship", nargs="?", const="", metavar="DIR",
+        help="ship the model as DIR/<object set>.json and its index entry (default DIR: the "
+        "shipped champions, shared/mentalsim/data/champions)",
+    )  # fmt: skip
+    fit.add_argument("--json", action="store_true")
+    fit.set_defaults(func=_cmd_dataset_fit)
 
     trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
     trainer.set_defaults(func=_cmd_trainer)

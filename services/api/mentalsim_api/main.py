@@ -10,7 +10,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import Counter, Histogram
 
-from mentalsim.errors import MentalsimError
+from mentalsim.errors import ConflictError, MentalsimError
 from mentalsim.sequencing import NoModelError
 from mentalsim.settings import load_settings
 from mentalsim.storage import make_engine, make_sessions, migrate
@@ -108,6 +108,10 @@ def create_app() -> FastAPI:
     @app.exception_handler(NoModelError)
     async def _no_model(request: Request, error: NoModelError):
         return JSONResponse({"detail": str(error)}, status_code=404)
+
+    @app.exception_handler(ConflictError)
+    async def _conflict(request: Request, error: ConflictError):
+        return JSONResponse({"detail": str(error)}, status_code=409)
 
     @app.exception_handler(MentalsimError)
     async def _domain(request: Request, error: MentalsimError):

@@ -34,7 +34,10 @@ def _send(state, job_ids: list[int]) -> bool:
         return False
 
 
-@router.post("/v1/campaigns", status_code=201, dependencies=[KeyDep], responses=ERRORS)
+@router.post(
+    "/v1/campaigns", status_code=201, dependencies=[KeyDep],
+    responses=ERRORS | {409: {"model": Message, "description": "a campaign of that name exists"}},
+)  # fmt: skip
 def post_campaign(body: CampaignCreate, state: StateDep) -> dict[str, Any]:
     """Create a trained campaign (Algorithm 4) and queue its initial scenes."""
     from mentalsim.factory import CampaignSpec
