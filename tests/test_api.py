@@ -6,6 +6,8 @@ import contextlib
 import copy
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -359,6 +361,37 @@ def test_the_generated_key_is_stored_with_mode_0600_and_reused(tmp_path, monkeyp
     key = load_or_create_key(tmp_path)
     assert oct(os.stat(tmp_path / "api-key").st_mode & 0o777) == "0o600"
     assert load_or_create_key(tmp_path) == key
+
+
+@pytest.mark.parametrize(
+    ("key_file", "env_key", "message"),
+    [
+        ("", None, "api-key: the API key has 0 characters, at least 16"),
+        ("  \n", None, "api-key: the API key has 0 characters, at least 16"),
+        (None, "secret", "MENTALSIM_API_KEY: the API key has 6 characters, at least 16"),
+    ],
+)
+def test_an_empty_or_short_api_key_refuses_to_start_in_one_line(
+    tmp_path, key_file, env_key, message
+):
+    if key_file is not None:
+        (tmp_path / "api-key").write_text(key_file)
+    env = {k: v for k, v in os.environ.items() if k != "MENTALSIM_API_KEY"}
+    env |= {"MENTALSIM_VAR": str(tmp_path), "DATABASE_URL": f"sqlite:///{tmp_path / 'db'}"}
+    if env_key is not None:
+        env["MENTALSIM_API_KEY"] = env_key
+    started = subprocess.run(
+        [sys.executable, "-m", "mentalsim_api"], env=env, capture_output=True, text=True,
+        timeout=60,
+    )  # fmt: skip
+    assert started.returncode == 2
+    assert started.stderr.count("\n") == 1 and message in started.stderr
+
+
+def test_an_empty_api_key_header_is_no_key(client):
+    body = {"name": "empty-key", "scenario": "logistics", "initial": 3, "max_scenes": 3}
+    response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": ""})
+    assert response.status_code == 401
 
 
 def test_schemathesis_finds_no_server_error_and_no_response_outside_the_schema(

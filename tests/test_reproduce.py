@@ -255,6 +255,39 @@ def test_a_reproduction_from_an_exported_data_set_plans_nothing_and_trains_again
     assert wrong.returncode == 2 and "cannot read data set" in wrong.stderr
 
 
+def test_an_interrupted_runs_partial_data_set_continues_with_the_same_plans(run, tmp_path):
+    """A run stopped while its last batch (scene 3) was planned exports its first batch only;
+    ``--dataset`` with that file plans the missing batch, and gets the uninterrupted plans."""
+    out, results, _ = run
+    copy = tmp_path / "interrupted.db"
+    with sqlite3.connect(out / "reproduce.db") as db, sqlite3.connect(copy) as target:
+        db.backup(target)
+    with sqlite3.connect(copy) as db:
+        last = (
+            "SELECT variants.id FROM variants JOIN scenes ON scenes.id = variants.scene_id "
+            'WHERE scenes."index" = 3'
+        )
+        db.execute(f"DELETE FROM samples WHERE variant_id IN ({last})")
+        db.execute(f"DELETE FROM features WHERE variant_id IN ({last})")
+        db.execute(f"UPDATE jobs SET status = 'running' WHERE variant_id IN ({last})")
+    dataset = tmp_path / "partial.json.gz"
+    name = Config(scenarios=("logistics",), scenes=4, variants=1, repetitions=3).campaign_name(
+        "logistics"
+    )
+    export = subprocess.run(
+        [sys.executable, "-m", "mentalsim.cli", "dataset", "export", "--campaign", name,
+         "--out", str(dataset)], capture_output=True, text=True, timeout=120,
+        env=os.environ | {"DATABASE_URL": f"sqlite:///{copy}"},
+    )  # fmt: skip
+    assert export.returncode == 0, export.stderr
+    assert "3 scenes, 9 samples" in export.stdout and "partial" in export.stdout
+    again = _reproduce("--dataset", str(dataset), "--splits", "3", "--executions", "2",
+                       "--out", str(tmp_path / "again"))  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    other = json.loads((tmp_path / "again" / "results.json").read_text())
+    _assert_close(other["table2"], results["table2"])  # scene 3 planned again, alike
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

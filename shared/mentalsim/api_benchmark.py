@@ -128,7 +128,7 @@ def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model")
         env = dict(
             os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(Path(tmp) / "var"),
             MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS=str(workers),
-            MENTALSIM_API_KEY="bench",
+            MENTALSIM_API_KEY="bench-key-0123456789",
         )  # fmt: skip
         from mentalsim.embedded import api_command
 

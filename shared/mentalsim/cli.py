@@ -416,8 +416,9 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--dataset", action="append", metavar="FILE",
-        help="plan nothing: the campaign's plans come from this data set (dataset export), "
-        "trained under today's default policy; its sizes, seed and batch; repeatable",
+        help="the campaign's plans come from this data set (dataset export), trained under "
+        "today's default policy; its sizes, seed and batch; a partial data set's missing "
+        "batches are planned; repeatable",
     )  # fmt: skip
     r.set_defaults(func=_cmd_reproduce)
 

@@ -60,7 +60,12 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
     """The data set of campaign ``name``: its parameters and, per base scene in index order,
     index, split, batch and its variants (scene, labels, features unless ``features`` is False,
     pair regrets, samples in repetition order). The gate's ``rejected`` flags are not part of
-    it: a replay decides them again."""
+    it: a replay decides them again.
+
+    Only what is planned is exported: a scene with a job still queued or running is left out,
+    and of a trained campaign every batch from the first such one on, so a campaign still
+    being planned exports as a **partial** data set of its first batches
+    (``dataset["partial"]``), which ``mentalsim reproduce --dataset`` continues."""
     from mentalsim.campaigns import find_campaign
 
     campaign = find_campaign(session, name)
@@ -70,6 +75,19 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
         .where(Scene.campaign_id == campaign.id)
         .order_by(Scene.index, Variant.variant)
     ).all()
+    unfinished = {
+        scene_id
+        for (scene_id,) in session.execute(
+            select(Variant.scene_id)
+            .join(Job, Job.variant_id == Variant.id)
+            .where(Job.campaign_id == campaign.id, Job.status.in_(("queued", "running")))
+        )
+    }
+    if unfinished and "initial" in (campaign.params or {}):
+        first = min(scene.batch for scene, _ in rows if scene.id in unfinished)
+        rows = [(scene, variant) for scene, variant in rows if scene.batch < first]
+    else:
+        rows = [(scene, variant) for scene, variant in rows if scene.id not in unfinished]
     variant_ids = [variant.id for _, variant in rows]
     stored = {
         f.variant_id: f
@@ -114,6 +132,7 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
             "params": campaign.params,
         },
         "feature_names": names if features else None,
+        "partial": bool(unfinished),
         "scenes": list(scenes.values()),
     }
 

@@ -165,8 +165,11 @@ def _cmd_dataset_export(args) -> int:
         dataset = export_campaign(session, args.campaign, features=not args.no_features)
     size = write_dataset(dataset, args.out)
     samples = sum(len(v["samples"]["repetition"]) for s in dataset["scenes"] for v in s["variants"])
+    partial = (
+        " (partial: the scenes still being planned are left out)" if dataset["partial"] else ""
+    )
     print(f"wrote {args.out}: campaign {args.campaign}, {len(dataset['scenes'])} scenes, "
-          f"{samples} samples, {size / 1e6:.2f} MB")  # fmt: skip
+          f"{samples} samples, {size / 1e6:.2f} MB{partial}")  # fmt: skip
     return 0
 
 

@@ -1,5 +1,7 @@
 """The API key of the routes that change state: from ``MENTALSIM_API_KEY``, or generated on first
-start into ``$MENTALSIM_VAR/api-key`` (mode 0600) and printed once."""
+start into ``$MENTALSIM_VAR/api-key`` (mode 0600), never printed. A key shorter than
+:data:`MIN_KEY_LENGTH` characters refuses to start, so an empty or truncated key file can
+never let an empty ``X-API-Key`` header in."""
 
 from __future__ import annotations
 
@@ -9,25 +11,62 @@ import secrets
 import sys
 from pathlib import Path
 
+from mentalsim.errors import MentalsimError
+
 KEY_FILE = "api-key"
+MIN_KEY_LENGTH = 16
+
+
+class ApiKeyError(MentalsimError):
+    """The configured API key is unusable."""
 
 
 def load_or_create_key(var_dir: Path) -> str:
-    key = os.environ.get("MENTALSIM_API_KEY")
+    """The key: the environment's, the key file's, or a new one written to the key file.
+
+    Raises
+    ------
+    ApiKeyError
+        Naming the variable or file whose key is shorter than :data:`MIN_KEY_LENGTH`.
+    """
+    key = os.environ.get("MENTALSIM_API_KEY", "").strip()
     if key:
-        return key
+        return _usable(key, "MENTALSIM_API_KEY")
     path = var_dir / KEY_FILE
-    if path.exists():
-        return path.read_text().strip()
-    var_dir.mkdir(parents=True, exist_ok=True)
+    if not path.exists():
+        _create(path)
+    return _usable(path.read_text().strip(), str(path))
+
+
+def _create(path: Path) -> None:
+    """Write a new key atomically: a complete temporary file linked into place, so a reader
+    never sees a partial key and of two starting processes the first one's key wins."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     key = secrets.token_urlsafe(32)
-    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    scratch = path.with_name(f".{path.name}.{os.getpid()}")
+    descriptor = os.open(scratch, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(descriptor, "w") as handle:
         handle.write(key + "\n")
-    print(f"mentalsim api: generated API key {key} (stored in {path})", file=sys.stderr)
+    try:
+        os.link(scratch, path)
+    except FileExistsError:
+        return  # another process created it meanwhile: that one is the key
+    finally:
+        scratch.unlink()
+    print(f"mentalsim api: generated an API key, stored in {path} (mode 0600)", file=sys.stderr)
+
+
+def _usable(key: str, source: str) -> str:
+    if len(key) < MIN_KEY_LENGTH:
+        raise ApiKeyError(
+            f"{source}: the API key has {len(key)} characters, at least {MIN_KEY_LENGTH} are "
+            "needed; set MENTALSIM_API_KEY to a longer one, or delete the key file so that a "
+            "new key is generated"
+        )
     return key
 
 
 def key_matches(given: str | None, key: str) -> bool:
-    """Constant-time comparison, so the key cannot be guessed byte by byte from timings."""
-    return given is not None and hmac.compare_digest(given.encode(), key.encode())
+    """Constant-time comparison, so the key cannot be guessed byte by byte from timings; an
+    empty header is no key."""
+    return bool(given) and hmac.compare_digest(given.encode(), key.encode())
