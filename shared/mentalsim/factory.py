@@ -15,6 +15,7 @@ repetitions and stores samples and features in one transaction. The jobs table i
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -24,12 +25,15 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import func, or_, select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import MentalsimError
 from mentalsim.scene import Scene as SceneModel
 from mentalsim.scene import parse_scene
 from mentalsim.storage import Campaign, Features, Job, Sample, Scene, Variant, Worker, utcnow
+
+log = logging.getLogger("mentalsim.factory")
 
 #: What a job's work function returns: sample rows and, optionally, the variant's features.
 WorkResult = tuple[list[dict[str, Any]], dict[str, Any] | None]
@@ -200,12 +204,15 @@ class _Heartbeat(threading.Thread):
 
     def run(self) -> None:
         while not self.stopped.wait(self.every):
-            with self.sessions.begin() as session:
-                session.execute(
-                    update(Job)
-                    .where(Job.id == self.job_id, Job.status == "running")
-                    .values(heartbeat_at=utcnow())
-                )
+            try:
+                with self.sessions.begin() as session:
+                    session.execute(
+                        update(Job)
+                        .where(Job.id == self.job_id, Job.status == "running")
+                        .values(heartbeat_at=utcnow())
+                    )
+            except SQLAlchemyError as error:  # a locked or lost database: beat again next time
+                log.warning("job %s: heartbeat not stored (%s); retrying", self.job_id, error)
 
     def stop(self) -> None:
         self.stopped.set()

@@ -13,6 +13,7 @@ changes nothing.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -237,11 +238,18 @@ def _sqlite_pragmas(engine: Engine) -> None:
 
     @event.listens_for(engine, "begin")
     def _begin(connection):
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        if connection.get_execution_options().get(_READ_ONLY):
+            connection.exec_driver_sql("BEGIN")  # a reader in WAL mode takes no lock
+        else:
+            connection.exec_driver_sql("BEGIN IMMEDIATE")  # a writer waits for the lock up front
+
+
+_READ_ONLY = "mentalsim_read_only"
 
 
 def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL, a busy timeout and ``BEGIN IMMEDIATE``."""
+    """An engine for ``url``; SQLite gets WAL, a busy timeout and, for the transactions of
+    ``sessions.begin()``, ``BEGIN IMMEDIATE`` (:func:`make_sessions`)."""
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
@@ -253,7 +261,27 @@ def make_engine(url: str) -> Engine:
 
 
 def make_sessions(engine: Engine) -> sessionmaker:
-    return sessionmaker(engine, expire_on_commit=False)
+    """Sessions of ``engine``: ``sessions()`` to read, ``sessions.begin()`` to write.
+
+    On SQLite a writer's transaction takes the write lock when it begins (``BEGIN
+    IMMEDIATE``: it waits its turn instead of failing half-way), and a reader's takes none, so
+    a long read (the dashboard, the trainer loading a campaign) never holds up a worker's
+    heartbeat or store. Writes therefore belong in ``sessions.begin()``.
+    """
+    if engine.dialect.name != "sqlite":
+        return sessionmaker(engine, expire_on_commit=False)
+    return _SQLiteSessions(engine)
+
+
+class _SQLiteSessions(sessionmaker):
+    def __init__(self, engine: Engine):
+        super().__init__(engine.execution_options(**{_READ_ONLY: True}), expire_on_commit=False)
+        self.writer = engine
+
+    @contextmanager
+    def begin(self):
+        with self(bind=self.writer) as session, session.begin():
+            yield session
 
 
 def migrate(url: str, *, shipped_champions: bool = True) -> None:
