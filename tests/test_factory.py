@@ -9,6 +9,7 @@ import sys
 import time
 from datetime import datetime
 from datetime import time as clock
+from functools import partial
 
 import pytest
 from sqlalchemy import func, select
@@ -22,7 +23,7 @@ from factory_support import (
     redis_server,
     wait_for,
 )
-from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, mark_sent
+from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, send_queued
 from mentalsim.load_gate import LoadGate, in_window
 from mentalsim.queue import producer, send_jobs
 from mentalsim.scene import load_scene
@@ -47,7 +48,7 @@ def _enqueue(database_url, redis_url, monkeypatch, *, scenes=2, repetitions=4, r
         if raw is not None:
             variant = session.get(Variant, session.get(Job, ids[-1]).variant_id)
             variant.scene_json = raw
-    mark_sent(sessions, send_jobs(producer(load_settings()), ids))
+    send_queued(sessions, partial(send_jobs, producer(load_settings())), ids)
     engine.dispose()
     return ids
 

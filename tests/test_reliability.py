@@ -6,10 +6,11 @@ from __future__ import annotations
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select, update
+from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.exc import OperationalError
 
 from factory_support import fresh_database
@@ -17,16 +18,18 @@ from mentalsim import campaigns
 from mentalsim.campaigns import CampaignExistsError, create_campaign
 from mentalsim.factory import (
     CampaignSpec,
+    dispatch,
     enqueue_scenes,
     execute_job,
     get_or_create_campaign,
+    mark_sent,
     plan_variant,
     reap_stale_jobs,
 )
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import load_scenario
 from mentalsim.scene import load_scene
-from mentalsim.storage import Campaign, Job, Scene, make_engine, make_sessions, utcnow
+from mentalsim.storage import Campaign, Job, Scene, Variant, make_engine, make_sessions, utcnow
 
 EXAMPLES = Path(__file__).parent.parent / "examples"
 
@@ -128,3 +131,45 @@ def test_a_long_read_on_sqlite_does_not_hold_up_a_writer(sessions, one_job):
         with sessions.begin() as writer:
             writer.execute(update(Job).where(Job.id == one_job).values(heartbeat_at=utcnow()))
         assert time.perf_counter() - started < 2.0
+
+
+def test_a_backlog_beyond_postgresqls_parameter_limit_is_sent_once_in_ticks(tmp_path):
+    """R2: 70,000 unsent jobs used to be marked sent in one statement of 70,001 parameters,
+    which PostgreSQL refuses, so every tick resent the whole backlog."""
+    backlog = 70_000
+    with fresh_database("postgresql", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        with sessions.begin() as session:
+            campaign = get_or_create_campaign(session, replace(SPEC, name="backlog"))
+            scene = Scene(campaign_id=campaign.id, index=0, split="train", batch=0)
+            session.add(scene)
+            session.flush()
+            session.execute(insert(Variant), [
+                {"scene_id": scene.id, "variant": v, "scene_json": {}} for v in range(backlog)
+            ])  # fmt: skip
+            session.execute(
+                insert(Job).from_select(
+                    ["variant_id", "campaign_id", "status"],
+                    select(Variant.id, campaign.id, literal("queued")),
+                )
+            )
+        sends: list[int] = []
+        ticks = [dispatch(sessions, lambda ids: sends.extend(ids) or ids) for _ in range(8)]
+        assert ticks == [10_000] * 7 + [0]
+        assert len(sends) == backlog == len(set(sends))
+        engine.dispose()
+
+
+def test_a_job_whose_attempt_failed_before_its_send_was_recorded_is_sent_again(sessions, one_job):
+    """R8: the message was taken and the attempt failed (requeued, no message) before the
+    sender recorded the send; recording it then hid the job from the dispatcher for good."""
+    before = utcnow()  # the sender takes the time and sends; a worker takes the message
+
+    def transient_failure(*args):
+        raise RuntimeError("connection reset")
+
+    assert execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=60,
+                       stale_after=120, work=transient_failure) == "retry"  # fmt: skip
+    mark_sent(sessions, [one_job], before)  # the sender, late
+    assert dispatch(sessions, lambda ids: ids) == 1

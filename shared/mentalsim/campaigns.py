@@ -27,7 +27,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError
-from mentalsim.factory import CampaignSpec, enqueue_scenes, mark_sent, new_campaign
+from mentalsim.factory import CampaignSpec, enqueue_scenes, new_campaign, send_queued
 from mentalsim.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
 from mentalsim.training import Outcome, Policy, retrain, scene_split
 
@@ -134,15 +134,8 @@ def _store_batch(session: Session, campaign: Campaign, batch: int, groups) -> li
 
 
 def _send(sessions: sessionmaker, send: Send | None, job_ids: list[int]) -> None:
-    from mentalsim.queue import BrokerUnavailable
-
-    if send is None or not job_ids:
-        return
-    try:
-        mark_sent(sessions, send(job_ids))
-    except BrokerUnavailable as error:
-        mark_sent(sessions, error.sent)
-        log.warning("%s; the jobs stay queued and the workers send them", error)
+    if send is not None and job_ids:
+        send_queued(sessions, send, job_ids)
 
 
 def trained_campaigns(session: Session) -> list[Campaign]:

@@ -311,43 +311,87 @@ def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
         )
 
 
+#: Job ids per send and per ``sent_at`` update: far below PostgreSQL's 65,535 bound
+#: parameters, and a failure loses the bookkeeping of one chunk at most.
+SEND_CHUNK = 1000
+#: Job ids one :func:`dispatch` sends at most; the rest goes at the next tick, so a tick stays
+#: shorter than the reaper lock.
+DISPATCH_LIMIT = 10_000
+
+
+def send_queued(sessions: sessionmaker, send: Callable[[list[int]], list[int]],
+                job_ids: list[int]) -> bool:  # fmt: skip
+    """Send ``job_ids`` chunk by chunk (:data:`SEND_CHUNK`), recording each chunk as sent
+    (:func:`mark_sent`); returns whether all were sent. A broker that is down
+    (:class:`mentalsim.queue.BrokerUnavailable`) leaves the rest queued without a message,
+    and a worker's :func:`dispatch` sends them later. ``send`` is
+    :func:`mentalsim.queue.send_jobs` bound to a producer."""
+    from mentalsim.queue import BrokerUnavailable
+
+    for start in range(0, len(job_ids), SEND_CHUNK):
+        before = utcnow()
+        try:
+            sent = send(job_ids[start : start + SEND_CHUNK])
+        except BrokerUnavailable as error:
+            mark_sent(sessions, error.sent, before)
+            log.warning("%s; the jobs stay queued and the workers send them", error)
+            return False
+        mark_sent(sessions, sent, before)
+    return True
+
+
 def dispatch(
     sessions: sessionmaker,
     send: Callable[[list[int]], list[int]],
     *,
     queue_empty: bool = False,
     resend_after: float = 120.0,
+    limit: int = DISPATCH_LIMIT,
 ) -> int:
-    """Send the queued jobs that have no message; returns how many were sent.
+    """Send up to ``limit`` queued jobs that have no message; returns how many were sent.
 
     A job has no message when it was enqueued while the broker was down or was requeued. With
     ``queue_empty`` (the broker's queue holds nothing), a job still queued ``resend_after``
     seconds after its message was sent lost that message (a broker restart while a worker was
-    taking it): it is sent again; a duplicate would be harmless. ``send`` is
-    :func:`mentalsim.queue.send_jobs` bound to a producer.
+    taking it): it is sent again; a duplicate would be harmless. Sent in chunks, each recorded
+    as sent at once (:func:`send_queued`); a broker error is raised after the chunks before it
+    are recorded.
     """
     lost = Job.sent_at < utcnow() - timedelta(seconds=resend_after)
     waiting = or_(Job.sent_at.is_(None), lost) if queue_empty else Job.sent_at.is_(None)
     with sessions() as session:
-        unsent = list(
-            session.scalars(select(Job.id).where(Job.status == "queued", waiting).order_by(Job.id))
-        )
-    if not unsent:
-        return 0
-    try:
-        sent = send(unsent)
-    except MentalsimError as error:
-        sent = getattr(error, "sent", [])
-        mark_sent(sessions, sent)
-        raise
-    mark_sent(sessions, sent)
-    return len(sent)
+        unsent = list(session.scalars(
+            select(Job.id).where(Job.status == "queued", waiting).order_by(Job.id).limit(limit)
+        ))  # fmt: skip
+    count = 0
+    for start in range(0, len(unsent), SEND_CHUNK):
+        chunk, before = unsent[start : start + SEND_CHUNK], utcnow()
+        try:
+            sent = send(chunk)
+        except MentalsimError as error:
+            mark_sent(sessions, getattr(error, "sent", []), before)
+            raise
+        mark_sent(sessions, sent, before)
+        count += len(sent)
+    return count
 
 
-def mark_sent(sessions: sessionmaker, job_ids: list[int]) -> None:
-    if job_ids:
+def mark_sent(sessions: sessionmaker, job_ids: list[int], before) -> None:
+    """Record that ``job_ids``' messages were sent at ``before`` (the time taken just before
+    sending), chunk by chunk. A job a worker took since then is left alone: if its attempt
+    failed and requeued it without a message, marking it sent would hide it from
+    :func:`dispatch` forever."""
+    for start in range(0, len(job_ids), SEND_CHUNK):
         with sessions.begin() as session:
-            session.execute(update(Job).where(Job.id.in_(job_ids)).values(sent_at=utcnow()))
+            session.execute(
+                update(Job)
+                .where(
+                    Job.id.in_(job_ids[start : start + SEND_CHUNK]),
+                    Job.status == "queued",
+                    or_(Job.started_at.is_(None), Job.started_at < before),
+                )
+                .values(sent_at=before)
+            )
 
 
 def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:

@@ -18,6 +18,7 @@ import os
 import socket
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 from tqdm import tqdm
@@ -26,8 +27,8 @@ from mentalsim.factory import (
     CampaignSpec,
     enqueue_scenes,
     get_or_create_campaign,
-    mark_sent,
     plan_variant,
+    send_queued,
 )
 from mentalsim.generation import generate_scenes
 from mentalsim.queue import producer, send_jobs
@@ -94,7 +95,7 @@ def run_benchmark(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, progre
                     campaign = get_or_create_campaign(session, spec)
                     ids = enqueue_scenes(session, campaign, [[s] for (s,) in scenes])
                 start = time.perf_counter()
-                mark_sent(sessions, send_jobs(producer(settings), ids))
+                send_queued(sessions, partial(send_jobs, producer(settings)), ids)
 
                 def done(sessions=sessions, ids=ids) -> bool:
                     with sessions() as session:

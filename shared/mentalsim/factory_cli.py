@@ -117,15 +117,17 @@ def enqueue_campaign(
     scene_files: list[str] | None = None,
 ) -> list[int]:
     """Generate (or read) scenes, store them with their jobs, and send the job ids."""
+    from functools import partial
+
     from mentalsim.factory import (
         CampaignSpec,
         enqueue_scenes,
         get_or_create_campaign,
-        mark_sent,
         next_scene_index,
+        send_queued,
     )
     from mentalsim.generation import generate_scenes
-    from mentalsim.queue import BrokerUnavailable, producer, send_jobs
+    from mentalsim.queue import producer, send_jobs
     from mentalsim.scenarios import load_scenario
     from mentalsim.scene import load_scene
     from mentalsim.settings import load_settings
@@ -170,11 +172,8 @@ def enqueue_campaign(
             )
         job_ids = enqueue_scenes(session, campaign, groups)
     print(f"campaign {name}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
-    try:
-        mark_sent(sessions, send_jobs(producer(settings), job_ids))
-    except BrokerUnavailable as error:
-        mark_sent(sessions, error.sent)
-        print(f"{error}; the jobs stay queued and are sent when a worker runs (mentalsim up)")
+    if not send_queued(sessions, partial(send_jobs, producer(settings)), job_ids):
+        print("the broker is down: the jobs stay queued and are sent when a worker runs")
     engine.dispose()
     return job_ids
 

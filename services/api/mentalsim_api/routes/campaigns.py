@@ -9,8 +9,8 @@ from fastapi import APIRouter, HTTPException, Query
 from sqlalchemy import select
 
 from mentalsim.campaigns import create_campaign, learning_curve
-from mentalsim.factory import enqueue_scenes, mark_sent
-from mentalsim.queue import BrokerUnavailable, producer, send_jobs
+from mentalsim.factory import enqueue_scenes, send_queued
+from mentalsim.queue import producer, send_jobs
 from mentalsim.scene import parse_scene
 from mentalsim.storage import Campaign, Job
 from mentalsim_api.deps import KeyDep, SessionDep, StateDep
@@ -26,12 +26,7 @@ ERRORS = {
 
 def _send(state, job_ids: list[int]) -> bool:
     """Send job ids; if the broker is down they stay queued and a worker sends them later."""
-    try:
-        mark_sent(state.sessions, send_jobs(producer(state.settings), job_ids))
-        return True
-    except BrokerUnavailable as error:
-        mark_sent(state.sessions, error.sent)
-        return False
+    return send_queued(state.sessions, partial(send_jobs, producer(state.settings)), job_ids)
 
 
 @router.post(
