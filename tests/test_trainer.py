@@ -18,11 +18,13 @@ from sqlalchemy import select, update
 from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
 from mentalsim.campaigns import learning_curve
 from mentalsim.cli import main
+from mentalsim.factory import execute_job
 from mentalsim.metrics import order_to_ranks
 from mentalsim.ranking import RPCRanker, group_folds
 from mentalsim.storage import (
     Evaluation,
     Features,
+    Job,
     Model,
     Sample,
     Scene,
@@ -44,7 +46,7 @@ from mentalsim.training import (
     scene_split,
     training_rows,
 )
-from mentalsim.training_benchmark import synthetic_campaign
+from mentalsim.training_benchmark import LABELS, synthetic_campaign
 
 CLI = [sys.executable, "-m", "mentalsim.cli"]
 
@@ -137,6 +139,40 @@ def test_a_discarding_retrain_after_a_rejected_batch_trains_without_its_samples(
     retrain(sessions, campaign, 1)
     with sessions() as session:
         data = load_campaign_data(session, campaign, up_to_batch=1)
+    assert all(s.batch == 0 for s in data.scenes if s.sequences)
+
+
+def test_samples_a_late_job_stores_after_its_batch_was_rejected_stay_out_of_training(sessions):
+    """R7: a batch-1 job that finishes after the gate rejected batch 1 (a reaped worker that
+    was still alive) stores its samples rejected, like the rest of its batch."""
+    from mentalsim.training import load_campaign_data
+
+    campaign = _two_batches(sessions, rejected_samples="discard")
+    retrain(sessions, campaign, 0)
+    _shuffle_training_labels(sessions, campaign, 1)
+    assert not retrain(sessions, campaign, 1).promoted
+    with sessions.begin() as session:
+        job = session.scalars(
+            select(Job).join(Variant, Variant.id == Job.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(Scene.batch == 1, Scene.split == "train").limit(1)
+        ).one()  # fmt: skip
+        job.status, job.attempts, job.heartbeat_at = "queued", 1, None
+        job_id, variant_id = job.id, job.variant_id
+    late = [
+        {"repetition": 100 + r, "sequence": list(LABELS), "cost": 3.0, "node_costs": [1.0] * 3,
+         "second_cost": None, "second_node_costs": [], "pruned": {}, "total_nodes": 0,
+         "simulated_nodes": 0, "significant_nodes": 0, "relaxed": False, "seconds": 0.0}
+        for r in range(3)
+    ]  # fmt: skip
+    assert execute_job(sessions, job_id, worker="late", max_attempts=3, heartbeat=60,
+                       stale_after=120, work=lambda *args: (late, None)) == "done"  # fmt: skip
+    with sessions() as session:
+        flags = session.scalars(
+            select(Sample.rejected).where(Sample.variant_id == variant_id, Sample.repetition >= 100)
+        ).all()
+        data = load_campaign_data(session, campaign, up_to_batch=1)
+    assert flags == [True, True, True]
     assert all(s.batch == 0 for s in data.scenes if s.sequences)
 
 

@@ -31,7 +31,17 @@ from sqlalchemy.orm import Session, sessionmaker
 from mentalsim.errors import MentalsimError
 from mentalsim.scene import Scene as SceneModel
 from mentalsim.scene import parse_scene
-from mentalsim.storage import Campaign, Features, Job, Sample, Scene, Variant, Worker, utcnow
+from mentalsim.storage import (
+    Campaign,
+    Evaluation,
+    Features,
+    Job,
+    Sample,
+    Scene,
+    Variant,
+    Worker,
+    utcnow,
+)
 
 log = logging.getLogger("mentalsim.factory")
 
@@ -294,14 +304,28 @@ def execute_job(
 
 
 def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
-    """Samples, features and the job's completion in one transaction; duplicates are skipped."""
+    """Samples, features and the job's completion in one transaction; duplicates are skipped.
+
+    Samples of a batch the gate has judged already (a job that finished late) follow its
+    verdict: under the discard policy a rejected batch's samples are stored rejected, as its
+    others were marked (Algorithm 4, line 8), so they never reach a later training set."""
+    from mentalsim.training import Policy
+
     with sessions.begin() as session:
         known = set(
             session.scalars(select(Sample.repetition).where(Sample.variant_id == variant_id))
         )
+        scene = session.get(Scene, session.get(Variant, variant_id).scene_id)
+        campaign = session.get(Campaign, scene.campaign_id)
+        verdict = session.scalar(
+            select(Evaluation.promoted).where(
+                Evaluation.campaign_id == campaign.id, Evaluation.batch == scene.batch
+            )
+        )
+        rejected = verdict is False and Policy.of(campaign.params).rejected_samples == "discard"
         for row in samples:
             if row["repetition"] not in known:
-                session.add(Sample(variant_id=variant_id, job_id=job_id, **row))
+                session.add(Sample(variant_id=variant_id, job_id=job_id, **row, rejected=rejected))
         if features is not None and session.get(Features, variant_id) is None:
             session.add(Features(variant_id=variant_id, **features))
         session.execute(
