@@ -18,6 +18,7 @@ from sqlalchemy.engine import make_url
 
 from factory_support import fresh_database
 from mentalsim.api_benchmark import train_champion
+from mentalsim.factory import CampaignSpec, get_or_create_campaign
 from mentalsim.features import scene_features
 from mentalsim.generation import generate_scenes
 from mentalsim.planner import plan
@@ -311,6 +312,49 @@ def test_creating_a_campaign_whose_name_is_taken_is_a_409(client):
     response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})
     assert response.status_code == 409
     assert response.json()["detail"] == "campaign 'api' exists already"
+
+
+@pytest.fixture
+def planning_campaign(client, trained):
+    """A planning campaign (``mentalsim enqueue``) of the example logistics scene's objects."""
+    engine = make_engine(trained[0])
+    objects = sorted(o["type"] for o in _scene()["objects"])
+    spec = CampaignSpec(name="robot", scenario="logistics", object_set=objects, repetitions=1)
+    with make_sessions(engine).begin() as session:
+        get_or_create_campaign(session, spec)
+    engine.dispose()
+    return "/v1/campaigns/robot/scenes"
+
+
+def test_a_retried_scene_post_with_its_idempotency_key_queues_nothing_twice(planning_campaign,
+                                                                              client):  # fmt: skip
+    headers = {"X-API-Key": KEY, "Idempotency-Key": "pick-17"}
+    first = client.post(planning_campaign, json={"scenes": [_scene()]}, headers=headers)
+    again = client.post(planning_campaign, json={"scenes": [_scene()]}, headers=headers)
+    assert (first.status_code, again.status_code) == (202, 202)
+    assert again.json()["jobs"] == first.json()["jobs"] and len(first.json()["jobs"]) == 1
+    assert (first.json()["replayed"], again.json()["replayed"]) == (False, True)
+    other_scene = _with(["objects", 2, "position", 1], 0.40)  # the barrel, 5 cm aside
+    other = client.post(planning_campaign, json={"scenes": [other_scene]}, headers=headers)
+    assert other.status_code == 409
+    assert other.json()["detail"] == "Idempotency-Key 'pick-17' was used with other scenes"
+    fresh = client.post(planning_campaign, json={"scenes": [_scene()]}, headers={"X-API-Key": KEY})
+    assert fresh.status_code == 202 and fresh.json()["jobs"] != first.json()["jobs"]
+
+
+def test_a_scene_of_another_scenario_than_the_campaigns_is_a_422(planning_campaign, client):
+    shelf = _scene("supermarket_scene.json")
+    response = client.post(planning_campaign, json={"scenes": [shelf]}, headers={"X-API-Key": KEY})
+    assert response.status_code == 422
+    assert response.json()["detail"].startswith("scenes[0]: a supermarket scene of ")
+    assert "campaign 'robot' plans logistics scenes of" in response.json()["detail"]
+
+
+def test_scenes_posted_to_a_trained_campaign_are_a_409(client):
+    response = client.post("/v1/campaigns/api/scenes", json={"scenes": [_scene()]},
+                           headers={"X-API-Key": KEY})  # fmt: skip
+    assert response.status_code == 409
+    assert "is trained batch by batch" in response.json()["detail"]
 
 
 def test_campaign_progress_and_jobs_are_readable(client):

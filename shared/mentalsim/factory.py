@@ -151,6 +151,62 @@ def enqueue_scenes(
     return job_ids
 
 
+def post_scenes(
+    session: Session,
+    campaign: Campaign,
+    scenes: list[SceneModel],
+    *,
+    key: str | None = None,
+) -> tuple[list[int], bool]:
+    """Queue posted scenes of a planning campaign (one variant each); returns the job ids and
+    whether they are those of an earlier post with the same idempotency ``key`` (nothing new
+    is stored then).
+
+    Raises
+    ------
+    SceneError
+        A scene of another scenario or object set than the campaign's.
+    ConflictError
+        A trained campaign (its scenes are the trainer's, batch by batch, Algorithm 4), or a
+        ``key`` used before with other scenes.
+    """
+    import hashlib
+    import json
+
+    from mentalsim.errors import ConflictError, SceneError
+    from mentalsim.storage import ScenePost
+
+    if "initial" in (campaign.params or {}):
+        raise ConflictError(
+            f"campaign {campaign.name!r} is trained batch by batch: the trainer generates its "
+            "scenes; post scenes to a planning campaign (mentalsim enqueue --campaign NAME)"
+        )
+    for number, scene in enumerate(scenes):
+        types = sorted(o.type.name for o in scene.objects)
+        if scene.scenario.name != campaign.scenario or types != sorted(campaign.object_set):
+            raise SceneError(
+                f"scenes[{number}]: a {scene.scenario.name} scene of {types}; campaign "
+                f"{campaign.name!r} plans {campaign.scenario} scenes of "
+                f"{sorted(campaign.object_set)}"
+            )
+    digest = hashlib.sha256(
+        json.dumps([s.to_dict() for s in scenes], sort_keys=True).encode()
+    ).hexdigest()
+    if key is not None:
+        earlier = session.scalar(
+            select(ScenePost).where(ScenePost.campaign_id == campaign.id, ScenePost.key == key)
+        )
+        if earlier is not None:
+            if earlier.digest != digest:
+                raise ConflictError(f"Idempotency-Key {key!r} was used with other scenes")
+            return list(earlier.job_ids), True
+    job_ids = enqueue_scenes(session, campaign, [[s] for s in scenes])
+    if key is not None:
+        session.add(ScenePost(campaign_id=campaign.id, key=key, digest=digest, job_ids=job_ids))
+        session.flush()
+    return job_ids, False
+
+
 def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> WorkResult:
     """Plan one variant ``params["repetitions"]`` times in this process (one core)."""
     from mentalsim.noise import Noise

@@ -226,6 +226,20 @@ class Training(Base):
     finished_at: Mapped[datetime | None] = mapped_column(DateTime)
 
 
+class ScenePost(Base):
+    """A ``POST /v1/campaigns/{name}/scenes`` that carried an ``Idempotency-Key``: the jobs it
+    created, so that a retry of the same request creates nothing again."""
+
+    __tablename__ = "scene_posts"
+    __table_args__ = (UniqueConstraint("campaign_id", "key"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"))
+    key: Mapped[str] = mapped_column(String(200))
+    digest: Mapped[str] = mapped_column(String(64))  # sha256 of the request's scenes
+    job_ids: Mapped[list] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
 def _sqlite_pragmas(engine: Engine) -> None:
     @event.listens_for(engine, "connect")
     def _connect(dbapi_connection, _record):

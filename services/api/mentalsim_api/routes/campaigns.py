@@ -5,11 +5,14 @@ from __future__ import annotations
 from functools import partial
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Query
-from sqlalchemy import select
+from fastapi import APIRouter, Header, HTTPException, Query
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 
+from mentalsim import factory
 from mentalsim.campaigns import create_campaign, learning_curve
-from mentalsim.factory import enqueue_scenes, send_queued
+from mentalsim.errors import ConflictError
+from mentalsim.factory import send_queued
 from mentalsim.queue import producer, send_jobs
 from mentalsim.scene import parse_scene
 from mentalsim.storage import Campaign, Job
@@ -65,17 +68,41 @@ def get_campaign(name: str, session: SessionDep) -> dict[str, Any]:
 
 
 @router.post(
-    "/v1/campaigns/{name}/scenes", status_code=202, dependencies=[KeyDep], responses=ERRORS
-)
-def post_scenes(name: str, body: ScenesEnqueue, state: StateDep) -> dict[str, Any]:
-    """Queue scenes of a campaign for planning (one variant each)."""
+    "/v1/campaigns/{name}/scenes", status_code=202, dependencies=[KeyDep],
+    responses=ERRORS | {409: {"model": Message, "description": "a trained campaign, or an "
+                              "Idempotency-Key used with other scenes"}},
+)  # fmt: skip
+def post_scenes(
+    name: str,
+    body: ScenesEnqueue,
+    state: StateDep,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            max_length=200,
+            description="a retry with the same key and scenes stores "
+            "nothing again and answers the first request's jobs",
+        ),
+    ] = None,
+) -> dict[str, Any]:
+    """Queue scenes of a planning campaign (one variant each): of its scenario and object set."""
     scenes = [parse_scene(s.to_scene_json()) for s in body.scenes]
-    with state.sessions.begin() as session:
-        campaign = session.scalar(select(Campaign).where(Campaign.name == name))
-        if campaign is None:
-            raise HTTPException(404, f"no campaign {name!r}")
-        job_ids = enqueue_scenes(session, campaign, [[s] for s in scenes])
-    return {"jobs": job_ids, "sent": _send(state, job_ids)}
+    try:
+        with state.sessions.begin() as session:
+            campaign = session.scalar(select(Campaign).where(Campaign.name == name))
+            if campaign is None:
+                raise HTTPException(404, f"no campaign {name!r}")
+            job_ids, replayed = factory.post_scenes(session, campaign, scenes, key=idempotency_key)
+    except IntegrityError:  # the same key, posted at the same moment: the other one stored it
+        raise ConflictError(
+            f"Idempotency-Key {idempotency_key!r} is in use by a concurrent request; retry"
+        ) from None
+    if replayed:  # sent already, unless the broker was down then: a worker sends those
+        with state.sessions() as session:
+            unsent = session.scalar(select(func.count()).where(
+                Job.id.in_(job_ids), Job.status == "queued", Job.sent_at.is_(None)))  # fmt: skip
+        return {"jobs": job_ids, "sent": not unsent, "replayed": True}
+    return {"jobs": job_ids, "sent": _send(state, job_ids), "replayed": False}
 
 
 @router.get("/v1/jobs", responses=ERRORS)
