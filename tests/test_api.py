@@ -17,6 +17,7 @@ from hypothesis import given
 from sqlalchemy.engine import make_url
 
 from factory_support import fresh_database
+from mentalsim import shipped
 from mentalsim.api_benchmark import train_champion
 from mentalsim.factory import CampaignSpec, get_or_create_campaign
 from mentalsim.features import scene_features
@@ -372,18 +373,27 @@ def test_health_readiness_and_metrics(client, tmp_path, monkeypatch):
     assert "mentalsim_api_requests_total" in client.get("/metrics").text
 
 
-def test_readiness_turns_503_when_the_database_is_gone(tmp_path, monkeypatch):
+def test_without_its_database_the_api_answers_503_and_still_gives_sequences(tmp_path, monkeypatch):
+    """E1: readiness and database routes say 503 with Retry-After, never 500; a sequence is
+    still answered: by the champion loaded last, or planned when none was loaded."""
     from factory_support import redis_server
 
     with fresh_database("postgresql", tmp_path) as url, redis_server(tmp_path / "r") as broker:
         monkeypatch.setenv("DATABASE_URL", url)
         monkeypatch.setenv("REDIS_URL", broker.url)
         monkeypatch.setenv("MENTALSIM_VAR", str(tmp_path / "var"))
+        monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+        engine = make_engine(url)
+        with make_sessions(engine).begin() as session:
+            shipped.install(session)  # as a new registry starts
+        engine.dispose()
         from mentalsim_api.main import create_app
 
         app = create_app()
         with TestClient(app) as client:
             assert client.get("/readyz").status_code == 200
+            before = client.post("/v1/sequence", json=_scene(), params={"mode": "model"})
+            assert before.json()["method"] == "model"  # the shipped champion, now loaded
             app.state.mentalsim.sessions.kw["bind"].dispose()
             import psycopg
 
@@ -394,6 +404,22 @@ def test_readiness_turns_503_when_the_database_is_gone(tmp_path, monkeypatch):
                 admin.execute(f'DROP DATABASE "{name}" WITH (FORCE)')
             gone = client.get("/readyz")
             assert gone.status_code == 503 and gone.json()["database"].startswith("unreachable")
+            for method, path in (("get", "/v1/models"), ("get", "/v1/campaigns")):
+                answer = client.request(method, path)
+                assert answer.status_code == 503 and answer.headers["Retry-After"] == "5"
+            cached = client.post("/v1/sequence", json=_scene(), params={"mode": "model"})
+            assert cached.status_code == 200 and cached.json() == before.json() | {
+                "seconds": cached.json()["seconds"]
+            }
+            shelf = client.post("/v1/sequence", json=_scene("supermarket_scene.json"))
+            assert shelf.status_code == 200 and shelf.json()["method"] == "plan"
+            assert shelf.json()["fallback"] == (
+                "the model registry is unavailable: planned by mental simulation"
+            )
+            unknown = client.post(
+                "/v1/sequence", json=_scene("supermarket_scene.json"), params={"mode": "model"}
+            )
+            assert unknown.status_code == 503
             with psycopg.connect(postgres_admin(), autocommit=True) as admin:
                 admin.execute(f'CREATE DATABASE "{name}"')  # for the fixture's clean-up
 

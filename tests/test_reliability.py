@@ -7,13 +7,15 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import pytest
+import redis
 from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.exc import OperationalError
 
-from factory_support import fresh_database
+from factory_support import fresh_database, redis_server
 from mentalsim import campaigns
 from mentalsim.campaigns import CampaignExistsError, create_campaign
 from mentalsim.factory import (
@@ -25,10 +27,13 @@ from mentalsim.factory import (
     mark_sent,
     plan_variant,
     reap_stale_jobs,
+    send_queued,
 )
 from mentalsim.generation import generate_scenes
+from mentalsim.queue import producer, send_jobs
 from mentalsim.scenarios import load_scenario
 from mentalsim.scene import load_scene
+from mentalsim.settings import load_settings
 from mentalsim.storage import Campaign, Job, Scene, Variant, make_engine, make_sessions, utcnow
 
 EXAMPLES = Path(__file__).parent.parent / "examples"
@@ -173,3 +178,19 @@ def test_a_job_whose_attempt_failed_before_its_send_was_recorded_is_sent_again(s
                        stale_after=120, work=transient_failure) == "retry"  # fmt: skip
     mark_sent(sessions, [one_job], before)  # the sender, late
     assert dispatch(sessions, lambda ids: ids) == 1
+
+
+def test_a_broker_that_refuses_writes_leaves_the_jobs_queued_to_send_later(
+    sessions, one_job, tmp_path, monkeypatch
+):
+    """E3: Redis out of memory (or read-only, or its disk full) used to escape as a raw error,
+    a 500 after the jobs were stored."""
+    with redis_server(tmp_path / "redis") as server:
+        broker = redis.Redis.from_url(server.url)
+        broker.config_set("maxmemory-policy", "noeviction")
+        broker.config_set("maxmemory", "1")  # every write is refused: OOM
+        monkeypatch.setenv("REDIS_URL", server.url)
+        app = producer(load_settings())
+        assert send_queued(sessions, partial(send_jobs, app), [one_job]) is False
+        broker.config_set("maxmemory", "0")
+        assert dispatch(sessions, partial(send_jobs, app)) == 1  # a worker's tick, later

@@ -23,3 +23,8 @@ class FeatureError(MentalsimError, ValueError):
 
 class ConflictError(MentalsimError):
     """The request conflicts with what is stored, e.g. a name taken (the services: 409)."""
+
+
+class UnavailableError(MentalsimError):
+    """A service this needs (the database, the model registry) does not answer now; retrying
+    later may succeed (the services: 503 with ``Retry-After``)."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from celery import Celery
 from kombu.exceptions import OperationalError
+from redis.exceptions import RedisError
 
 from mentalsim.errors import MentalsimError
 from mentalsim.settings import Settings
@@ -54,7 +55,8 @@ def producer(settings: Settings) -> Celery:
 def send_jobs(app: Celery, job_ids) -> list[int]:
     """Send one message per job id (the id, never the scene); returns the ids sent.
 
-    Raises :class:`BrokerUnavailable` when the broker cannot be reached; the ids sent before
+    Raises :class:`BrokerUnavailable` when the broker cannot be reached or refuses the write
+    (out of memory, a full disk, a read-only replica after a failover); the ids sent before
     that are in the exception's ``sent`` attribute.
     """
     sent: list[int] = []
@@ -64,9 +66,22 @@ def send_jobs(app: Celery, job_ids) -> list[int]:
                 PLAN_TASK, args=[int(job_id)], queue=QUEUE, retry=True,
                 retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5},
             )  # fmt: skip
-        except OperationalError as error:
-            failure = BrokerUnavailable(f"broker {app.conf.broker_url} unreachable: {error}")
+        except (OperationalError, RedisError) as error:
+            failure = BrokerUnavailable(
+                f"broker {_safe(app.conf.broker_url)} did not take the message: "
+                f"{type(error).__name__}: {error}"
+            )
             failure.sent = sent
             raise failure from error
         sent.append(int(job_id))
     return sent
+
+
+def _safe(url: str) -> str:
+    """``url`` without its password: it goes into logs and answers."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # not a URL sqlalchemy parses: say nothing of it
+        return "(the broker)"

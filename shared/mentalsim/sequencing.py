@@ -26,7 +26,7 @@ import numpy as np
 
 from mentalsim.clustering import MAX_CLUSTER, clusters
 from mentalsim.damage import Execution, execute
-from mentalsim.errors import MentalsimError
+from mentalsim.errors import MentalsimError, UnavailableError
 from mentalsim.features import encoding_of, scene_features
 from mentalsim.metrics import ranks_to_order
 from mentalsim.noise import NOISELESS, NoiseDraw
@@ -194,7 +194,9 @@ def decide(
         or the prediction failed; ``plan`` always plans; ``model`` only predicts (no
         simulation) and raises :class:`NoModelError` without a champion.
     champions : callable
-        Object set key -> ``(version, model)`` of its champion, or ``None``.
+        Object set key -> ``(version, model)`` of its champion, or ``None``; it may raise
+        :class:`mentalsim.errors.UnavailableError` (the registry is down): ``auto`` then plans
+        and says so, ``model`` raises it.
     time_budget : float
         Seconds per cluster: of the verification and the robust plan after it, or of the
         robust plan alone.
@@ -211,14 +213,21 @@ def decide(
     decisions: list[ClusterDecision] = []
     missing: list[str] = []
     rejected: list[str] = []
+    unreachable: list[str] = []
     for group in groups:
         sub = scene.with_objects(scene.object(i) for i in group)
         key = object_set_key(o.type.name for o in sub.objects)
-        champion = None if mode == "plan" else champions(key)
+        try:
+            champion = None if mode == "plan" else champions(key)
+        except UnavailableError as error:  # planning needs no registry: auto plans
+            if mode == "model":
+                raise
+            champion = None
+            unreachable.append(str(error))
         if champion is None and mode == "model":
             raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
         if champion is None:
-            if mode == "auto":
+            if mode == "auto" and not unreachable:
                 missing.append(key)
             decision, final = _plan(
                 current, sub, key, seed=seed, time_budget=time_budget, executor=executor
@@ -242,6 +251,7 @@ def decide(
     reasons = [
         f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental simulation"
     ] if missing else []  # fmt: skip
+    reasons += [f"{problem}: planned by mental simulation" for problem in sorted(set(unreachable))]
     checks = [d.verified for d in decisions if d.verified is not None]
     return Decision(
         sequence=[i for d in decisions for i in d.sequence],

@@ -1,18 +1,25 @@
 """The champion models the API serves, reloaded as soon as the trainer promotes a new one.
 
 Each request looks up the champion's version of its object set (one indexed query); only when
-the version changed is the model JSON read and loaded again. No restart is needed.
+the version changed is the model JSON read and loaded again. No restart is needed. While the
+database does not answer, the champion loaded last is served; an object set never loaded
+raises :class:`mentalsim.errors.UnavailableError`, so ``mode=auto`` plans instead.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import sessionmaker
 
+from mentalsim.errors import UnavailableError
 from mentalsim.ranking import RPCRanker
 from mentalsim.storage import Model
+
+log = logging.getLogger("mentalsim.api")
 
 
 class Champions:
@@ -22,6 +29,17 @@ class Champions:
         self._lock = threading.Lock()
 
     def __call__(self, object_set: str) -> tuple[int, RPCRanker] | None:
+        try:
+            return self._lookup(object_set)
+        except SQLAlchemyError as error:
+            cached = self._models.get(object_set)
+            serving = "serving the champion loaded last" if cached else "no model to serve"
+            log.warning("model registry unavailable (%s): %s", type(error).__name__, serving)
+            if cached is None:
+                raise UnavailableError("the model registry is unavailable") from None
+            return cached
+
+    def _lookup(self, object_set: str) -> tuple[int, RPCRanker] | None:
         with self.sessions() as session:
             version = session.scalar(
                 select(Model.version).where(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from contextlib import asynccontextmanager
 
@@ -9,8 +10,10 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import Counter, Histogram
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import TimeoutError as SQLAlchemyTimeoutError
 
-from mentalsim.errors import ConflictError, MentalsimError
+from mentalsim.errors import ConflictError, MentalsimError, UnavailableError
 from mentalsim.sequencing import NoModelError
 from mentalsim.settings import load_settings
 from mentalsim.storage import make_engine, make_sessions, migrate
@@ -20,6 +23,9 @@ from mentalsim_api.routes import campaigns, health, models, sequence
 from mentalsim_api.security import load_or_create_key
 
 MAX_BODY = 256 * 1024  # bytes: a 12-object scene is about 3 kB
+RETRY_AFTER = 5  # seconds a client waits before retrying after a 503
+
+log = logging.getLogger("mentalsim.api")
 
 REQUESTS = Counter("mentalsim_api_requests_total", "HTTP requests", ["route", "status"])
 LATENCY = Histogram("mentalsim_api_request_seconds", "HTTP request latency", ["route"])
@@ -112,6 +118,24 @@ def create_app() -> FastAPI:
     @app.exception_handler(ConflictError)
     async def _conflict(request: Request, error: ConflictError):
         return JSONResponse({"detail": str(error)}, status_code=409)
+
+    @app.exception_handler(IntegrityError)
+    async def _race(request: Request, error: IntegrityError):  # a concurrent change won
+        return JSONResponse(
+            {"detail": "a concurrent request changed the same data first; retry"},
+            status_code=409,
+        )
+
+    @app.exception_handler(UnavailableError)
+    @app.exception_handler(OperationalError)
+    @app.exception_handler(SQLAlchemyTimeoutError)
+    async def _unavailable(request: Request, error: Exception):  # down, locked or saturated
+        log.warning("503 on %s: %s", request.url.path, type(error).__name__)
+        return JSONResponse(
+            {"detail": "the database is unavailable (down, locked or busy); retry later"},
+            status_code=503,
+            headers={"Retry-After": str(RETRY_AFTER)},
+        )
 
     @app.exception_handler(MentalsimError)
     async def _domain(request: Request, error: MentalsimError):
