@@ -3,6 +3,8 @@ the factory must survive, on the real databases."""
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -12,11 +14,19 @@ from pathlib import Path
 
 import pytest
 import redis
+from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.exc import OperationalError
 
-from factory_support import fresh_database, redis_server
-from mentalsim import campaigns
+from factory_support import (
+    WorkerProcess,
+    factory_env,
+    fresh_database,
+    job_states,
+    redis_server,
+    wait_for,
+)
+from mentalsim import campaigns, factory
 from mentalsim.campaigns import CampaignExistsError, create_campaign
 from mentalsim.factory import (
     CampaignSpec,
@@ -194,3 +204,79 @@ def test_a_broker_that_refuses_writes_leaves_the_jobs_queued_to_send_later(
         assert send_queued(sessions, partial(send_jobs, app), [one_job]) is False
         broker.config_set("maxmemory", "0")
         assert dispatch(sessions, partial(send_jobs, app)) == 1  # a worker's tick, later
+
+
+def test_a_worker_shut_down_mid_job_requeues_it_without_counting_the_attempt(tmp_path):
+    """R4: Ctrl-C of ``mentalsim up`` (SIGTERM to the worker) used to leave the job running
+    until the reaper took it, an attempt spent; three such stops failed it for good."""
+    with fresh_database("sqlite", tmp_path) as url, redis_server(tmp_path / "redis") as broker:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        scene = load_scene(str(EXAMPLES / "logistics_scene.json"))
+        spec = CampaignSpec(name="long", scenario="logistics", object_set=[], repetitions=500)
+        with sessions.begin() as session:
+            (job_id,) = enqueue_scenes(session, get_or_create_campaign(session, spec), [[scene]])
+        worker = WorkerProcess(factory_env(url, broker.url, tmp_path), tmp_path / "w.log")
+        try:
+            wait_for(lambda: job_states(url)[job_id][0] == "running", 120, "the job to start")
+            os.kill(worker.pid, signal.SIGTERM)  # what Ctrl-C of mentalsim up sends
+            wait_for(lambda: job_states(url)[job_id][0] == "queued", 30, "the job requeued")
+        finally:
+            worker.kill()
+        with sessions() as session:
+            job = session.get(Job, job_id)
+            assert (job.attempts, job.error) == (0, "requeued: its worker was shut down")
+        engine.dispose()
+
+
+def test_failed_jobs_are_requeued_with_fresh_attempts_by_one_command(
+    sessions, one_job, tmp_path, monkeypatch, capsys
+):
+    """R4: ``mentalsim jobs requeue --failed`` after an outage failed jobs at the cap."""
+    from mentalsim.cli import main
+
+    with sessions.begin() as session:
+        job = session.get(Job, one_job)
+        job.status, job.attempts, job.error = "failed", 3, "gave up after 3 attempts"
+    monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
+    assert main(["jobs", "requeue", "--failed", "--campaign", "one"]) == 0
+    assert "requeued 1 failed job(s) of campaign one" in capsys.readouterr().out
+    with sessions() as session:
+        job = session.get(Job, one_job)
+        assert (job.status, job.attempts, job.sent_at) == ("queued", 0, None)
+        assert job.error == "requeued by the operator; was: gave up after 3 attempts"
+    assert main(["jobs", "requeue", "--failed", "--campaign", "nothing"]) == 2
+    assert "no campaign 'nothing'" in capsys.readouterr().err
+
+
+def test_a_job_over_its_soft_time_limit_fails_at_once_saying_so(sessions, one_job):
+    """R4: the soft limit used to count as a transient error: three full runs before failing."""
+
+    def too_long(*args):
+        raise SoftTimeLimitExceeded()
+
+    assert execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=60,
+                       stale_after=120, work=too_long) == "failed"  # fmt: skip
+    with sessions() as session:
+        job = session.get(Job, one_job)
+        assert job.attempts == 1 and job.error.startswith("soft time limit exceeded")
+
+
+def test_a_store_that_fails_is_retried_and_then_requeued_uncharged(sessions, one_job, monkeypatch):
+    """R4: a database error while storing used to escape, leaving the job to be reaped with its
+    attempt spent."""
+    monkeypatch.setattr(factory, "STORE_RETRIES", (0.01, 0.01))
+    calls = []
+
+    def store_fails(*args):
+        calls.append(1)
+        raise OperationalError("INSERT INTO samples", {}, Exception("disk full"))
+
+    monkeypatch.setattr(factory, "_store", store_fails)
+    assert execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=60,
+                       stale_after=120, work=plan_variant) == "retry"  # fmt: skip
+    assert len(calls) == 3
+    with sessions() as session:
+        job = session.get(Job, one_job)
+        assert (job.status, job.attempts) == ("queued", 0)
+        assert job.error == "requeued: store failed (OperationalError)"

@@ -24,7 +24,8 @@ from datetime import timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, or_, select, update
+from celery.exceptions import SoftTimeLimitExceeded
+from sqlalchemy import Text, func, literal, or_, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -340,6 +341,12 @@ def execute_job(
         samples, features = work(scene_json, params, entropy)
     except MentalsimError as error:  # the scene itself is bad: retrying cannot help
         return _fail(sessions, job_id, f"{type(error).__name__}: {error}")
+    except SoftTimeLimitExceeded:  # it would take as long again: fail now, saying why
+        return _fail(
+            sessions, job_id,
+            "soft time limit exceeded (MENTALSIM_TASK_SOFT_LIMIT): planning this variant "
+            "takes longer than the limit; fewer repetitions or a higher limit",
+        )  # fmt: skip
     except Exception as error:  # anything else may be transient: queue it again, count it
         with sessions.begin() as session:
             session.execute(
@@ -355,8 +362,63 @@ def execute_job(
         return "retry"
     finally:
         beat.stop()
-    _store(sessions, job_id, variant.id, samples, features, time.perf_counter() - start)
-    return "done"
+    seconds = time.perf_counter() - start
+    for wait in (*STORE_RETRIES, None):
+        try:
+            _store(sessions, job_id, variant.id, samples, features, seconds)
+            return "done"
+        except SQLAlchemyError as error:  # the database, not the job: retry, then requeue
+            if wait is None:
+                return requeue(sessions, [job_id], f"store failed ({type(error).__name__})")
+            log.warning("job %s: store failed (%s), again in %g s", job_id, error, wait)
+            time.sleep(wait)
+    raise AssertionError("unreachable")
+
+
+#: Seconds between the tries of storing a planned job before it is requeued uncharged.
+STORE_RETRIES = (1.0, 4.0, 16.0)
+
+
+def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *,
+            uncharged: bool = True) -> str:  # fmt: skip
+    """Put running jobs back in the queue without a message (:func:`dispatch` sends them), for
+    a fault that is not theirs (a store that failed, a worker shut down by its operator): the
+    attempt is not counted. Returns ``"retry"``."""
+    if job_ids:
+        with sessions.begin() as session:
+            session.execute(
+                update(Job)
+                .where(Job.id.in_(job_ids), Job.status == "running")
+                .values(
+                    status="queued",
+                    worker=None,
+                    sent_at=None,
+                    error=f"requeued: {reason}",
+                    attempts=Job.attempts - 1 if uncharged else Job.attempts,
+                )  # fmt: skip
+            )
+    return "retry"
+
+
+def requeue_failed(session: Session, campaign: Campaign | None = None) -> int:
+    """Queue failed jobs again with fresh attempts (``mentalsim jobs requeue --failed``), of
+    one campaign or all; returns how many. Their earlier reason stays in ``error``."""
+    where = [Job.status == "failed"]
+    if campaign is not None:
+        where.append(Job.campaign_id == campaign.id)
+    result = session.execute(
+        update(Job)
+        .where(*where)
+        .values(
+            status="queued",
+            attempts=0,
+            worker=None,
+            sent_at=None,
+            finished_at=None,
+            error=literal("requeued by the operator; was: ", Text) + func.coalesce(Job.error, ""),
+        )  # fmt: skip
+    )
+    return result.rowcount
 
 
 def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:

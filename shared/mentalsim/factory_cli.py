@@ -202,6 +202,27 @@ def _cmd_status(args) -> int:
     return 0
 
 
+def _cmd_jobs_requeue(args) -> int:
+    from mentalsim.campaigns import find_campaign
+    from mentalsim.factory import requeue_failed
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import make_engine, make_sessions, migrate
+
+    if not args.failed:
+        raise MentalsimError("say which jobs: --failed (the only kind that is requeued by hand)")
+    settings = load_settings()
+    migrate(settings.database_url)
+    engine = make_engine(settings.database_url)
+    with make_sessions(engine).begin() as session:
+        campaign = find_campaign(session, args.campaign) if args.campaign else None
+        count = requeue_failed(session, campaign)
+    engine.dispose()
+    where = f" of campaign {args.campaign}" if args.campaign else ""
+    print(f"requeued {count} failed job(s){where}: a worker sends and runs them "
+          "(mentalsim up, or mentalsim worker)")  # fmt: skip
+    return 0
+
+
 def _check_worker(workers: list[dict], stale_after: float) -> int:
     """The healthcheck of a worker container: a worker of this host reports in time."""
     host = socket.gethostname()
@@ -250,6 +271,13 @@ def add_commands(commands, *, positive, scale) -> None:
     enqueue.add_argument("--types", help="comma-separated object types of generated scenes")
     enqueue.add_argument("--scene", nargs="+", help="queue these scene files instead")
     enqueue.set_defaults(func=_cmd_enqueue)
+
+    jobs = commands.add_parser("jobs", help="the jobs table: requeue failed jobs")
+    jobs_actions = jobs.add_subparsers(dest="action", required=True, metavar="ACTION")
+    again = jobs_actions.add_parser("requeue", help="queue failed jobs again, attempts reset")
+    again.add_argument("--failed", action="store_true", help="the failed jobs")
+    again.add_argument("--campaign", help="only this campaign's")
+    again.set_defaults(func=_cmd_jobs_requeue)
 
     status = commands.add_parser("status", help="jobs by state, throughput, workers")
     status.add_argument("--json", action="store_true")

@@ -17,11 +17,13 @@ from functools import partial
 
 import redis
 from celery import bootsteps
+from celery.worker import state as worker_state
+from sqlalchemy import select
 
-from mentalsim.factory import dispatch, reap_stale_jobs
+from mentalsim.factory import dispatch, reap_stale_jobs, requeue
 from mentalsim.load_gate import CpuMeter, LoadGate
 from mentalsim.queue import QUEUE, send_jobs
-from mentalsim.storage import Worker, make_engine, make_sessions, utcnow
+from mentalsim.storage import Job, Worker, make_engine, make_sessions, utcnow
 
 log = logging.getLogger("mentalsim.worker")
 _REAPER_LOCK = "mentalsim:reaper"
@@ -53,6 +55,19 @@ class FactoryStep(bootsteps.StartStopStep):
         if self.thread is not None:
             self.thread.join(timeout=5)
         self._record("stopped", None, None)
+        if worker_state.should_stop is not None or worker_state.should_terminate is not None:
+            self._release()  # shutting down, not a consumer restart after a broker outage
+
+    def _release(self) -> None:
+        """The worker is shutting down (Ctrl-C of ``mentalsim up``, SIGTERM): its running jobs
+        go back to the queue at once, their attempts not counted, instead of waiting to be
+        reaped as lost. A job that still finishes here stores as usual (done stays done)."""
+        with self.sessions() as session:
+            mine = list(session.scalars(select(Job.id).where(
+                Job.status == "running", Job.worker.like(f"{self.name}:%"))))  # fmt: skip
+        requeue(self.sessions, mine, "its worker was shut down")
+        for job_id in mine:
+            log.warning("job %s: requeued, its worker shut down (attempt not counted)", job_id)
 
     def _loop(self) -> None:
         while not self.stopping.wait(self.settings.heartbeat):
