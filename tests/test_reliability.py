@@ -280,3 +280,37 @@ def test_a_store_that_fails_is_retried_and_then_requeued_uncharged(sessions, one
         job = session.get(Job, one_job)
         assert (job.status, job.attempts) == ("queued", 0)
         assert job.error == "requeued: store failed (OperationalError)"
+
+
+def test_a_reaped_workers_late_writes_leave_the_new_attempts_claim_alone(sessions, one_job):
+    """R6: a worker presumed lost (reaped) that is still alive used to write over the job that
+    a second worker had taken: requeue it under it, or flip its state."""
+    release_a, release_b = threading.Event(), threading.Event()
+
+    def zombie(*args):  # worker A: stalls past the reaper, then fails transiently
+        release_a.wait(30)
+        raise RuntimeError("connection reset")
+
+    def successor(*args):
+        release_b.wait(30)
+        return plan_variant(*args)
+
+    def run(worker, work):
+        return execute_job(sessions, one_job, worker=worker, max_attempts=3, heartbeat=60,
+                           stale_after=120, work=work)  # fmt: skip
+
+    def state():
+        with sessions() as session:
+            job = session.get(Job, one_job)
+            return job.status, job.worker, job.attempts
+
+    with ThreadPoolExecutor(2) as pool:
+        a = pool.submit(run, "A", zombie)
+        wait_for(lambda: state() == ("running", "A", 1), 10, "A to start")
+        assert reap_stale_jobs(sessions, stale_after=0) == [one_job]  # A looks lost
+        b = pool.submit(run, "B", successor)
+        wait_for(lambda: state() == ("running", "B", 2), 10, "B to take the job over")
+        release_a.set()
+        assert a.result() == "superseded" and state() == ("running", "B", 2)
+        release_b.set()
+        assert b.result() == "done" and state() == ("done", "B", 2)

@@ -264,9 +264,9 @@ def _features(scene: SceneModel, encoding: str) -> dict[str, Any] | None:
 class _Heartbeat(threading.Thread):
     """Touches a running job's heartbeat until stopped, so the reaper leaves it alone."""
 
-    def __init__(self, sessions: sessionmaker, job_id: int, every: float):
-        super().__init__(daemon=True, name=f"heartbeat-{job_id}")
-        self.sessions, self.job_id, self.every = sessions, job_id, every
+    def __init__(self, sessions: sessionmaker, claim: _Claim, every: float):
+        super().__init__(daemon=True, name=f"heartbeat-{claim.job_id}")
+        self.sessions, self.claim, self.job_id, self.every = sessions, claim, claim.job_id, every
         self.stopped = threading.Event()
 
     def run(self) -> None:
@@ -274,9 +274,7 @@ class _Heartbeat(threading.Thread):
             try:
                 with self.sessions.begin() as session:
                     session.execute(
-                        update(Job)
-                        .where(Job.id == self.job_id, Job.status == "running")
-                        .values(heartbeat_at=utcnow())
+                        update(Job).where(*self.claim.fence).values(heartbeat_at=utcnow())
                     )
             except SQLAlchemyError as error:  # a locked or lost database: beat again next time
                 log.warning("job %s: heartbeat not stored (%s); retrying", self.job_id, error)
@@ -286,14 +284,30 @@ class _Heartbeat(threading.Thread):
         self.join()
 
 
-def _fail(sessions: sessionmaker, job_id: int, reason: str) -> str:
+@dataclass(frozen=True)
+class _Claim:
+    """One attempt of one job by one worker. Every write of the attempt is fenced by it: once
+    the job was reaped and taken by another attempt, a late write of this one (a worker that
+    was presumed lost) changes nothing."""
+
+    job_id: int
+    attempt: int
+    worker: str
+
+    @property
+    def fence(self) -> tuple:
+        return (Job.id == self.job_id, Job.status == "running", Job.attempts == self.attempt,
+                Job.worker == self.worker)  # fmt: skip
+
+
+def _fail(sessions: sessionmaker, claim: _Claim, reason: str) -> str:
     with sessions.begin() as session:
-        session.execute(
+        changed = session.execute(
             update(Job)
-            .where(Job.id == job_id)
+            .where(*claim.fence)
             .values(status="failed", error=reason[:2000], finished_at=utcnow())
-        )
-    return "failed"
+        ).rowcount
+    return "failed" if changed else "superseded"
 
 
 def execute_job(
@@ -307,7 +321,8 @@ def execute_job(
     work: Callable[[dict, dict, tuple[int, ...]], WorkResult] = plan_variant,
 ) -> str:
     """Run one job; returns ``done``, ``failed``, ``retry`` (queued again), ``busy`` (another
-    worker holds it) or ``missing``.
+    worker holds it), ``superseded`` (this attempt was reaped and another took the job over:
+    nothing of it is written) or ``missing``.
 
     Safe to call twice for the same job: a finished job is left alone.
     """
@@ -334,42 +349,43 @@ def execute_job(
         campaign = session.get(Campaign, job.campaign_id)
         scene_json, params = variant.scene_json, dict(campaign.params)
         entropy = (int(params.get("seed", 0)), scene.index, variant.variant)
-    beat = _Heartbeat(sessions, job_id, heartbeat)
+        claim = _Claim(job_id, job.attempts, worker)
+    beat = _Heartbeat(sessions, claim, heartbeat)
     beat.start()
     start = time.perf_counter()
     try:
         samples, features = work(scene_json, params, entropy)
     except MentalsimError as error:  # the scene itself is bad: retrying cannot help
-        return _fail(sessions, job_id, f"{type(error).__name__}: {error}")
+        return _fail(sessions, claim, f"{type(error).__name__}: {error}")
     except SoftTimeLimitExceeded:  # it would take as long again: fail now, saying why
         return _fail(
-            sessions, job_id,
+            sessions, claim,
             "soft time limit exceeded (MENTALSIM_TASK_SOFT_LIMIT): planning this variant "
             "takes longer than the limit; fewer repetitions or a higher limit",
         )  # fmt: skip
     except Exception as error:  # anything else may be transient: queue it again, count it
         with sessions.begin() as session:
-            session.execute(
+            changed = session.execute(
                 update(Job)
-                .where(Job.id == job_id)
+                .where(*claim.fence)
                 .values(
                     status="queued",
                     worker=None,
                     sent_at=None,
                     error=f"{type(error).__name__}: {error}",
                 )  # fmt: skip
-            )
-        return "retry"
+            ).rowcount
+        return "retry" if changed else "superseded"
     finally:
         beat.stop()
     seconds = time.perf_counter() - start
     for wait in (*STORE_RETRIES, None):
         try:
-            _store(sessions, job_id, variant.id, samples, features, seconds)
-            return "done"
+            return _store(sessions, claim, variant.id, samples, features, seconds)
         except SQLAlchemyError as error:  # the database, not the job: retry, then requeue
             if wait is None:
-                return requeue(sessions, [job_id], f"store failed ({type(error).__name__})")
+                reason = f"store failed ({type(error).__name__})"
+                return requeue(sessions, [job_id], reason, fence=claim.fence)
             log.warning("job %s: store failed (%s), again in %g s", job_id, error, wait)
             time.sleep(wait)
     raise AssertionError("unreachable")
@@ -379,22 +395,21 @@ def execute_job(
 STORE_RETRIES = (1.0, 4.0, 16.0)
 
 
-def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *,
-            uncharged: bool = True) -> str:  # fmt: skip
+def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *, fence=()) -> str:
     """Put running jobs back in the queue without a message (:func:`dispatch` sends them), for
     a fault that is not theirs (a store that failed, a worker shut down by its operator): the
-    attempt is not counted. Returns ``"retry"``."""
+    attempt is not counted. ``fence``: more conditions on the rows. Returns ``"retry"``."""
     if job_ids:
         with sessions.begin() as session:
             session.execute(
                 update(Job)
-                .where(Job.id.in_(job_ids), Job.status == "running")
+                .where(Job.id.in_(job_ids), Job.status == "running", *fence)
                 .values(
                     status="queued",
                     worker=None,
                     sent_at=None,
                     error=f"requeued: {reason}",
-                    attempts=Job.attempts - 1 if uncharged else Job.attempts,
+                    attempts=Job.attempts - 1,
                 )  # fmt: skip
             )
     return "retry"
@@ -421,8 +436,9 @@ def requeue_failed(session: Session, campaign: Campaign | None = None) -> int:
     return result.rowcount
 
 
-def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
+def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> str:
     """Samples, features and the job's completion in one transaction; duplicates are skipped.
+    Returns ``"done"``, or ``"superseded"`` (nothing stored) when another attempt holds the job.
 
     Samples of a batch the gate has judged already (a job that finished late) follow its
     verdict: under the discard policy a rejected batch's samples are stored rejected, as its
@@ -430,6 +446,13 @@ def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
     from mentalsim.training import Policy
 
     with sessions.begin() as session:
+        finished = session.execute(
+            update(Job)
+            .where(*claim.fence)
+            .values(status="done", finished_at=utcnow(), seconds=seconds, error=None)
+        ).rowcount
+        if not finished:
+            return "superseded"  # the other attempt stores the same samples (same entropy)
         known = set(
             session.scalars(select(Sample.repetition).where(Sample.variant_id == variant_id))
         )
@@ -443,14 +466,12 @@ def _store(sessions, job_id, variant_id, samples, features, seconds) -> None:
         rejected = verdict is False and Policy.of(campaign.params).rejected_samples == "discard"
         for row in samples:
             if row["repetition"] not in known:
-                session.add(Sample(variant_id=variant_id, job_id=job_id, **row, rejected=rejected))
+                session.add(
+                    Sample(variant_id=variant_id, job_id=claim.job_id, **row, rejected=rejected)
+                )
         if features is not None and session.get(Features, variant_id) is None:
             session.add(Features(variant_id=variant_id, **features))
-        session.execute(
-            update(Job)
-            .where(Job.id == job_id)
-            .values(status="done", finished_at=utcnow(), seconds=seconds, error=None)
-        )
+    return "done"
 
 
 #: Job ids per send and per ``sent_at`` update: far below PostgreSQL's 65,535 bound
@@ -540,22 +561,15 @@ def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:
     """Requeue running jobs whose heartbeat is older than ``stale_after`` seconds; the next
     :func:`dispatch` sends them again."""
     limit = utcnow() - timedelta(seconds=stale_after)
-    with sessions.begin() as session:
-        stale = list(
-            session.scalars(select(Job.id).where(Job.status == "running", Job.heartbeat_at < limit))
-        )
-        if stale:
-            session.execute(
-                update(Job)
-                .where(Job.id.in_(stale))
-                .values(
-                    status="queued",
-                    worker=None,
-                    sent_at=None,
-                    error="requeued: heartbeat went stale",
-                )  # fmt: skip
-            )
-    return stale
+    with sessions.begin() as session:  # one statement: a job claimed meanwhile is not stale
+        return list(session.scalars(
+            update(Job)
+            .where(Job.status == "running", Job.heartbeat_at < limit)
+            .values(status="queued", worker=None, sent_at=None,
+                    error="requeued: heartbeat went stale")
+            .returning(Job.id)
+            .execution_options(synchronize_session=False)
+        ))  # fmt: skip
 
 
 def status_summary(session: Session, *, window: float = 600.0) -> dict[str, Any]:
