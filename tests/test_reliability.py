@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -314,3 +316,20 @@ def test_a_reaped_workers_late_writes_leave_the_new_attempts_claim_alone(session
         assert a.result() == "superseded" and state() == ("running", "B", 2)
         release_b.set()
         assert b.result() == "done" and state() == ("done", "B", 2)
+
+
+def test_no_password_of_a_database_or_broker_url_is_printed(tmp_path):
+    """S5: the factory printed its URLs as given, passwords and all."""
+    from mentalsim.settings import redacted
+
+    assert redacted("redis://:hunter2-pw@redis:6379/0") == "redis://:***@redis:6379/0"
+    assert redacted("postgresql://me:hunter2-pw@db/mentalsim") == "postgresql://me:***@db/mentalsim"
+    assert redacted("sqlite:///var/mentalsim.db") == "sqlite:///var/mentalsim.db"
+    with fresh_database("postgresql", tmp_path) as url:
+        with_password = url.replace("postgres@", "postgres:hunter2-pw@", 1)  # trust auth
+        done = subprocess.run(
+            [sys.executable, "-m", "mentalsim.cli", "migrate"], capture_output=True, text=True,
+            env=os.environ | {"DATABASE_URL": with_password}, timeout=120,
+        )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "postgres:***@" in done.stdout and "hunter2-pw" not in done.stdout + done.stderr

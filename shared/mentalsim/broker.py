@@ -16,6 +16,7 @@ from urllib.parse import urlparse
 import redis
 
 from mentalsim.errors import MentalsimError
+from mentalsim.settings import redacted
 
 _START_TIMEOUT = 10.0  # seconds
 
@@ -45,7 +46,7 @@ class RedisServer:
     def __init__(self, url: str, data_dir: Path):
         parsed = urlparse(url)
         if parsed.hostname not in ("127.0.0.1", "localhost"):
-            raise BrokerError(f"the embedded Redis only serves localhost, not {url}")
+            raise BrokerError(f"the embedded Redis only serves localhost, not {redacted(url)}")
         self.url = url
         self.port = parsed.port or 6379
         self.data_dir = Path(data_dir)

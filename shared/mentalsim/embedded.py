@@ -17,7 +17,7 @@ import time
 from urllib.parse import urlparse
 
 from mentalsim.broker import RedisServer
-from mentalsim.settings import Settings
+from mentalsim.settings import Settings, redacted
 from mentalsim.storage import make_engine, make_sessions, migrate
 
 _STOP_GRACE = 15.0  # seconds a worker gets to finish its shutdown before it is killed
@@ -168,8 +168,8 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     from mentalsim.campaigns import pending_work
     from mentalsim.factory import status_summary
 
-    print(f"mentalsim factory: database {settings.database_url}")
-    print(f"                   broker   {settings.redis_url}")
+    print(f"mentalsim factory: database {redacted(settings.database_url)}")
+    print(f"                   broker   {redacted(settings.redis_url)}")
     print(f"                   logs     {settings.var_dir / 'logs'}")
     host = os.environ.get("MENTALSIM_API_HOST", "127.0.0.1")
     port = os.environ.get("MENTALSIM_API_PORT", "8000")

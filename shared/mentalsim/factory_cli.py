@@ -80,12 +80,12 @@ def _cmd_worker(args) -> int:
 
 
 def _cmd_migrate(args) -> int:
-    from mentalsim.settings import load_settings
+    from mentalsim.settings import load_settings, redacted
     from mentalsim.storage import migrate
 
     settings = load_settings()
     migrate(settings.database_url)
-    print(f"database {settings.database_url} is at the newest schema")
+    print(f"database {redacted(settings.database_url)} is at the newest schema")
     return 0
 
 

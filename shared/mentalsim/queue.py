@@ -12,7 +12,7 @@ from kombu.exceptions import OperationalError
 from redis.exceptions import RedisError
 
 from mentalsim.errors import MentalsimError
-from mentalsim.settings import Settings
+from mentalsim.settings import Settings, redacted
 
 
 class BrokerUnavailable(MentalsimError):
@@ -24,7 +24,8 @@ PLAN_TASK = "mentalsim.plan_job"
 
 
 def celery_config(settings: Settings) -> dict:
-    """Late acknowledgement, prefetch 1, requeue on worker loss, visibility > hard limit."""
+    """Late acknowledgement, prefetch 1, requeue on worker loss, visibility > hard limit, no
+    remote control. ``REDIS_URL`` may carry a password (``redis://:PASSWORD@host:6379/0``)."""
     return {
         "broker_url": settings.redis_url,
         "broker_connection_retry_on_startup": True,
@@ -42,6 +43,9 @@ def celery_config(settings: Settings) -> dict:
         "worker_send_task_events": True,
         "worker_hijack_root_logger": False,
         "worker_max_tasks_per_child": 50,
+        # no remote control: on a shared Redis, anyone who can write to it could otherwise
+        # shut workers down or change their queues; the load gate acts on its own consumer
+        "worker_enable_remote_control": False,
     }
 
 
@@ -68,20 +72,10 @@ def send_jobs(app: Celery, job_ids) -> list[int]:
             )  # fmt: skip
         except (OperationalError, RedisError) as error:
             failure = BrokerUnavailable(
-                f"broker {_safe(app.conf.broker_url)} did not take the message: "
+                f"broker {redacted(app.conf.broker_url)} did not take the message: "
                 f"{type(error).__name__}: {error}"
             )
             failure.sent = sent
             raise failure from error
         sent.append(int(job_id))
     return sent
-
-
-def _safe(url: str) -> str:
-    """``url`` without its password: it goes into logs and answers."""
-    from sqlalchemy.engine import make_url
-
-    try:
-        return make_url(url).render_as_string(hide_password=True)
-    except Exception:  # not a URL sqlalchemy parses: say nothing of it
-        return "(the broker)"

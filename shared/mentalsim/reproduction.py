@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from mentalsim.errors import MentalsimError
 from mentalsim.repetitions import default_processes
+from mentalsim.settings import redacted
 
 SCENARIOS = ("logistics", "supermarket")
 STRATEGIES = ("learned", "planner", "random", "highest_first", "nearest_first")
@@ -702,7 +703,7 @@ def run(
             f"{_clock(estimate)}"
         )
         say(f"  the full run (80 x 5 x 100, both scenarios): estimated {_clock(estimate_full)}")
-        say(f"  database {url}" + ("" if local else " (a running factory does the work)"))
+        say(f"  database {redacted(url)}" + ("" if local else " (a running factory does the work)"))
 
         migrate(url, shipped_champions=False)
         engine = make_engine(url)

@@ -55,6 +55,22 @@ def parse_window(text: str | None) -> tuple[time, time] | None:
     return start, end
 
 
+def redacted(url: str) -> str:
+    """``url`` with its password replaced by ``***``: the form of a URL for logs and output."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    try:
+        parts = urlsplit(url)
+        if parts.password is None:
+            return url
+        user = parts.username or ""
+        host = parts.hostname or ""
+        port = f":{parts.port}" if parts.port else ""
+        return urlunsplit(parts._replace(netloc=f"{user}:***@{host}{port}"))
+    except ValueError:
+        return "(an unparsable URL)"
+
+
 def _database_url(url: str) -> str:
     if url.startswith("postgresql://") or url.startswith("postgres://"):
         return "postgresql+psycopg://" + url.split("://", 1)[1]
