@@ -14,12 +14,12 @@ import re
 import shlex
 import subprocess
 import sys
+import uuid
 from pathlib import Path
 
 import httpx
 import psycopg
 import pytest
-import redis
 import yaml
 
 from factory_support import (
@@ -38,8 +38,9 @@ def _compose() -> dict:
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
-def _resolve(value: str, redis_address: str) -> str:
-    """Compose's ${VAR:-default} substitution, then the service hosts mapped to real servers."""
+def _resolve(value: str, redis_address: str, database: str) -> str:
+    """Compose's ${VAR:-default} substitution, then the service hosts mapped to this test's own
+    servers: its Redis and its PostgreSQL database (never the machine's)."""
     value = re.sub(
         r"\$\{(\w+):-([^}]*)\}", lambda m: os.environ.get(m.group(1), m.group(2)), str(value)
     )
@@ -48,25 +49,23 @@ def _resolve(value: str, redis_address: str) -> str:
     )
     value = value.replace("//redis:6379", f"//{redis_address}")
     if value.startswith("postgresql://mentalsim:mentalsim@postgres:5432/mentalsim"):
-        return postgres_url("mentalsim", "mentalsim", "mentalsim")
+        return postgres_url(database, "mentalsim", "mentalsim")
     return value
 
 
 @pytest.fixture
 def redis_address(tmp_path):
-    """host:port of the Redis standing in for the compose file's ``redis`` service."""
-    try:
-        redis.Redis(host="127.0.0.1", port=6379, socket_timeout=1).ping()
-        yield "127.0.0.1:6379"
-    except redis.RedisError:
-        with redis_server(tmp_path / "redis") as server:
-            yield f"127.0.0.1:{server.port}"
+    """host:port of this test's own Redis, standing in for the compose file's ``redis``."""
+    with redis_server(tmp_path / "redis") as server:
+        yield f"127.0.0.1:{server.port}"
 
 
-def _service(name: str, tmp_path: Path, redis_address: str) -> tuple[list[str], dict[str, str]]:
+def _service(
+    name: str, tmp_path: Path, redis_address: str, database: str
+) -> tuple[list[str], dict[str, str]]:
     service = _compose()["services"][name]
     env = dict(os.environ, MENTALSIM_VAR=str(tmp_path / "var"), MENTALSIM_HEARTBEAT="0.5")
-    env.update({k: _resolve(v, redis_address) for k, v in service["environment"].items()})
+    env.update({k: _resolve(v, redis_address, database) for k, v in service["environment"].items()})
     env["MENTALSIM_LOAD_THRESHOLD"] = "100"  # the test machine is busy with the test itself
     command = shlex.split(service["command"])
     assert command[0] == "mentalsim"
@@ -95,24 +94,24 @@ def test_compose_file_defines_the_factory_services_with_health_checks_and_grace(
 
 @pytest.fixture
 def compose_database():
-    """The compose file's PostgreSQL role and database, created fresh on the real server."""
+    """A new PostgreSQL database owned by the compose file's role (created if missing), in
+    place of the compose file's ``mentalsim`` database; dropped afterwards."""
+    name = f"mentalsim_compose_{uuid.uuid4().hex[:10]}"
     with psycopg.connect(postgres_admin(), autocommit=True) as admin:
-        admin.execute("DROP DATABASE IF EXISTS mentalsim WITH (FORCE)")
         if not admin.execute("SELECT 1 FROM pg_roles WHERE rolname = 'mentalsim'").fetchone():
             admin.execute("CREATE ROLE mentalsim LOGIN PASSWORD 'mentalsim'")
-        admin.execute("CREATE DATABASE mentalsim OWNER mentalsim")
-    yield
+        admin.execute(f'CREATE DATABASE "{name}" OWNER mentalsim')
+    yield name
     with psycopg.connect(postgres_admin(), autocommit=True) as admin:
-        admin.execute("DROP DATABASE IF EXISTS mentalsim WITH (FORCE)")
+        admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
     tmp_path, compose_database, redis_address
 ):
-    migrate, env = _service("migrate", tmp_path, redis_address)
-    redis.Redis.from_url(env["REDIS_URL"]).flushdb()  # nothing left from an earlier run
+    migrate, env = _service("migrate", tmp_path, redis_address, compose_database)
     subprocess.run(migrate, env=env, check=True, capture_output=True, timeout=120)
-    worker_command, worker_env = _service("worker", tmp_path, redis_address)
+    worker_command, worker_env = _service("worker", tmp_path, redis_address, compose_database)
     log = open(tmp_path / "worker.log", "wb")  # noqa: SIM115
     worker = subprocess.Popen(worker_command, env=worker_env, stdout=log, stderr=log)
     try:
@@ -129,7 +128,7 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
             env=env, check=True, capture_output=True, text=True, timeout=60,
         )  # fmt: skip
         assert '"done": 1' in status.stdout
-        api_command, api_env = _service("api", tmp_path, redis_address)
+        api_command, api_env = _service("api", tmp_path, redis_address, compose_database)
         api_env["MENTALSIM_API_PORT"] = str(port := free_port())  # the host side of 8000:8000
         api = subprocess.Popen(api_command, env=api_env, stdout=log, stderr=log)
         try:
@@ -142,7 +141,9 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
         finally:
             api.terminate()
             api.wait(timeout=30)
-        dashboard_command, dashboard_env = _service("dashboard", tmp_path, redis_address)
+        dashboard_command, dashboard_env = _service(
+            "dashboard", tmp_path, redis_address, compose_database
+        )
         dashboard_env["MENTALSIM_DASHBOARD_PORT"] = str(port := free_port())  # of 8001:8001
         dashboard = subprocess.Popen(dashboard_command, env=dashboard_env, stdout=log, stderr=log)
         try:

@@ -116,7 +116,9 @@ def test_a_killed_worker_leaves_its_job_to_another_and_nothing_is_stored_twice(
         assert _counts(database) == (len(ids) * 12, len(ids) * 12, len(ids))
 
 
-def test_a_redis_restart_loses_no_job(tmp_path, monkeypatch):
+def test_a_redis_killed_and_restarted_loses_no_job(tmp_path, monkeypatch):
+    """SIGKILL, not a graceful stop: messages of the last second may be gone with it, and the
+    jobs table brings them back (a job queued long after its message was sent is resent)."""
     with fresh_database("sqlite", tmp_path) as database:
         with redis_server(tmp_path / "redis") as broker:
             ids = _enqueue(database, broker.url, monkeypatch, scenes=6, repetitions=4)
@@ -127,7 +129,7 @@ def test_a_redis_restart_loses_no_job(tmp_path, monkeypatch):
                     120,
                     "a first job to finish",
                 )
-                broker.stop()  # the append-only file keeps the queued messages
+                broker.kill()
                 time.sleep(2)
                 broker.start()
                 wait_for(lambda: all_finished(database), 240, "every job after the restart")

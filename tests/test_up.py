@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -89,4 +90,5 @@ def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_pa
         [*CLI, "campaign", "show", "demo", "--json"], env=env, capture_output=True, text=True,
         timeout=120, check=True,
     )  # fmt: skip
-    assert show.stdout.count('"batch"') >= 3  # three evaluations: the learning curve
+    curve = json.loads(show.stdout)
+    assert [e["batch"] for e in curve["evaluations"]] == [0, 1, 2]  # one point per batch

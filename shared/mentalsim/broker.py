@@ -96,6 +96,14 @@ class RedisServer:
                 self.process.wait()
         self.process = None
 
+    def kill(self) -> None:
+        """SIGKILL, as a crash or the OOM killer: the last second of writes may be lost (the
+        append-only file is synced every second)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        self.process = None
+
     def __enter__(self) -> RedisServer:
         return self.start()
 
