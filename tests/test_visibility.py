@@ -158,6 +158,18 @@ def test_missing_types_are_calibrated_on_demand_and_then_read_from_the_cache(tab
     assert again.types["can"] == first.types["can"]
 
 
+def test_a_calibration_that_cannot_be_cached_is_still_used(table, tmp_path):
+    """R10: in a container whose working directory is not writable the cache write raised
+    PermissionError after the whole calibration, and the job failed."""
+    scenario = load_scenario("table.json", table)
+    blocked = tmp_path / "var"
+    blocked.write_text("a file where the cache directory would be")  # unwritable, even as root
+    calibration = load_calibration(
+        scenario, [BUILTIN_TYPES["can"]], cache_dir=blocked / "visibility", placements=12
+    )
+    assert calibration.types["can"].placements == 12
+
+
 def test_a_file_that_is_no_calibration_is_refused_in_one_line(table, capsys):
     (table / "bad.json").write_text('{"format": "something else"}')
     assert (

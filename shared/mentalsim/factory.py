@@ -214,6 +214,9 @@ def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> Wo
     from mentalsim.repetitions import plan_repetitions
 
     scene = parse_scene(scene_json)
+    # the features first: a scene they fail on (a type without a calibration) fails before
+    # the planning rather than after it; campaigns made before encodings existed have the paper's
+    features = _features(scene, params.get("feature_encoding", "paper"))
     result = plan_repetitions(
         scene,
         int(params.get("repetitions", 1)),
@@ -240,8 +243,7 @@ def plan_variant(scene_json: dict, params: dict, entropy: tuple[int, ...]) -> Wo
                 "seconds": p.seconds,
             }
         )
-    # campaigns made before feature encodings existed have the paper's
-    return samples, _features(scene, params.get("feature_encoding", "paper"))
+    return samples, features
 
 
 def _features(scene: SceneModel, encoding: str) -> dict[str, Any] | None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import re
@@ -50,6 +51,8 @@ from mentalsim.errors import CalibrationError, SceneError
 from mentalsim.scenarios import BUILTIN_SCENARIOS, Camera, Scenario, load_scenario
 from mentalsim.scene import Scene, SceneObject, check_in_workspace
 from mentalsim.simulation import Physics
+
+log = logging.getLogger("mentalsim.visibility")
 
 DEFAULT_PLACEMENTS = 2000  # random placements per object type (paper: 10,000)
 MIN_PLACEMENTS = 10  # fewer cannot be fitted meaningfully
@@ -584,9 +587,11 @@ def load_calibration(
     if missing:
         new = calibrate(scenario, missing, placements=placements, progress=progress)
         calibration = calibration.merged(new)
-        (cached.merged(new) if cached is not None and cached.scenario_key == key else new).save(
-            path
-        )
+        keep = cached.merged(new) if cached is not None and cached.scenario_key == key else new
+        try:
+            keep.save(path)
+        except OSError as error:  # a read-only cache (a container's /app): calibrate again later
+            log.warning("visibility calibration not cached at %s: %s", path, error)
     return calibration
 
 
