@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 from datetime import timedelta
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -358,3 +359,27 @@ def test_a_running_factory_plans_and_trains_the_campaigns(tmp_path):
         assert all(not w.startswith("reproduce-") for _, _, w in states.values())  # its workers
         evaluations = results["fig14"]["logistics"]["evaluations"]
         assert len(evaluations) == 1 and evaluations[0]["promoted"]  # by the factory's trainer
+
+
+def test_a_damage_run_whose_noisy_world_does_not_settle_is_drawn_again(monkeypatch):
+    """An object falling out while the noisy scene settles, before any removal, used to end
+    the whole run after hours of planning; that draw is replaced by the next one."""
+    from mentalsim import damage
+    from mentalsim.errors import SceneError
+    from mentalsim.reproduction import _damage_task
+
+    real, draws = damage.execute, []
+
+    def execute(scene, order, *, rng):
+        draws.append(rng.integers(2**32))
+        if len(draws) == 1:
+            raise SceneError("object 'can' is not stable: it leaves the workspace")
+        return real(scene, order, rng=rng)
+
+    monkeypatch.setattr(damage, "execute", execute)
+    scene = json.loads(
+        (Path(__file__).parents[1] / "examples" / "logistics_scene.json").read_text()
+    )
+    order = ["box_top", "box_bottom", "barrel", "bottle"]
+    result = _damage_task((0, 0, scene, "planner", order, 2, 0))
+    assert len(result["costs"]) == 2 and len(draws) == 3 and len(set(draws)) == 3

@@ -25,6 +25,11 @@ def _cmd_up(args) -> int:
     )
 
 
+#: The demo's scenes: a seed the shipped champions did not train on (the shipped data sets are
+#: seeds 0 and 1), so the gate compares the demo's models with them on scenes new to both.
+DEMO_SEED = 5
+
+
 def _enqueue_demo() -> None:
     """A small trained logistics campaign (Algorithm 4), created only in an empty database:
     9 scenes in batches of 3, so the learning curve gets three points within minutes."""
@@ -44,7 +49,7 @@ def _enqueue_demo() -> None:
     if empty:
         spec = CampaignSpec(
             name="demo", scenario="logistics", object_set=[], variants=2, repetitions=10,
-            initial=3, batch=3, max_scenes=9,
+            initial=3, batch=3, max_scenes=9, seed=DEMO_SEED,
         )  # fmt: skip
         create_campaign(sessions, spec, send=partial(send_jobs, producer(settings)))
         print("campaign demo: 9 logistics scenes in batches of 3; `mentalsim campaign show demo`")

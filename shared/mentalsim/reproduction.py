@@ -496,22 +496,38 @@ def fig13_rows(
     return out
 
 
+_DRAW_TRIES, _REDRAW = 3, 7  # noise draws tried per damage run; the stream marking a redraw
+
+
 def _damage_task(task) -> dict[str, Any]:
     """One test scene and strategy: ``executions`` runs with fresh noise (common random numbers:
-    the k-th run of every strategy on a scene draws the same noise)."""
+    the k-th run of every strategy on a scene draws the same noise; a draw whose noisy world
+    does not settle, an object falling out before the first removal, is replaced by the next,
+    for every strategy alike)."""
     from mentalsim.damage import BASELINES, execute
+    from mentalsim.errors import SceneError
     from mentalsim.scene import parse_scene
 
     scenario_number, index, scene_json, strategy, sequence, executions, seed = task
     scene = parse_scene(scene_json)
     costs, lost, failures, orders = [], [], [], []
     for k in range(executions):
-        stream = [seed, _DAMAGE_STREAM, scenario_number, index, k]
-        order = sequence
-        if order is None:
-            choice = np.random.default_rng(np.random.SeedSequence([*stream, 1]))
-            order = BASELINES[strategy](scene, choice)
-        run = execute(scene, list(order), rng=np.random.default_rng(np.random.SeedSequence(stream)))
+        for attempt in range(_DRAW_TRIES):  # a draw whose world does not settle: the next one
+            stream = [seed, _DAMAGE_STREAM, scenario_number, index, k]
+            stream += [_REDRAW, attempt] if attempt else []
+            order = sequence
+            if order is None:
+                choice = np.random.default_rng(np.random.SeedSequence([*stream, 1]))
+                order = BASELINES[strategy](scene, choice)
+            try:  # the same draws fail for every strategy: settling comes before any removal
+                run = execute(
+                    scene, list(order), rng=np.random.default_rng(np.random.SeedSequence(stream))
+                )
+                break
+            except SceneError:
+                continue
+        else:
+            continue  # no draw settled: the scene has one run fewer, for every strategy
         costs.append(float(run.cost))
         lost.append(len(run.lost))
         failures.append(len(run.failures))
