@@ -109,3 +109,23 @@ def test_migrate_installs_the_shipped_champions_only_into_a_database_it_creates(
         keys = sorted(session.scalars(select(Model.object_set)))
     engine.dispose()
     assert keys == sorted(entry["object_set"] for entry in shipped.entries())
+
+
+@pytest.mark.parametrize("entry", shipped.entries(), ids=lambda e: e["object_set"])
+def test_each_shipped_champion_is_re_derived_byte_for_byte_by_its_recorded_command(
+    entry, tmp_path, capsys, monkeypatch
+):
+    """The index's command is the truth about a shipped model: run from the repository's root
+    with the shipped data sets, it writes the very file that is shipped."""
+    import shlex
+
+    from mentalsim.cli import main
+
+    root = shipped.DIRECTORY.parents[3]
+    monkeypatch.chdir(root)
+    words = shlex.split(entry["command"])
+    assert words[:3] == ["mentalsim", "dataset", "fit"] and words[-1] == "--ship"
+    assert main([*words[1:], str(tmp_path)]) == 0
+    capsys.readouterr()
+    shipped_file = shipped.DIRECTORY / entry["file"]
+    assert (tmp_path / entry["file"]).read_bytes() == shipped_file.read_bytes()
