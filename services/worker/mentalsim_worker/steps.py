@@ -27,6 +27,7 @@ from mentalsim.storage import Job, Worker, make_engine, make_sessions, utcnow
 
 log = logging.getLogger("mentalsim.worker")
 _REAPER_LOCK = "mentalsim:reaper"
+_REDIS_TIMEOUT = 5.0  # seconds of a reaper lock or queue-length call before it gives up
 
 
 class FactoryStep(bootsteps.StartStopStep):
@@ -36,13 +37,18 @@ class FactoryStep(bootsteps.StartStopStep):
         super().__init__(consumer, **kwargs)
         self.thread: threading.Thread | None = None
         self.stopping = threading.Event()
+        self.broker: redis.Redis | None = None
+        self.engine = None
 
     def start(self, consumer) -> None:
         from mentalsim_worker.app import settings
 
         self.consumer, self.queue, self.settings = consumer, QUEUE, settings
         self.name = consumer.hostname
-        self.sessions = make_sessions(make_engine(settings.database_url))
+        if self.engine is not None:  # a consumer restart (the broker came back): one engine
+            self.engine.dispose()
+        self.engine = make_engine(settings.database_url)
+        self.sessions = make_sessions(self.engine)
         self.gate = LoadGate(settings.load_threshold, settings.window)
         self.meter = CpuMeter(os.getpid())
         self.state = "working"
@@ -100,7 +106,12 @@ class FactoryStep(bootsteps.StartStopStep):
 
     def _reap(self) -> None:
         """One worker at a time: requeue stale jobs, then send every job without a message."""
-        broker = redis.Redis.from_url(self.settings.redis_url)
+        if self.broker is None:  # one client, with timeouts: a black-holed Redis cannot hang
+            self.broker = redis.Redis.from_url(  # the heartbeat thread
+                self.settings.redis_url, socket_timeout=_REDIS_TIMEOUT,
+                socket_connect_timeout=_REDIS_TIMEOUT,
+            )  # fmt: skip
+        broker = self.broker
         if not broker.set(_REAPER_LOCK, self.name, nx=True, ex=int(self.settings.heartbeat) + 1):
             return
         for job_id in reap_stale_jobs(self.sessions, stale_after=self.settings.stale_after):
