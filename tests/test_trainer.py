@@ -629,3 +629,16 @@ def test_two_trainers_racing_for_a_new_object_sets_first_champion_promote_one(ki
         assert again is not None and again.champion_median is not None
         assert len(_champions(sessions)) == 1
         engine.dispose()
+
+
+def test_two_trainers_retraining_one_batch_record_it_once_and_leave_no_training_running(sessions):
+    """R12: the trainer that lost the race left its training row 'running' forever, which the
+    learning curve reports as a trainer that died mid-training."""
+    campaign = _two_batches(sessions)
+    with ThreadPoolExecutor(2) as pool:
+        outcomes = list(pool.map(lambda _: retrain(sessions, campaign, 0, pause=1.0), range(2)))
+    assert sum(o is not None for o in outcomes) == 1
+    with sessions() as session:
+        states = sorted(session.scalars(select(Training.status)))
+        evaluations = session.scalars(select(Evaluation.batch)).all()
+    assert states == ["done", "failed"] and evaluations == [0]

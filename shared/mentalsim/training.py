@@ -470,7 +470,11 @@ def retrain(
         session.flush()
         training_id = training.id
     try:
-        return _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause)
+        outcome = _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause)
+        if outcome is None:  # lost a race: the row must not look like a trainer still running
+            _mark_failed(sessions, training_id, "another trainer recorded this batch or "
+                         "changed the champion first; retried")  # fmt: skip
+        return outcome
     except IntegrityError:  # another trainer stored the object set's first champion meanwhile
         _mark_failed(sessions, training_id, "another trainer promoted a champion first; retried")
         return None
