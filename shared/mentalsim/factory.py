@@ -15,6 +15,8 @@ repetitions and stores samples and features in one transaction. The jobs table i
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import threading
 import time
@@ -29,7 +31,7 @@ from sqlalchemy import Text, func, literal, or_, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from mentalsim.errors import MentalsimError
+from mentalsim.errors import ConflictError, MentalsimError, SceneError
 from mentalsim.scene import Scene as SceneModel
 from mentalsim.scene import parse_scene
 from mentalsim.storage import (
@@ -39,6 +41,7 @@ from mentalsim.storage import (
     Job,
     Sample,
     Scene,
+    ScenePost,
     Variant,
     Worker,
     utcnow,
@@ -171,12 +174,6 @@ def post_scenes(
         A trained campaign (its scenes are the trainer's, batch by batch, Algorithm 4), or a
         ``key`` used before with other scenes.
     """
-    import hashlib
-    import json
-
-    from mentalsim.errors import ConflictError, SceneError
-    from mentalsim.storage import ScenePost
-
     if "initial" in (campaign.params or {}):
         raise ConflictError(
             f"campaign {campaign.name!r} is trained batch by batch: the trainer generates its "
