@@ -98,7 +98,9 @@ def test_a_deployment_fit_trains_on_every_scene_and_ships_what_a_registry_serves
     result = json.loads(capsys.readouterr().out)
     loop = max(e["training_scenes"] for e in curve["evaluations"])
     assert result["training_scenes"] == 5 > loop  # the loop's test scenes are trained on too
-    assert result["samples"] == 30 and result["C"] in training.CS
+    assert result["samples"] == 30 and result["C"] is None  # boosted trees: no ridge to choose
+    assert result["policy"]["base"] == training.DEFAULT_DEPLOYMENT_BASE == "boosted_trees"
+    assert 0 < result["cv_tau_w_median"] <= 1
     (entry,) = shipped.entries(directory)
     assert entry["command"].startswith(f"mentalsim dataset fit {path} ")
     assert entry["training_scenes"] == 5 and entry["policy"]["pair_weights"] == DEFAULT_PAIR_WEIGHTS
@@ -111,6 +113,17 @@ def test_a_deployment_fit_trains_on_every_scene_and_ships_what_a_registry_serves
             model = current_champion(session, entry["object_set"])
             assert model.to_dict() == RPCRanker.load(directory / entry["file"]).to_dict()
         engine.dispose()
+
+
+def test_a_logistic_deployment_fit_chooses_its_c_by_cross_validation(planned):
+    result = fit([read_dataset(planned[2])], base="logistic")
+    assert result["C"] in training.CS and result["policy"]["base"] == "logistic"
+
+
+def test_an_unknown_pair_classifier_is_refused_in_one_line(planned, capsys):
+    assert main(["dataset", "fit", str(planned[2]), "--base", "forest"]) == 2
+    err = capsys.readouterr().err
+    assert "base must be logistic or boosted_trees, got 'forest'" in err and "Traceback" not in err
 
 
 def test_a_fit_on_two_data_sets_keeps_their_alike_numbered_scenes_apart(planned):

@@ -287,6 +287,20 @@ def test_duplicating_every_sample_of_a_training_set_leaves_the_fitted_model_unch
     np.testing.assert_allclose(again.intercept_, model.intercept_, rtol=1e-12, atol=1e-12)
 
 
+def test_a_boosted_fit_ignores_duplicated_samples_and_records_its_folds(sessions):
+    data = _planned(sessions)
+    twice = replace(
+        data,
+        scenes=[
+            replace(s, sequences=[np.concatenate([q, q]) for q in s.sequences]) for s in data.scenes
+        ],
+    )
+    model = fit_ranker(data, "regret", base="boosted_trees")
+    assert fit_ranker(twice, "regret", base="boosted_trees").to_dict() == model.to_dict()
+    record = model.cross_validation_
+    assert record["folds"] == FOLDS == len(record["scores"]) and record["scoring"] == "median_tau_w"
+
+
 def test_no_base_scene_falls_on_both_sides_of_a_cross_validation_fold(sessions):
     data = _planned(sessions)
     X, _, _, groups, _ = training_rows(data)

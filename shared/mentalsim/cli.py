@@ -469,7 +469,7 @@ def _build_parser() -> argparse.ArgumentParser:
     strategy.add_argument(
         "--scenario", choices=("logistics", "supermarket"), help="(default: both)"
     )
-    strategy.add_argument("--scenes", type=_positive, default=20, help="scenes per scenario")
+    strategy.add_argument("--scenes", type=_positive, default=40, help="scenes per scenario (40)")
     strategy.add_argument("--draws", type=_positive, default=5, help="noise draws per scene")
     strategy.add_argument("--seed", type=int, help="scene seed (default: the held-out one)")
     strategy.add_argument("--budget", type=_seconds, help="seconds per robust plan (1.5)")

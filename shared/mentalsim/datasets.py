@@ -474,24 +474,33 @@ def fit(
     *,
     pair_weights: str | None = None,
     encoding: str | None = None,
+    base: str | None = None,
     model_out: str | Path | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """The deployment model: one RPC fit (C by cross-validation grouped by base scene,
-    :func:`mentalsim.training.fit_ranker`) on **every** scene of ``datasets`` and every sample
-    they hold, their test scenes included.
+    """The deployment model: one RPC fit (:func:`mentalsim.training.fit_ranker`, scored by
+    cross-validation grouped by base scene) on **every** scene of ``datasets`` and every
+    sample they hold, their test scenes included.
 
     The self-supervised loop (Algorithm 4) holds a third of its scenes out to judge each batch;
     once the loop is over, those scenes are data too. Executed damage falls steadily with the
     scenes trained on (``docs/trainer.md``), so a shipped champion is this fit, not the loop's
     last champion. The data sets must be of one object set; their scenes are kept apart in
     the folds even where two files number them alike. ``pair_weights`` and ``encoding``
-    default to today's (``training.DEFAULT_PAIR_WEIGHTS``, ``features.DEFAULT_ENCODING``).
+    default to today's (``training.DEFAULT_PAIR_WEIGHTS``, ``features.DEFAULT_ENCODING``),
+    ``base`` to ``training.DEFAULT_DEPLOYMENT_BASE`` (boosted trees).
     """
     from dataclasses import replace
 
     from mentalsim.features import DEFAULT_ENCODING, check_encoding
-    from mentalsim.training import CampaignData, Policy, fit_ranker
+    from mentalsim.training import (
+        BASES,
+        DEFAULT_DEPLOYMENT_BASE,
+        CampaignData,
+        Policy,
+        PolicyError,
+        fit_ranker,
+    )
 
     if not datasets:
         raise DatasetError("fitting needs at least one data set")
@@ -503,6 +512,9 @@ def fit(
         )
     pair_weights = Policy.named(pair_weights=pair_weights).pair_weights
     encoding = check_encoding(encoding or DEFAULT_ENCODING)
+    base = base or DEFAULT_DEPLOYMENT_BASE
+    if base not in BASES:
+        raise PolicyError(f"base must be {' or '.join(BASES)}, got {base!r}")
     started = time.perf_counter()
     merged: CampaignData | None = None
     offset = 0
@@ -518,7 +530,7 @@ def fit(
             else:
                 merged.scenes += scenes
     loaded = time.perf_counter()
-    model = fit_ranker(merged, pair_weights)
+    model = fit_ranker(merged, pair_weights, base)
     fitted = time.perf_counter()
     if model_out is not None:
         model.save(model_out)
@@ -527,12 +539,16 @@ def fit(
         "campaigns": [d["campaign"]["name"] for d in datasets],
         "scenario": datasets[0]["campaign"]["scenario"],
         "object_set": list(datasets[0]["campaign"]["object_set"]),
-        "policy": {"pair_weights": pair_weights, "feature_encoding": encoding},
+        "policy": {"pair_weights": pair_weights, "feature_encoding": encoding, "base": base},
         "training_scenes": len(trained),
         "variants": sum(len(s.features) for s in trained),
         "samples": sum(len(q) for s in trained for q in s.sequences),
-        "C": model.C_,
-        "cv_tau_w_median": float(np.max(model.scores_.mean(axis=0))),
+        "C": getattr(model, "C_", None),
+        "cv_tau_w_median": float(
+            np.max(model.scores_.mean(axis=0))
+            if base == "logistic"
+            else np.mean(model.cross_validation_["scores"])
+        ),
         "seconds": {"load": round(loaded - started, 3), "fit": round(fitted - loaded, 3)},
     }
 

@@ -340,11 +340,21 @@ default=None
     def from_dict(cls, data: dict[str, Any]) -> RPCRanker:
         """Rebuild a fitted model from :meth:`to_dict` data; it predicts exactly the same.
 
-        Always an :class:`RPCRanker`: a model fitted by :class:`RPCRankerCV` comes back as the
-        RPCRanker of its chosen ``C``, with its ``cross_validation_`` record.
+        A model fitted by :class:`RPCRankerCV` comes back as the RPCRanker of its chosen
+        ``C``, with its ``cross_validation_`` record; a file with ``"base": "boosted_trees"``
+        as a :class:`mentalsim.boosting.BoostedRPCRanker`.
         """
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise RankingInputError(f"not an RPCRanker model: 'format' must be {FORMAT!r}")
+        if "base" in data:  # format version 3: the base classifier is named
+            if data["base"] != "boosted_trees":
+                raise RankingInputError(
+                    f"RPCRanker model base {data['base']!r} is not supported (this version "
+                    "reads 'boosted_trees' and files without a base: logistic)"
+                )
+            from mentalsim.boosting import BoostedRPCRanker  # it builds on this module
+
+            return BoostedRPCRanker.from_dict(data)
         version = data.get("format_version")
         if version not in _READABLE_VERSIONS:
             readable = ", ".join(map(str, _READABLE_VERSIONS))

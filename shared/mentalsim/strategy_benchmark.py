@@ -168,7 +168,7 @@ def _summary(rows: list[dict]) -> dict:
     return out
 
 
-def run_benchmark(*, models: dict[str, Path], scenes_per_scenario: int = 20, draws: int = 5,
+def run_benchmark(*, models: dict[str, Path], scenes_per_scenario: int = 40, draws: int = 5,
                   seed: int = SEED, budget: float = DEFAULT_BUDGET,
                   progress: bool = False) -> dict:  # fmt: skip
     """The strategy comparison (module docstring) of the scenarios in ``models`` (scenario ->

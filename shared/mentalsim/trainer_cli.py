@@ -273,14 +273,15 @@ def _cmd_dataset_fit(args) -> int:
         shipping = args.ship is not None
         model_out = args.model_out or (Path(scratch) / "model.json" if shipping else None)
         result = fit(
-            datasets, pair_weights=args.pair_weights, encoding=args.encoding,
+            datasets, pair_weights=args.pair_weights, encoding=args.encoding, base=args.base,
             model_out=model_out, progress=sys.stderr.isatty() and not args.json,
         )  # fmt: skip
         if shipping:
             policy = result["policy"]
             command = (
                 f"mentalsim dataset fit {' '.join(args.files)} --pair-weights "
-                f"{policy['pair_weights']} --encoding {policy['feature_encoding']} --ship"
+                f"{policy['pair_weights']} --encoding {policy['feature_encoding']} --base "
+                f"{policy['base']} --ship"
             )
             entry = {
                 "training_scenes": result["training_scenes"],
@@ -301,9 +302,11 @@ def _cmd_dataset_fit(args) -> int:
     policy = result["policy"]
     print(f"fit on {' + '.join(result['campaigns'])}: {result['training_scenes']} scenes, "
           f"{result['variants']} variants, {result['samples']} samples; pair weights "
-          f"{policy['pair_weights']}, features {policy['feature_encoding']}")  # fmt: skip
-    print(f"C = {result['C']:.4g} by {FOLDS}-fold cross-validation over base scenes, its tau_w "
-          f"median {result['cv_tau_w_median']:.3f}; {result['seconds']['fit']:.1f} s")  # fmt: skip
+          f"{policy['pair_weights']}, features {policy['feature_encoding']}, pair classifiers "
+          f"{policy['base']}")  # fmt: skip
+    chosen = "" if result["C"] is None else f"C = {result['C']:.4g} by "
+    print(f"{chosen}{FOLDS}-fold cross-validation over base scenes: tau_w median "
+          f"{result['cv_tau_w_median']:.3f}; {result['seconds']['fit']:.1f} s")  # fmt: skip
     if args.model_out:
         print(f"wrote the model to {args.model_out}")
     if "shipped" in result:
@@ -400,6 +403,8 @@ def add_commands(commands, *, positive, scale) -> None:
     fit.add_argument("files", nargs="+", metavar="FILE", help="data sets of one object set")
     fit.add_argument("--pair-weights", metavar="none|regret", help="(default: today's)")
     fit.add_argument("--encoding", metavar="paper|linear", help="features (default: today's)")
+    fit.add_argument("--base", metavar="logistic|boosted_trees",
+                     help="pair classifiers (default: boosted_trees)")  # fmt: skip
     fit.add_argument("--model-out", help="write the model JSON here")
     fit.add_argument(
         "--ship", nargs="?", const="", metavar="DIR",

@@ -44,7 +44,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from mentalsim.errors import MentalsimError
 from mentalsim.features import slot_names
 from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
-from mentalsim.ranking import RPCRanker, RPCRankerCV
+from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
 from mentalsim.storage import (
     Campaign,
     Evaluation,
@@ -83,6 +83,14 @@ DEFAULT_PAIR_WEIGHTS = "regret"
 #: a pair whose inversion costs nothing weighs 1 and one that drops a box
 #: (``planner.REGRET_CAP`` = 40) weighs 41.
 REGRET_SCALE = 1.0
+#: The pair classifiers of RPC: ``logistic`` (ridge logistic regression, the paper, C by grouped
+#: cross-validation) or ``boosted_trees`` (:class:`mentalsim.boosting.BoostedRPCRanker`, beyond
+#: the paper). The loop's trainer fits ``logistic`` (the paper's Algorithm 4, measured in
+#: docs/trainer.md); the deployment fit of the shipped champions ``boosted_trees``: on 120
+#: validation scenes per scenario its orders did 9 % (shelf) and 6 % (container) less damage
+#: and lost fewer objects (docs/trainer.md).
+BASES = ("logistic", "boosted_trees")
+DEFAULT_DEPLOYMENT_BASE = "boosted_trees"
 
 
 class ModelError(MentalsimError):
@@ -284,22 +292,40 @@ def _regrets(scene: SceneData) -> list[np.ndarray | None]:
     return scene.regrets or [None] * len(scene.features)
 
 
-def fit_ranker(data: CampaignData, pair_weights: str = "none") -> RPCRankerCV:
-    """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6), its
-    ridge strength C chosen from :data:`CS` by cross-validation over the training base scenes
-    (:data:`FOLDS` folds) on the median tau_w of the held-out scenes (:func:`tau_w_scorer`).
+def fit_ranker(data: CampaignData, pair_weights: str = "none", base: str = "logistic") -> RPCRanker:
+    """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6).
 
-    The rows are :func:`training_rows`: each variant weighs 1, so the regularisation does not
-    depend on the number of planning repetitions; ``pair_weights`` as there.
+    ``logistic``: the ridge strength C chosen from :data:`CS` by cross-validation over the
+    training base scenes (:data:`FOLDS` folds) on the median tau_w of the held-out scenes
+    (:func:`tau_w_scorer`). ``boosted_trees``: a :class:`~mentalsim.boosting.BoostedRPCRanker`
+    of fixed parameters, scored by the same grouped cross-validation (``cross_validation_``)
+    and refitted on every scene. The rows are :func:`training_rows`: each variant weighs 1, so
+    the regularisation does not depend on the number of planning repetitions; ``pair_weights``
+    as there.
     """
+    if base not in BASES:
+        raise PolicyError(f"base must be {' or '.join(BASES)}, got {base!r}")
     rows = training_rows(data, pair_weights)
     if len(np.unique(rows.groups)) < 2:
-        raise ModelError("choosing C by cross-validation needs at least 2 training scenes")
-    model = RPCRankerCV(Cs=CS, cv=FOLDS, scoring=tau_w_scorer(data), voting="soft")
-    return model.fit(
-        rows.X, rows.Y, rows.weight, pair_weight=rows.pair_weight, groups=rows.groups,
-        label_names=data.labels, feature_names=data.feature_names,
-    )  # fmt: skip
+        raise ModelError("cross-validation needs at least 2 training scenes")
+    names = {"label_names": data.labels, "feature_names": data.feature_names}
+    if base == "logistic":
+        model = RPCRankerCV(Cs=CS, cv=FOLDS, scoring=tau_w_scorer(data), voting="soft")
+        return model.fit(rows.X, rows.Y, rows.weight, pair_weight=rows.pair_weight,
+                         groups=rows.groups, **names)  # fmt: skip
+    from mentalsim.boosting import BoostedRPCRanker
+
+    scoring, scores = tau_w_scorer(data), []
+    for train, test in group_folds(rows.groups, FOLDS):
+        pair_weight = None if rows.pair_weight is None else rows.pair_weight[train]
+        fold = BoostedRPCRanker().fit(rows.X[train], rows.Y[train], rows.weight[train],
+                                      pair_weight=pair_weight, **names)  # fmt: skip
+        scores.append(scoring(fold, rows.X[test], rows.Y[test], sample_weight=rows.weight[test],
+                              groups=rows.groups[test]))  # fmt: skip
+    model = BoostedRPCRanker().fit(rows.X, rows.Y, rows.weight, pair_weight=rows.pair_weight,
+                                   **names)  # fmt: skip
+    model.cross_validation_ = {"folds": len(scores), "scoring": "median_tau_w", "scores": scores}
+    return model
 
 
 def training_set_key(data: CampaignData, pair_weights: str = "none") -> str:
