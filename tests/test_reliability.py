@@ -139,6 +139,123 @@ def test_a_heartbeat_that_meets_a_database_error_beats_on_and_the_job_is_not_rea
         assert (status, job.status, job.attempts) == ("done", "done", 1)
 
 
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_a_worker_whose_clock_is_five_minutes_behind_keeps_its_job_alive(
+    kind, tmp_path, monkeypatch
+):
+    """R5: heartbeats carried the worker's own clock and the reaper compared them with its
+    own, so a worker 300 s behind had every job reaped while it ran it. Now both read the
+    database's clock: the host clocks of this test disagree by five minutes and nothing is
+    reaped, while a job whose heartbeats stop is still reaped."""
+    from datetime import timedelta
+
+    from mentalsim import storage
+
+    host = storage.utcnow
+
+    def clock():  # the worker's threads run 300 s behind the reaper's host
+        behind = threading.current_thread().name != "reaper"
+        return host() - timedelta(seconds=300 if behind else 0)
+
+    monkeypatch.setattr(storage, "utcnow", clock)
+    monkeypatch.setattr(factory, "utcnow", clock, raising=False)  # where it was imported
+    reaped, planning = [], threading.Event()
+
+    def reaper():
+        while not planning.wait(0.25):
+            reaped.extend(reap_stale_jobs(sessions, stale_after=1.0))
+
+    def slow_plan(*args):
+        time.sleep(2.0)  # twice the staleness limit, the reaper looking
+        return plan_variant(*args)
+
+    with fresh_database(kind, tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        scene = load_scene(str(EXAMPLES / "logistics_scene.json"))
+        spec = CampaignSpec(name="skew", scenario="logistics", object_set=[], repetitions=1)
+        with sessions.begin() as session:
+            campaign = get_or_create_campaign(session, spec)
+            first, second = enqueue_scenes(session, campaign, [[scene], [scene]])
+        watcher = threading.Thread(target=reaper, name="reaper")
+        watcher.start()
+        try:
+            status = execute_job(sessions, first, worker="behind", max_attempts=3,
+                                 heartbeat=0.2, stale_after=1.0, work=slow_plan)  # fmt: skip
+        finally:
+            planning.set()
+            watcher.join()
+        assert (status, reaped) == ("done", [])
+        with sessions.begin() as session:  # a worker that took the second job, then died
+            session.execute(update(Job).where(Job.id == second).values(
+                status="running", worker="dead", attempts=1, heartbeat_at=storage.db_utcnow()
+            ))  # fmt: skip
+        time.sleep(1.2)
+        assert reap_stale_jobs(sessions, stale_after=1.0) == [second]
+        engine.dispose()
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_two_concurrent_enqueues_into_one_campaign_store_four_different_scenes(
+    kind, tmp_path, monkeypatch
+):
+    """R13: both runs generated their scenes for the same next index and stored them at a
+    re-read one: the same two scenes twice. The second now generates again for its index."""
+    from factory_support import free_port
+    from mentalsim import generation
+    from mentalsim.factory_cli import enqueue_campaign
+
+    real, lock, calls = generation.generate_scenes, threading.Lock(), []
+    both_generated = threading.Barrier(2, timeout=30)
+
+    def generate(*args, **kwargs):
+        groups = real(*args, **kwargs)
+        with lock:
+            calls.append(kwargs["first"])
+            first_round = len(calls) <= 2
+        if first_round:
+            both_generated.wait()  # each has its scenes for the same index before storing
+        return groups
+
+    monkeypatch.setattr(generation, "generate_scenes", generate)
+    with fresh_database(kind, tmp_path) as url:  # migrated: Alembic is not for two threads
+        monkeypatch.setattr("mentalsim.storage.migrate", lambda url: None)
+        monkeypatch.setenv("DATABASE_URL", url)
+        monkeypatch.setenv("REDIS_URL", f"redis://127.0.0.1:{free_port()}/0")  # nobody there
+        with ThreadPoolExecutor(2) as pool:
+            stored = list(pool.map(lambda _: enqueue_campaign(
+                "c", scenario_name="logistics", scenes=2, variants=1, repetitions=1
+            ), range(2)))  # fmt: skip
+        engine = make_engine(url)
+        with make_sessions(engine)() as session:
+            rows = session.execute(select(Scene.index, Variant.scene_json).join(Variant)).all()
+        engine.dispose()
+    assert sorted(calls) == [0, 0, 2] and [len(s) for s in stored] == [2, 2]
+    assert sorted(index for index, _ in rows) == [0, 1, 2, 3]
+    assert len({repr(scene) for _, scene in rows}) == 4  # four different scenes
+
+
+def test_a_reaper_round_longer_than_a_heartbeat_keeps_the_others_out(tmp_path):
+    """R11: the reaper lock lived int(heartbeat) + 1 s and was never renewed, so a round slowed
+    by a backlog or a busy database let a second worker reap and dispatch beside it."""
+    from mentalsim.queue import lease
+
+    with redis_server(tmp_path) as server:
+        client = redis.Redis.from_url(server.url)
+        with lease(client, "reaper", "w1", hold=4.0, rest=0.5) as first:
+            time.sleep(1.5)  # longer than the old lock's 1 s at a heartbeat of 0.5 s
+            with lease(client, "reaper", "w2", hold=4.0, rest=0.5) as second:
+                assert first and not second
+        assert 0 < client.pttl("reaper") <= 500  # one heartbeat's rest after the round
+        time.sleep(0.6)
+        with lease(client, "reaper", "w2", hold=0.3, rest=0.5) as later:
+            assert later
+            time.sleep(0.4)  # w2's round outlives even its lease, and w3 takes it
+            client.set("reaper", "w3", px=4000)
+        assert client.get("reaper") == b"w3" and client.pttl("reaper") > 3000  # left alone
+        client.close()
+
+
 def test_a_long_read_on_sqlite_does_not_hold_up_a_writer(sessions, one_job):
     """R3: every SQLite transaction used to begin IMMEDIATE, so a dashboard's or trainer's
     read held the write lock and a worker's heartbeat waited behind it."""

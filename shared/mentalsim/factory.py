@@ -44,7 +44,8 @@ from mentalsim.storage import (
     ScenePost,
     Variant,
     Worker,
-    utcnow,
+    database_now,
+    db_utcnow,
 )
 
 log = logging.getLogger("mentalsim.factory")
@@ -135,9 +136,20 @@ def enqueue_scenes(
     *,
     splits: list[str] | None = None,
     batch: int = 0,
+    first: int | None = None,
 ) -> list[int]:
-    """Store base scenes (each a list of variants) with one queued job per variant."""
+    """Store base scenes (each a list of variants) with one queued job per variant.
+
+    ``first``: the index the scenes were generated for (scene s is drawn from its index). If
+    the campaign has grown since (another enqueue stored scenes meanwhile), storing them at
+    the next index would store the same scenes twice: :class:`ConflictError` instead.
+    """
     start = next_scene_index(session, campaign.name)
+    if first is not None and first != start:
+        raise ConflictError(
+            f"campaign {campaign.name!r} grew from scene {first} to {start} while these scenes "
+            "were generated"
+        )
     job_ids = []
     for offset, group in enumerate(scenes):
         split = splits[offset] if splits else "train"
@@ -273,7 +285,7 @@ class _Heartbeat(threading.Thread):
             try:
                 with self.sessions.begin() as session:
                     session.execute(
-                        update(Job).where(*self.claim.fence).values(heartbeat_at=utcnow())
+                        update(Job).where(*self.claim.fence).values(heartbeat_at=db_utcnow())
                     )
             except SQLAlchemyError as error:  # a locked or lost database: beat again next time
                 log.warning("job %s: heartbeat not stored (%s); retrying", self.job_id, error)
@@ -304,7 +316,7 @@ def _fail(sessions: sessionmaker, claim: _Claim, reason: str) -> str:
         changed = session.execute(
             update(Job)
             .where(*claim.fence)
-            .values(status="failed", error=reason[:2000], finished_at=utcnow())
+            .values(status="failed", error=reason[:2000], finished_at=db_utcnow())
         ).rowcount
     return "failed" if changed else "superseded"
 
@@ -331,18 +343,22 @@ def execute_job(
             return "missing"
         if job.status in ("done", "failed"):
             return job.status
-        fresh = utcnow() - timedelta(seconds=stale_after)
-        if job.status == "running" and job.heartbeat_at and job.heartbeat_at > fresh:
+        now = database_now(session)  # every host's liveness by one clock (R5)
+        if (
+            job.status == "running"
+            and job.heartbeat_at
+            and job.heartbeat_at > now - timedelta(seconds=stale_after)
+        ):
             return "busy"  # a duplicate delivery while another worker is on it
         if job.attempts >= max_attempts:
-            job.status, job.finished_at = "failed", utcnow()
+            job.status, job.finished_at = "failed", now
             job.error = f"gave up after {job.attempts} attempts: the worker was lost each time" + (
                 f" (last error: {job.error})" if job.error else ""
             )
             return "failed"
         job.attempts += 1
         job.status, job.worker = "running", worker
-        job.started_at = job.heartbeat_at = utcnow()
+        job.started_at = job.heartbeat_at = now
         variant = session.get(Variant, job.variant_id)
         scene = session.get(Scene, variant.scene_id)
         campaign = session.get(Campaign, job.campaign_id)
@@ -448,7 +464,7 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
         finished = session.execute(
             update(Job)
             .where(*claim.fence)
-            .values(status="done", finished_at=utcnow(), seconds=seconds, error=None)
+            .values(status="done", finished_at=db_utcnow(), seconds=seconds, error=None)
         ).rowcount
         if not finished:
             return "superseded"  # the other attempt stores the same samples (same entropy)
@@ -491,7 +507,7 @@ def send_queued(sessions: sessionmaker, send: Callable[[list[int]], list[int]],
     from mentalsim.queue import BrokerUnavailable
 
     for start in range(0, len(job_ids), SEND_CHUNK):
-        before = utcnow()
+        before = _database_now(sessions)
         try:
             sent = send(job_ids[start : start + SEND_CHUNK])
         except BrokerUnavailable as error:
@@ -519,15 +535,15 @@ def dispatch(
     as sent at once (:func:`send_queued`); a broker error is raised after the chunks before it
     are recorded.
     """
-    lost = Job.sent_at < utcnow() - timedelta(seconds=resend_after)
-    waiting = or_(Job.sent_at.is_(None), lost) if queue_empty else Job.sent_at.is_(None)
     with sessions() as session:
+        lost = Job.sent_at < database_now(session) - timedelta(seconds=resend_after)
+        waiting = or_(Job.sent_at.is_(None), lost) if queue_empty else Job.sent_at.is_(None)
         unsent = list(session.scalars(
             select(Job.id).where(Job.status == "queued", waiting).order_by(Job.id).limit(limit)
         ))  # fmt: skip
     count = 0
     for start in range(0, len(unsent), SEND_CHUNK):
-        chunk, before = unsent[start : start + SEND_CHUNK], utcnow()
+        chunk, before = unsent[start : start + SEND_CHUNK], _database_now(sessions)
         try:
             sent = send(chunk)
         except MentalsimError as error:
@@ -538,9 +554,14 @@ def dispatch(
     return count
 
 
+def _database_now(sessions: sessionmaker):
+    with sessions() as session:
+        return database_now(session)
+
+
 def mark_sent(sessions: sessionmaker, job_ids: list[int], before) -> None:
-    """Record that ``job_ids``' messages were sent at ``before`` (the time taken just before
-    sending), chunk by chunk. A job a worker took since then is left alone: if its attempt
+    """Record that ``job_ids``' messages were sent at ``before`` (the database's time taken just
+    before sending), chunk by chunk. A job a worker took since then is left alone: if its attempt
     failed and requeued it without a message, marking it sent would hide it from
     :func:`dispatch` forever."""
     for start in range(0, len(job_ids), SEND_CHUNK):
@@ -559,8 +580,8 @@ def mark_sent(sessions: sessionmaker, job_ids: list[int], before) -> None:
 def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:
     """Requeue running jobs whose heartbeat is older than ``stale_after`` seconds; the next
     :func:`dispatch` sends them again."""
-    limit = utcnow() - timedelta(seconds=stale_after)
     with sessions.begin() as session:  # one statement: a job claimed meanwhile is not stale
+        limit = database_now(session) - timedelta(seconds=stale_after)  # one clock for all (R5)
         return list(session.scalars(
             update(Job)
             .where(Job.status == "running", Job.heartbeat_at < limit)
@@ -576,7 +597,8 @@ def status_summary(session: Session, *, window: float = 600.0) -> dict[str, Any]
     counts = dict.fromkeys(("queued", "running", "done", "failed"), 0)
     for state, n in session.execute(select(Job.status, func.count()).group_by(Job.status)):
         counts[state] = n
-    since = utcnow() - timedelta(seconds=window)
+    now = database_now(session)
+    since = now - timedelta(seconds=window)
     recent = session.scalar(
         select(func.count()).where(Job.status == "done", Job.finished_at >= since)
     )
@@ -584,7 +606,7 @@ def status_summary(session: Session, *, window: float = 600.0) -> dict[str, Any]
         {
             "name": w.name,
             "state": w.state,
-            "heartbeat_age": (utcnow() - w.heartbeat_at).total_seconds(),
+            "heartbeat_age": (now - w.heartbeat_at).total_seconds(),
             "host_cpu": w.host_cpu,
             "other_cpu": w.other_cpu,
             "concurrency": w.concurrency,

@@ -109,6 +109,9 @@ def _cmd_enqueue(args) -> int:
     return 0
 
 
+_ENQUEUE_TRIES = 5
+
+
 def enqueue_campaign(
     name: str,
     *,
@@ -124,6 +127,9 @@ def enqueue_campaign(
     """Generate (or read) scenes, store them with their jobs, and send the job ids."""
     from functools import partial
 
+    from sqlalchemy.exc import IntegrityError
+
+    from mentalsim.errors import ConflictError
     from mentalsim.factory import (
         CampaignSpec,
         enqueue_scenes,
@@ -142,40 +148,34 @@ def enqueue_campaign(
     migrate(settings.database_url)
     engine = make_engine(settings.database_url)
     sessions = make_sessions(engine)
-    with sessions.begin() as session:
-        first = next_scene_index(session, name)
-    if scene_files:
-        groups = [[load_scene(path)] for path in scene_files]
-        scenario = groups[0][0].scenario
-    else:
-        scenario = load_scenario(scenario_name)
-        groups = generate_scenes(
-            scenario,
-            scenes,
-            seed=seed,
-            variants=variants,
-            types=types,
-            first=first,
-            progress=sys.stderr.isatty(),
-        )
-    object_set = sorted(o.type.name for o in groups[0][0].objects)
-    spec = CampaignSpec(
-        name=name,
-        scenario=scenario.name,
-        object_set=object_set,
-        variants=variants,
-        repetitions=repetitions,
-        seed=seed,
-        noise=noise,
-    )
-    with sessions.begin() as session:
-        campaign = get_or_create_campaign(session, spec)
-        if campaign.scenario != scenario.name or campaign.object_set != object_set:
-            raise MentalsimError(
-                f"campaign {name!r} plans {campaign.scenario} scenes of "
-                f"{campaign.object_set}, not {scenario.name} scenes of {object_set}"
-            )
-        job_ids = enqueue_scenes(session, campaign, groups)
+    for attempt in range(_ENQUEUE_TRIES):  # another enqueue may store scenes meanwhile
+        with sessions.begin() as session:
+            first = next_scene_index(session, name)
+        if scene_files:
+            groups, first = [[load_scene(path)] for path in scene_files], None
+            scenario = groups[0][0].scenario
+        else:
+            scenario = load_scenario(scenario_name)
+            groups = generate_scenes(scenario, scenes, seed=seed, variants=variants, types=types,
+                                     first=first, progress=sys.stderr.isatty())  # fmt: skip
+        object_set = sorted(o.type.name for o in groups[0][0].objects)
+        spec = CampaignSpec(
+            name=name, scenario=scenario.name, object_set=object_set, variants=variants,
+            repetitions=repetitions, seed=seed, noise=noise,
+        )  # fmt: skip
+        try:
+            with sessions.begin() as session:
+                campaign = get_or_create_campaign(session, spec)
+                if campaign.scenario != scenario.name or campaign.object_set != object_set:
+                    raise MentalsimError(
+                        f"campaign {name!r} plans {campaign.scenario} scenes of "
+                        f"{campaign.object_set}, not {scenario.name} scenes of {object_set}"
+                    )
+                job_ids = enqueue_scenes(session, campaign, groups, first=first)
+            break
+        except (ConflictError, IntegrityError) as error:  # generated for a taken index: again
+            if attempt + 1 == _ENQUEUE_TRIES:
+                raise ConflictError(f"campaign {name!r} kept growing: enqueue again") from error
     print(f"campaign {name}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
     if not send_queued(sessions, partial(send_jobs, producer(settings)), job_ids):
         print("the broker is down: the jobs stay queued and are sent when a worker runs")

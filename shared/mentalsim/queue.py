@@ -7,6 +7,8 @@ data, so producers and consumers cannot disagree (``../shared/notes/service-fact
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 from celery import Celery
 from kombu.exceptions import OperationalError
 from redis.exceptions import RedisError
@@ -79,3 +81,27 @@ def send_jobs(app: Celery, job_ids) -> list[int]:
             raise failure from error
         sent.append(int(job_id))
     return sent
+
+
+#: Compare-and-expire: shorten the lease to ARGV[2] ms only if this holder (ARGV[1]) has it.
+_RELEASE = (
+    "if redis.call('get', KEYS[1]) == ARGV[1] then "
+    "return redis.call('pexpire', KEYS[1], ARGV[2]) else return 0 end"
+)
+
+
+@contextmanager
+def lease(client, key: str, holder: str, *, hold: float, rest: float):
+    """One holder at a time across the cluster: yields whether ``holder`` got ``key``.
+
+    The lease is taken for ``hold`` seconds, more than its work should take, so a slow round
+    (a backlog, a busy database) does not let a second holder in; when the work ends the
+    holder keeps it only ``rest`` seconds more, so the next round is one ``rest`` away. A
+    holder that dies loses it after ``hold``. ``client`` is a ``redis.Redis``.
+    """
+    taken = bool(client.set(key, holder, nx=True, px=max(1, int(hold * 1000))))
+    try:
+        yield taken
+    finally:
+        if taken:
+            client.eval(_RELEASE, 1, key, holder, max(1, int(rest * 1000)))

@@ -193,12 +193,12 @@ def calibrate(pool, seed: int, scenes: int = _CALIBRATION_SCENES) -> dict[str, f
 
 def live_factory(url: str) -> bool:
     """Whether workers of a running factory have reported to the database at ``url`` lately."""
-    from mentalsim.storage import Worker, make_engine, utcnow
+    from mentalsim.storage import Worker, db_utcnow, make_engine
 
     engine = make_engine(url)
     try:
         with engine.connect() as connection:
-            since = utcnow() - timedelta(seconds=_LIVE_WORKER)
+            since = connection.scalar(select(db_utcnow())) - timedelta(seconds=_LIVE_WORKER)
             alive = connection.scalar(
                 select(func.count())
                 .select_from(Worker)

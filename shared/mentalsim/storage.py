@@ -30,18 +30,57 @@ from sqlalchemy import (
     UniqueConstraint,
     create_engine,
     event,
+    select,
     text,
 )
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship, sessionmaker
+from sqlalchemy.ext.compiler import compiles
+from sqlalchemy.orm import (
+    DeclarativeBase,
+    Mapped,
+    Session,
+    mapped_column,
+    relationship,
+    sessionmaker,
+)
+from sqlalchemy.sql.expression import FunctionElement
 
 JOB_STATES = ("queued", "running", "done", "failed")
 WORKER_STATES = ("starting", "working", "paused_load", "outside_window", "stopped")
 
 
 def utcnow() -> datetime:
+    """This host's clock in UTC (naive): for records, never for liveness (:func:`db_utcnow`)."""
     return datetime.now(UTC).replace(tzinfo=None)
+
+
+class db_utcnow(FunctionElement):  # noqa: N801 - used like a SQL function
+    """The database's clock in UTC (naive, microseconds), as a SQL expression.
+
+    Every heartbeat and every staleness comparison of the factory uses it: hosts whose clocks
+    disagree, or a clock stepped by NTP, then cannot reap live jobs or hide dead ones. SQLite:
+    ``strftime`` of ``'now'`` with milliseconds (SQLAlchemy's microseconds format); PostgreSQL:
+    the statement's timestamp at UTC.
+    """
+
+    type = DateTime()
+    inherit_cache = True
+
+
+@compiles(db_utcnow, "sqlite")
+def _sqlite_utcnow(element, compiler, **kw) -> str:
+    return "strftime('%Y-%m-%d %H:%M:%f000', 'now')"
+
+
+@compiles(db_utcnow)
+def _utcnow(element, compiler, **kw) -> str:
+    return "timezone('utc', statement_timestamp())"
+
+
+def database_now(session: Session) -> datetime:
+    """:func:`db_utcnow` read once: the database's clock for comparisons made in Python."""
+    return session.scalar(select(db_utcnow()))
 
 
 class Base(DeclarativeBase):

@@ -2,9 +2,10 @@
 
 Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU, lets the :class:`LoadGate` decide
 whether the worker may take new work (cancelling or re-adding the queue consumer), stores the
-worker's state with its heartbeat, and, holding a short Redis lock so that one worker of the
-pool does it at a time, requeues jobs whose heartbeat went stale and sends the queued jobs that
-have no message (enqueued while the broker was down, requeued, or lost in a broker restart).
+worker's state with its heartbeat, and, holding a Redis lease so that one worker of the pool
+does it at a time (:func:`mentalsim.queue.lease`), requeues jobs whose heartbeat went stale and
+sends the queued jobs that have no message (enqueued while the broker was down, requeued, or
+lost in a broker restart).
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from sqlalchemy import select
 
 from mentalsim.factory import dispatch, reap_stale_jobs, requeue
 from mentalsim.load_gate import CpuMeter, LoadGate
-from mentalsim.queue import QUEUE, send_jobs
-from mentalsim.storage import Job, Worker, make_engine, make_sessions, utcnow
+from mentalsim.queue import QUEUE, lease, send_jobs
+from mentalsim.storage import Job, Worker, database_now, make_engine, make_sessions
 
 log = logging.getLogger("mentalsim.worker")
 _REAPER_LOCK = "mentalsim:reaper"
@@ -101,7 +102,7 @@ class FactoryStep(bootsteps.StartStopStep):
             if worker is None:
                 worker = Worker(name=self.name, concurrency=self.consumer.pool.num_processes)
                 session.add(worker)
-            worker.state, worker.heartbeat_at = state, utcnow()
+            worker.state, worker.heartbeat_at = state, database_now(session)
             worker.host_cpu, worker.other_cpu = host, other
 
     def _reap(self) -> None:
@@ -111,16 +112,18 @@ class FactoryStep(bootsteps.StartStopStep):
                 self.settings.redis_url, socket_timeout=_REDIS_TIMEOUT,
                 socket_connect_timeout=_REDIS_TIMEOUT,
             )  # fmt: skip
-        broker = self.broker
-        if not broker.set(_REAPER_LOCK, self.name, nx=True, ex=int(self.settings.heartbeat) + 1):
-            return
-        for job_id in reap_stale_jobs(self.sessions, stale_after=self.settings.stale_after):
-            log.warning("job %s: heartbeat went stale, requeued", job_id)
-        sent = dispatch(
-            self.sessions,
-            partial(send_jobs, self.consumer.app),
-            queue_empty=broker.llen(self.queue) == 0,
-            resend_after=self.settings.stale_after,
-        )
+        broker, settings = self.broker, self.settings
+        hold = max(settings.stale_after, 2 * settings.heartbeat)  # longer than a slow round
+        with lease(broker, _REAPER_LOCK, self.name, hold=hold, rest=settings.heartbeat) as mine:
+            if not mine:
+                return
+            for job_id in reap_stale_jobs(self.sessions, stale_after=settings.stale_after):
+                log.warning("job %s: heartbeat went stale, requeued", job_id)
+            sent = dispatch(
+                self.sessions,
+                partial(send_jobs, self.consumer.app),
+                queue_empty=broker.llen(self.queue) == 0,
+                resend_after=settings.stale_after,
+            )
         if sent:
             log.info("sent %d queued job(s) to the broker", sent)
