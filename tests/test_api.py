@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -308,6 +309,25 @@ def test_a_campaign_with_an_unknown_training_policy_is_a_422(client):
         assert response.status_code == 422 and response.json()["detail"] == detail
 
 
+def test_a_campaign_that_would_generate_too_much_in_one_request_is_a_422_at_once(client):
+    """S8: initial x variants scenes are generated inside the request (about 0.1 s each):
+    1000 x 100 used to be accepted and hold the request, and SQLite's write lock, for hours."""
+    started = time.perf_counter()
+    for body, detail in (
+        ({"initial": 1000, "variants": 100, "max_scenes": 1000},
+         "body: initial x variants is 100000 variant scenes, more than 200"),
+        ({"initial": 10, "batch": 100, "variants": 5, "max_scenes": 1000},
+         "body: batch x variants is 500 variant scenes, more than 200"),
+        ({"initial": 10, "variants": 10, "max_scenes": 10000},
+         "body: max_scenes x variants is 100000 variant scenes, more than 20000"),
+    ):  # fmt: skip
+        body = {"name": "big", "scenario": "logistics", **body}
+        response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})
+        assert response.status_code == 422 and response.json()["detail"] == detail
+    assert time.perf_counter() - started < 5
+    assert client.get("/v1/campaigns/big").status_code == 404  # nothing was stored
+
+
 def test_creating_a_campaign_whose_name_is_taken_is_a_409(client):
     body = {"name": "api", "scenario": "logistics", "initial": 3, "max_scenes": 3}
     response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})
@@ -424,6 +444,43 @@ def test_without_its_database_the_api_answers_503_and_still_gives_sequences(tmp_
                 admin.execute(f'CREATE DATABASE "{name}"')  # for the fixture's clean-up
 
 
+def test_the_api_starts_while_its_database_is_down_and_migrates_it_when_it_is_back(
+    tmp_path, monkeypatch
+):
+    """E1: create_app() migrated first, so the API could not start before its database; now
+    it starts, answers 503, and /readyz migrates the database once it exists, shipped
+    champions included."""
+    import uuid
+
+    import psycopg
+
+    from factory_support import postgres_admin, postgres_url, redis_server
+
+    name = f"mentalsim_test_{uuid.uuid4().hex[:10]}"  # not created yet: "the database is down"
+    url = postgres_url(name).replace("postgresql://", "postgresql+psycopg://", 1)
+    with redis_server(tmp_path / "r") as broker:
+        monkeypatch.setenv("DATABASE_URL", url)
+        monkeypatch.setenv("REDIS_URL", broker.url)
+        monkeypatch.setenv("MENTALSIM_VAR", str(tmp_path / "var"))
+        monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+        from mentalsim_api.main import create_app
+
+        app = create_app()
+        try:
+            with TestClient(app) as client:
+                assert client.get("/readyz").status_code == 503
+                assert client.get("/v1/models").status_code == 503
+                with psycopg.connect(postgres_admin(), autocommit=True) as admin:
+                    admin.execute(f'CREATE DATABASE "{name}"')
+                ready = client.get("/readyz")
+                assert ready.status_code == 200 and ready.json()["models"] == "2 champion(s)"
+                assert len(client.get("/v1/models").json()) == 2  # the shipped champions
+        finally:
+            app.state.mentalsim.sessions.kw["bind"].dispose()
+            with psycopg.connect(postgres_admin(), autocommit=True) as admin:
+                admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
 def test_the_generated_key_is_stored_with_mode_0600_and_reused(tmp_path, monkeypatch):
     from mentalsim_api.security import load_or_create_key
 
@@ -464,23 +521,45 @@ def test_an_empty_api_key_header_is_no_key(client):
     assert response.status_code == 401
 
 
-def test_schemathesis_finds_no_server_error_and_no_response_outside_the_schema(
-    trained, monkeypatch, tmp_path
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside_the_schema(
+    kind, trained, monkeypatch, tmp_path
 ):
+    """Every operation fuzzed with the API key, so the keyed handlers run (campaigns are
+    created, scenes posted, models promoted), on both databases. Campaign scenes are real
+    generated ones, reused across a request's indices so a fuzzed size costs no minutes."""
     import schemathesis
     from hypothesis import HealthCheck, settings
     from schemathesis.specs.openapi.checks import positive_data_acceptance
 
     from factory_support import redis_server
+    from mentalsim import campaigns
 
+    real, made = campaigns._generate, {}
+
+    def generate(scenario_name, params, indices, progress):
+        if scenario_name not in made:
+            one = {"seed": 0, "variants": 1, "types": None}
+            made[scenario_name] = real(scenario_name, one, range(1), False)
+        (group,), object_set = made[scenario_name]
+        variants = int(params.get("variants") if isinstance(params, dict) else params.variants)
+        return [group * variants for _ in indices], object_set
+
+    monkeypatch.setattr(campaigns, "_generate", generate)
     url, tmp = trained
+    if kind == "postgresql":
+        database = contextlib.ExitStack()
+        url = database.enter_context(fresh_database("postgresql", tmp_path))
+        assert train_champion(url, "api").promoted
+    else:
+        database = contextlib.nullcontext()
     monkeypatch.setenv("DATABASE_URL", url)
     monkeypatch.setenv("MENTALSIM_VAR", str(tmp / "var"))
     monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
     from mentalsim_api.main import create_app
 
     failures = []
-    with redis_server(tmp_path / "redis") as broker:
+    with database, redis_server(tmp_path / "redis") as broker:
         monkeypatch.setenv("REDIS_URL", broker.url)  # a real broker: /readyz answers 200
         schema = schemathesis.openapi.from_asgi("/openapi.json", create_app())
         for operation in schema.get_all_operations():
@@ -492,7 +571,9 @@ def test_schemathesis_finds_no_server_error_and_no_response_outside_the_schema(
             def check(case):
                 # a schema-valid scene may still be refused (an unknown type, outside the
                 # workspace): that is the domain's validation, the one check left out
-                case.call_and_validate(excluded_checks=[positive_data_acceptance])
+                case.call_and_validate(
+                    headers={"X-API-Key": KEY}, excluded_checks=[positive_data_acceptance]
+                )
 
             try:
                 check()

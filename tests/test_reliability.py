@@ -256,6 +256,36 @@ def test_a_reaper_round_longer_than_a_heartbeat_keeps_the_others_out(tmp_path):
         client.close()
 
 
+def test_services_starting_together_on_a_new_postgresql_database_migrate_it_once():
+    """E1: every service migrates at start; on a new database they raced, each creating the
+    tables: one of four failed with a duplicate key of alembic_version."""
+    import uuid
+
+    import psycopg
+
+    from factory_support import postgres_admin, postgres_url
+    from mentalsim.storage import Model
+
+    name = f"mentalsim_test_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(postgres_admin(), autocommit=True) as admin:
+        admin.execute(f'CREATE DATABASE "{name}"')
+    url = postgres_url(name).replace("postgresql://", "postgresql+psycopg://", 1)
+    code = f"from mentalsim.storage import migrate; migrate({url!r})"
+    try:
+        services = [subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE)
+                    for _ in range(4)]  # fmt: skip
+        errors = [p.communicate(timeout=120)[1].decode() for p in services]
+        assert [p.returncode for p in services] == [0] * 4, errors
+        engine = make_engine(url)
+        with make_sessions(engine)() as session:
+            champions = list(session.scalars(select(Model.object_set)))
+        engine.dispose()
+        assert sorted(champions) == sorted(set(champions)) and len(champions) == 2
+    finally:
+        with psycopg.connect(postgres_admin(), autocommit=True) as admin:
+            admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
 def test_a_long_read_on_sqlite_does_not_hold_up_a_writer(sessions, one_job):
     """R3: every SQLite transaction used to begin IMMEDIATE, so a dashboard's or trainer's
     read held the write lock and a worker's heartbeat waited behind it."""

@@ -337,6 +337,37 @@ class _SQLiteSessions(sessionmaker):
             yield session
 
 
+_MIGRATION_LOCK = 7_202_612  # the PostgreSQL advisory lock key of migrations
+
+
+@contextmanager
+def _migration_lock(engine: Engine):
+    """Held while migrating: a PostgreSQL advisory lock, or a lock file beside a SQLite file.
+    Without it two services starting on a fresh database both create its tables."""
+    if engine.dialect.name == "postgresql":
+        with engine.connect() as connection:
+            connection.execute(text("SELECT pg_advisory_lock(:key)"), {"key": _MIGRATION_LOCK})
+            try:
+                yield
+            finally:
+                connection.execute(
+                    text("SELECT pg_advisory_unlock(:key)"), {"key": _MIGRATION_LOCK}
+                )
+        return
+    path = engine.url.database
+    if engine.dialect.name != "sqlite" or not path or path == ":memory:":
+        yield
+        return
+    import fcntl
+
+    with open(f"{path}.migrate-lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def migrate(url: str, *, shipped_champions: bool = True) -> None:
     """Bring the database at ``url`` to the newest schema (Alembic ``upgrade head``).
 
@@ -349,12 +380,13 @@ def migrate(url: str, *, shipped_champions: bool = True) -> None:
 
     engine = make_engine(url)
     try:
-        with engine.connect() as connection:
-            new = MigrationContext.configure(connection).get_current_revision() is None
-        config = Config()
-        config.set_main_option("script_location", str(Path(__file__).parent / "migrations"))
-        config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
-        command.upgrade(config, "head")
+        with _migration_lock(engine):  # services that start together migrate one at a time
+            with engine.connect() as connection:
+                new = MigrationContext.configure(connection).get_current_revision() is None
+            config = Config()
+            config.set_main_option("script_location", str(Path(__file__).parent / "migrations"))
+            config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+            command.upgrade(config, "head")
         if new and shipped_champions:
             from mentalsim import shipped
 

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.repetitions import default_processes
 from mentalsim.settings import Settings
+from mentalsim.storage import migrate
 from mentalsim.visibility import VisibilityCalibration, load_calibration
 from mentalsim_api.champions import Champions
 from mentalsim_api.security import key_matches
@@ -25,9 +26,16 @@ class State:
     sessions: sessionmaker
     champions: Champions
     api_key: str
+    migrated: bool = True  # False: the database was down at start; /readyz migrates it
     _visibility: dict[tuple, VisibilityCalibration] = field(default_factory=dict)
     _planning: ProcessPoolExecutor | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def ensure_migrated(self) -> None:
+        """Migrate the database if that failed at start (it was down); raises while it is."""
+        if not self.migrated:
+            migrate(self.settings.database_url)
+            self.migrated = True
 
     def planning_pool(self) -> ProcessPoolExecutor:
         """The processes robust plans run in, one per core (started by :meth:`start_planning`).

@@ -70,13 +70,26 @@ async def _too_large(send) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+def _message(error: dict) -> str:
+    """Pydantic's message, without the "Value error, " of a validator's own ValueError."""
+    if error["type"] == "value_error" and "error" in error.get("ctx", {}):
+        return str(error["ctx"]["error"])
+    return error["msg"]
+
+
 def _field(loc) -> str:
     return ".".join(str(part) for part in loc if part != "body") or "body"
 
 
 def create_app() -> FastAPI:
     settings = load_settings()
-    migrate(settings.database_url)
+    try:
+        migrate(settings.database_url)
+        migrated = True
+    except OperationalError as error:  # the database is down: start, answer 503, migrate later
+        log.warning("database unreachable at start (%s); /readyz migrates it when it is back",
+                    type(error).__name__)  # fmt: skip
+        migrated = False
     sessions = make_sessions(make_engine(settings.database_url))
 
     @asynccontextmanager
@@ -96,6 +109,7 @@ def create_app() -> FastAPI:
         sessions=sessions,
         champions=Champions(sessions),
         api_key=load_or_create_key(settings.var_dir),
+        migrated=migrated,
     )
     for router in (sequence.router, campaigns.router, models.router, health.router):
         app.include_router(router)
@@ -108,7 +122,7 @@ def create_app() -> FastAPI:
         if broken:
             reason = broken[0].get("ctx", {}).get("error", "cannot be parsed")
             return JSONResponse({"detail": f"malformed JSON body: {reason}"}, status_code=400)
-        problems = [f"{_field(e['loc'])}: {e['msg']}" for e in errors]
+        problems = [f"{_field(e['loc'])}: {_message(e)}" for e in errors]
         return JSONResponse({"detail": "; ".join(problems)}, status_code=422)
 
     @app.exception_handler(NoModelError)

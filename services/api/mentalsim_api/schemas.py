@@ -11,12 +11,25 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictFloat,
+    StrictInt,
+    model_validator,
+)
 
 from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
 from mentalsim.training import PAIR_WEIGHTS, REJECTED_SAMPLES
 
 MAX_OBJECTS = 12
+#: Variant scenes one request may generate (batch 0: ``initial`` x ``variants``, about 0.1 s
+#: each, generated inside the request) and a campaign may plan in all (``max_scenes`` x
+#: ``variants`` jobs): bounds on what one authenticated call can make the factory do.
+MAX_REQUEST_VARIANTS = 200
+MAX_CAMPAIGN_JOBS = 20_000
 
 
 def _finite(value: float) -> float:
@@ -136,6 +149,17 @@ class CampaignCreate(BaseModel):
         description="pairwise examples weigh alike (none) or by the planner's regret of their "
         "inversion (regret); null: the trainer's default",
     )
+
+    @model_validator(mode="after")
+    def _bounded(self) -> CampaignCreate:
+        for what, size, limit in (
+            ("initial x variants", self.initial * self.variants, MAX_REQUEST_VARIANTS),
+            ("batch x variants", self.batch * self.variants, MAX_REQUEST_VARIANTS),
+            ("max_scenes x variants", self.max_scenes * self.variants, MAX_CAMPAIGN_JOBS),
+        ):
+            if size > limit:
+                raise ValueError(f"{what} is {size} variant scenes, more than {limit}")
+        return self
 
 
 class ScenesEnqueue(BaseModel):

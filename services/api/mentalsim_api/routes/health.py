@@ -23,6 +23,7 @@ def healthz() -> dict[str, str]:
 def readyz(state: StateDep):
     checks: dict[str, str] = {}
     try:
+        state.ensure_migrated()
         with state.sessions() as session:
             session.execute(text("SELECT 1"))
             champions = session.scalar(

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Path
 
 from mentalsim.storage import Model
 from mentalsim.training import list_models, rollback
@@ -26,7 +26,10 @@ def get_models(session: SessionDep, object_set: str | None = None) -> list[dict[
 
 
 @router.post("/v1/models/{version}/promote", dependencies=[KeyDep], responses=ERRORS)
-def promote(version: int, state: StateDep) -> dict[str, Any]:
+def promote(
+    version: Annotated[int, Path(ge=1, le=2**31 - 1, description="a model version")],
+    state: StateDep,
+) -> dict[str, Any]:
     """Make ``version`` the champion of its object set (a rollback); the API serves it at once."""
     with state.sessions.begin() as session:
         if session.get(Model, version) is None:
