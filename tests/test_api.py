@@ -481,6 +481,66 @@ def test_the_api_starts_while_its_database_is_down_and_migrates_it_when_it_is_ba
                 admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+def test_racing_promotions_and_scene_posts_on_postgresql_get_success_or_409_never_500(
+    tmp_path, monkeypatch
+):
+    """E2 on PostgreSQL, where transactions really run side by side: eight promotions of two
+    versions at once, and eight posts of one scene under one Idempotency-Key at once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from sqlalchemy import func, select
+
+    from factory_support import redis_server
+    from mentalsim.storage import Job, ScenePost
+
+    with fresh_database("postgresql", tmp_path) as url, redis_server(tmp_path / "r") as broker:
+        for name, value in (
+            ("DATABASE_URL", url),
+            ("REDIS_URL", broker.url),
+            ("MENTALSIM_VAR", str(tmp_path / "var")),
+            ("MENTALSIM_API_KEY", KEY),
+        ):
+            monkeypatch.setenv(name, value)  # fmt: skip
+        engine = make_engine(url)
+        with make_sessions(engine).begin() as session:
+            shipped.install(session)
+            key = object_set_key(o["type"] for o in _scene()["objects"])
+            champion = session.scalar(select(Model).where(Model.object_set == key))
+            top = session.scalar(select(func.max(Model.version)))
+            for version in (top + 1, top + 2):
+                session.add(Model(
+                    version=version, object_set=key, status="retired", reason="test",
+                    training_scenes=1, metrics={}, model=champion.model,
+                ))  # fmt: skip
+            objects = sorted(o["type"] for o in _scene()["objects"])
+            get_or_create_campaign(session, CampaignSpec(
+                name="robot", scenario="logistics", object_set=objects, repetitions=1
+            ))  # fmt: skip
+        versions = [top + 1, top + 2] * 4
+        from mentalsim_api.main import create_app
+
+        with TestClient(create_app()) as client, ThreadPoolExecutor(8) as pool:
+            promotions = list(pool.map(lambda v: client.post(
+                f"/v1/models/{v}/promote", headers={"X-API-Key": KEY}
+            ), versions))  # fmt: skip
+            headers = {"X-API-Key": KEY, "Idempotency-Key": "pick-1"}
+            posts = list(pool.map(lambda _: client.post(
+                "/v1/campaigns/robot/scenes", json={"scenes": [_scene()]}, headers=headers
+            ), range(8)))  # fmt: skip
+        assert {r.status_code for r in promotions} <= {200, 409} and any(
+            r.status_code == 200 for r in promotions
+        ), [(r.status_code, r.text) for r in promotions]
+        assert {r.status_code for r in posts} <= {202, 409}, [r.text for r in posts]
+        with make_sessions(engine)() as session:
+            champions = session.scalars(
+                select(Model.version).where(Model.object_set == key, Model.status == "champion")
+            ).all()
+            assert len(champions) == 1
+            assert session.scalar(select(func.count()).select_from(ScenePost)) == 1
+            assert session.scalar(select(func.count()).select_from(Job)) == 1
+        engine.dispose()
+
+
 def test_the_generated_key_is_stored_with_mode_0600_and_reused(tmp_path, monkeypatch):
     from mentalsim_api.security import load_or_create_key
 

@@ -41,7 +41,7 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from mentalsim.errors import MentalsimError
+from mentalsim.errors import ConflictError, MentalsimError
 from mentalsim.features import slot_names
 from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
 from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
@@ -95,6 +95,10 @@ DEFAULT_DEPLOYMENT_BASE = "boosted_trees"
 
 class ModelError(MentalsimError):
     """A model version does not exist or cannot take the requested status."""
+
+
+class AlreadyChampionError(ModelError, ConflictError):
+    """The model to promote is the champion already (the services: 409)."""
 
 
 @dataclass(frozen=True)
@@ -637,8 +641,8 @@ def rollback(session: Session, version: int) -> Model:
     row = session.get(Model, version, with_for_update=True)
     if row is None:
         raise ModelError(f"no model version {version} (see mentalsim model list)")
-    if row.status == "champion":
-        raise ModelError(f"model v{version} is already the champion of {row.object_set}")
+    if row.status == "champion":  # e.g. the second of two requests for one promotion
+        raise AlreadyChampionError(f"model v{version} is already the champion of {row.object_set}")
     current = champion_row(session, row.object_set, lock=True)
     if current is not None:
         current.status, current.reason = "retired", f"rolled back to v{version}"
