@@ -527,6 +527,8 @@ def test_racing_promotions_and_scene_posts_on_postgresql_get_success_or_409_neve
             posts = list(pool.map(lambda _: client.post(
                 "/v1/campaigns/robot/scenes", json={"scenes": [_scene()]}, headers=headers
             ), range(8)))  # fmt: skip
+            nul = client.get("/v1/models", params={"object_set": "\x00"})  # schemathesis found
+            assert nul.status_code == 422 and "NUL" in nul.json()["detail"]  # it: a 500 on PG
         assert {r.status_code for r in promotions} <= {200, 409} and any(
             r.status_code == 200 for r in promotions
         ), [(r.status_code, r.text) for r in promotions]

@@ -39,12 +39,14 @@ from mentalsim.training import (
     FOLDS,
     current_champion,
     fit_ranker,
+    list_models,
     load_campaign_data,
     regret_bounds,
     retrain,
     rollback,
     scene_split,
     training_rows,
+    unpin,
 )
 from mentalsim.training_benchmark import LABELS, synthetic_campaign
 
@@ -232,6 +234,47 @@ def test_a_batch_of_test_scenes_only_scores_the_champion_without_refitting(sessi
         champion = outcome.version if outcome.promoted else champion
     assert any(splits[i] == "test" for i in (12, 13, 14))
     assert len(models) == 1 + sum(o.retrained for o in outcomes[1:])  # no model for it
+
+
+def test_a_rolled_back_champion_stays_until_unpinned_and_every_change_is_logged(
+    sessions, monkeypatch, capsys
+):
+    """R15: the next batch's model used to undo a rollback at once, and each change wrote over
+    the model's reason. Now a rollback pins: the gate's model is stored rejected, the batch's
+    samples stay (a pin is no verdict on them, even under discard), and the history keeps
+    every change with who made it."""
+    from mentalsim.storage import ModelEvent
+
+    campaign = synthetic_campaign(
+        sessions, "pinned", scenes=36, variants=3, repetitions=10, initial=12, batch=12,
+        n_features=16, rejected_samples="discard",
+    )  # fmt: skip
+    v1 = retrain(sessions, campaign, 0).version
+    second = retrain(sessions, campaign, 1)
+    assert second.promoted
+    with sessions.begin() as session:
+        rollback(session, v1, actor="cli ops@host")
+    third = retrain(sessions, campaign, 2)
+    assert not third.promoted and f"champion v{v1} is pinned" in third.reason
+    assert _champions(sessions) == [v1]
+    with sessions() as session:
+        assert not any(session.scalars(select(Sample.rejected)))  # batch 2's samples stay
+        history = list_models(session)
+    by_version = {m["version"]: m for m in history}
+    assert by_version[v1]["pinned"] and [e["status"] for e in by_version[v1]["history"]] == [
+        "champion", "retired", "champion"
+    ]  # fmt: skip
+    assert by_version[v1]["history"][-1]["actor"] == "cli ops@host"
+    assert by_version[v1]["history"][0]["reason"].startswith("first model")  # kept, not lost
+    monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
+    assert main(["model", "unpin", str(v1)]) == 0
+    assert f"model v{v1} is unpinned" in capsys.readouterr().out
+    assert main(["model", "unpin", str(v1)]) == 2
+    assert "is not pinned" in capsys.readouterr().err
+    with sessions() as session:
+        assert session.scalar(
+            select(ModelEvent.reason).order_by(ModelEvent.id.desc()).limit(1)
+        ) == ("unpinned: the gate may replace it again")
 
 
 def test_rollback_makes_an_earlier_model_the_champion_again(sessions, monkeypatch, capsys):

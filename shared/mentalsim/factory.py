@@ -478,7 +478,11 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
                 Evaluation.campaign_id == campaign.id, Evaluation.batch == scene.batch
             )
         )
-        rejected = verdict is False and Policy.of(campaign.params).rejected_samples == "discard"
+        rejected = (
+            verdict is False
+            and Policy.of(campaign.params).rejected_samples == "discard"
+            and _discarded(session, campaign.id, scene.batch)  # not when a pin kept the champion
+        )
         for row in samples:
             if row["repetition"] not in known:
                 session.add(
@@ -552,6 +556,23 @@ def dispatch(
         mark_sent(sessions, sent, before)
         count += len(sent)
     return count
+
+
+def _discarded(session: Session, campaign_id: int, batch: int) -> bool:
+    """Whether the gate discarded the batch's samples (Algorithm 4 line 8): a rejection that
+    a pinned champion caused discards nothing (``training.rollback``)."""
+    return (
+        session.scalar(
+            select(Sample.id)
+            .join(Variant, Variant.id == Sample.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(
+                Scene.campaign_id == campaign_id, Scene.batch == batch, Sample.rejected.is_(True)
+            )
+            .limit(1)
+        )
+        is not None
+    )
 
 
 def _database_now(sessions: sessionmaker):

@@ -64,6 +64,7 @@ def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
     model of that object set yet; returns the new versions. Call inside a transaction."""
     from mentalsim.ranking import RPCRanker
     from mentalsim.storage import Model
+    from mentalsim.training import record_event
 
     versions = []
     for entry in entries(directory):
@@ -83,5 +84,6 @@ def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
         )
         session.add(row)
         session.flush()
+        record_event(session, row, "shipped")
         versions.append(row.version)
     return versions

@@ -226,7 +226,20 @@ class Model(Base):
     training_scenes: Mapped[int] = mapped_column(Integer)
     metrics: Mapped[dict] = mapped_column(JSON)
     model: Mapped[dict] = mapped_column(JSON)  # RPCRanker.to_dict()
+    pinned: Mapped[bool] = mapped_column(Boolean, default=False)  # chosen by hand: kept
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class ModelEvent(Base):
+    """One status change of a model (the registry's history): what it became, why, by whom."""
+
+    __tablename__ = "model_events"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    version: Mapped[int] = mapped_column(ForeignKey("models.version"), index=True)
+    status: Mapped[str] = mapped_column(String(10))  # champion | rejected | retired | unpinned
+    reason: Mapped[str] = mapped_column(Text)
+    actor: Mapped[str] = mapped_column(String(200))  # trainer host:pid, api, cli user@host
+    at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 
 class Evaluation(Base):

@@ -1,10 +1,11 @@
 """Trainer commands of ``mentalsim``: ``campaign create|show``, ``trainer``,
-``model list|rollback``, ``dataset export|replay`` and ``bench trainer``."""
+``model list|rollback|unpin``, ``dataset export|replay`` and ``bench trainer``."""
 
 from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
 import tempfile
 from pathlib import Path
@@ -129,9 +130,16 @@ def _cmd_model_list(args) -> int:
         print("no models yet (a trained campaign gets its first after its initial scenes)")
     for m in models:
         median = _number(m["metrics"].get("tau_w_median"))
+        pin = " (pinned)" if m["pinned"] else ""
         print(f"v{m['version']:<4} {m['status']:<9} {m['object_set']}  {m['training_scenes']} "
-              f"training scenes, tau_w {median}  {m['reason']}")  # fmt: skip
+              f"training scenes, tau_w {median}  {m['reason']}{pin}")  # fmt: skip
     return 0
+
+
+def _actor() -> str:
+    import getpass
+
+    return f"cli {getpass.getuser()}@{socket.gethostname()}"
 
 
 def _cmd_model_rollback(args) -> int:
@@ -139,8 +147,19 @@ def _cmd_model_rollback(args) -> int:
 
     _, sessions = _sessions()
     with sessions.begin() as session:
-        row = rollback(session, args.version)
-        print(f"model v{row.version} is the champion of {row.object_set} again ({row.reason})")
+        row = rollback(session, args.version, actor=_actor())
+        print(f"model v{row.version} is the champion of {row.object_set} again ({row.reason}); "
+              f"the gate keeps it until `mentalsim model unpin {row.version}`")  # fmt: skip
+    return 0
+
+
+def _cmd_model_unpin(args) -> int:
+    from mentalsim.training import unpin
+
+    _, sessions = _sessions()
+    with sessions.begin() as session:
+        row = unpin(session, args.version, actor=_actor())
+        print(f"model v{row.version} is unpinned: the gate may replace it again")
     return 0
 
 
@@ -426,6 +445,9 @@ def add_commands(commands, *, positive, scale) -> None:
     back = models.add_parser("rollback", help="make an earlier version the champion again")
     back.add_argument("version", type=positive, help="model version (see model list)")
     back.set_defaults(func=_cmd_model_rollback)
+    loose = models.add_parser("unpin", help="let the gate replace a rolled-back champion again")
+    loose.add_argument("version", type=positive, help="model version (see model list)")
+    loose.set_defaults(func=_cmd_model_unpin)
     ship = models.add_parser(
         "install-shipped", help="the shipped champions, for object sets without a model yet"
     )

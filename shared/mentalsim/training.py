@@ -50,6 +50,7 @@ from mentalsim.storage import (
     Evaluation,
     Features,
     Model,
+    ModelEvent,
     Sample,
     Scene,
     Training,
@@ -99,6 +100,10 @@ class ModelError(MentalsimError):
 
 class AlreadyChampionError(ModelError, ConflictError):
     """The model to promote is the champion already (the services: 409)."""
+
+
+class NotPinnedError(ModelError, ConflictError):
+    """The model to unpin is not pinned (the services: 409)."""
 
 
 @dataclass(frozen=True)
@@ -562,6 +567,15 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         if (None if current is None else current.version) != champion_version:
             return None  # rolled back or promoted meanwhile: compare again
         version = None if retrained else champion_version
+        pinned = promoted and retrained and current is not None and current.pinned
+        if pinned:  # chosen by hand (a rollback): the gate's verdict does not replace it
+            promoted, reason = (
+                False,
+                (
+                    f"{reason}; not promoted: champion v{current.version} is pinned (chosen by "
+                    "hand), unpin it to let the gate replace it"
+                ),
+            )
         if promoted and retrained and current is not None:  # retired first: one champion
             current.status = "retired"
             session.flush()
@@ -588,9 +602,12 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
             session.add(row)
             session.flush()
             version = row.version
+            record_event(session, row, _trainer_name())
         if promoted and retrained and current is not None:
             current.reason = f"replaced by v{version}"
-        if not promoted and model is not None and policy.rejected_samples == "discard":
+            record_event(session, current, _trainer_name())
+        discard = not promoted and not pinned and policy.rejected_samples == "discard"
+        if discard and model is not None:  # a pin is no verdict on the batch: samples stay
             session.execute(
                 update(Sample)
                 .where(
@@ -635,9 +652,17 @@ def _evaluation(session: Session, campaign_id: int, batch: int) -> Evaluation | 
     )
 
 
-def rollback(session: Session, version: int) -> Model:
-    """Make model ``version`` the champion of its object set again; the current champion is
-    retired. Call inside one transaction (``sessions.begin()``): the flip is atomic."""
+def record_event(session: Session, row: Model, actor: str, reason: str | None = None) -> None:
+    """Log ``row``'s status as it is now (the registry's history, ``model_events``)."""
+    reason = row.reason if reason is None else reason
+    session.add(ModelEvent(version=row.version, status=row.status, reason=reason, actor=actor))
+
+
+def rollback(session: Session, version: int, *, actor: str = "cli") -> Model:
+    """Make model ``version`` the champion of its object set again and **pin** it: the gate
+    stores later models as rejected until :func:`unpin`. The current champion is retired.
+    Both changes are logged. Call inside one transaction (``sessions.begin()``): the flip is
+    atomic."""
     row = session.get(Model, version, with_for_update=True)
     if row is None:
         raise ModelError(f"no model version {version} (see mentalsim model list)")
@@ -646,17 +671,42 @@ def rollback(session: Session, version: int) -> Model:
     current = champion_row(session, row.object_set, lock=True)
     if current is not None:
         current.status, current.reason = "retired", f"rolled back to v{version}"
+        current.pinned = False
         session.flush()  # retired before the other is champion: one champion per object set
+        record_event(session, current, actor)
     previous = "" if current is None else f" from v{current.version}"
-    row.status, row.reason = "champion", f"rolled back{previous} ({row.status} before)"
+    row.status, row.reason = "champion", f"rolled back{previous} ({row.status} before), pinned"
+    row.pinned = True
+    record_event(session, row, actor)
+    return row
+
+
+def unpin(session: Session, version: int, *, actor: str = "cli") -> Model:
+    """Let the gate replace the pinned champion ``version`` again (logged)."""
+    row = session.get(Model, version, with_for_update=True)
+    if row is None:
+        raise ModelError(f"no model version {version} (see mentalsim model list)")
+    if not row.pinned:
+        raise NotPinnedError(f"model v{version} is not pinned")
+    row.pinned = False
+    record_event(session, row, actor, reason="unpinned: the gate may replace it again")
     return row
 
 
 def list_models(session: Session, object_set: str | None = None) -> list[dict[str, Any]]:
-    """The registry, newest first, without the model coefficients."""
+    """The registry, newest first, without the model coefficients, each model with its
+    ``history`` (its logged status changes, oldest first) and whether it is ``pinned``."""
     query = select(Model).order_by(Model.version.desc())
     if object_set:
         query = query.where(Model.object_set == object_set)
+    models = list(session.scalars(query))
+    history: dict[int, list[dict[str, str]]] = {}
+    events = select(ModelEvent).where(ModelEvent.version.in_([m.version for m in models]))
+    for event in session.scalars(events.order_by(ModelEvent.id)):
+        history.setdefault(event.version, []).append({
+            "status": event.status, "reason": event.reason, "actor": event.actor,
+            "at": event.at.isoformat(timespec="seconds"),
+        })  # fmt: skip
     return [
         {
             "version": m.version,
@@ -667,7 +717,9 @@ def list_models(session: Session, object_set: str | None = None) -> list[dict[st
             "parent_version": m.parent_version,
             "training_scenes": m.training_scenes,
             "metrics": m.metrics,
+            "pinned": m.pinned,
             "created_at": m.created_at.isoformat(timespec="seconds"),
+            "history": history.get(m.version, []),
         }
-        for m in session.scalars(query)
+        for m in models
     ]

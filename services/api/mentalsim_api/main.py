@@ -10,7 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import Counter, Histogram
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import DataError, IntegrityError, OperationalError
 from sqlalchemy.exc import TimeoutError as SQLAlchemyTimeoutError
 
 from mentalsim.errors import ConflictError, MentalsimError, UnavailableError
@@ -139,6 +139,14 @@ def create_app() -> FastAPI:
             {"detail": "a concurrent request changed the same data first; retry"},
             status_code=409,
         )
+
+    @app.exception_handler(DataError)
+    async def _unstorable(request: Request, error: DataError):  # e.g. a NUL in a string
+        return JSONResponse(
+            {"detail": "a value of the request cannot be stored or searched for (a NUL "
+                       "character, a number out of range)"},
+            status_code=422,
+        )  # fmt: skip
 
     @app.exception_handler(UnavailableError)
     @app.exception_handler(OperationalError)
