@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from conftest import make_scene
 from mentalsim.clustering import clusters, plan_scene
@@ -84,3 +85,20 @@ def test_eight_objects_are_planned_into_one_sequence_that_keeps_stacks_in_order(
     # the first cluster plans with 4 extra passive objects (64 nodes), the second without (40)
     assert result.total_nodes == 64 + 40
     assert len(result.node_costs) == 7
+
+
+def test_a_scene_index_whose_stream_gives_no_stable_scene_is_drawn_again_not_fatal():
+    """Scene 248 of seed 0 (logistics, 2 variants) has no stable scene in its stream: a trained
+    campaign used to stall on it at every tick. It is drawn from a further stream, and the
+    scenes around it are exactly what they were."""
+    from mentalsim.generation import UnstableSceneError, generate_scene
+
+    scenario = BUILTIN_SCENARIOS["logistics"]
+    stream = np.random.default_rng(np.random.SeedSequence([0, 248]))
+    with pytest.raises(UnstableSceneError, match="could not generate a stable logistics scene"):
+        generate_scene(scenario, stream, variants=2)
+    before, failing, after = generate_scenes(scenario, 3, seed=0, variants=2, first=247)
+    assert len(failing) == 2 and failing[0] != before[0] and failing[0] != after[0]
+    again = generate_scene(scenario, np.random.default_rng(np.random.SeedSequence([0, 247])),
+                           variants=2)  # fmt: skip
+    assert before == again  # an index whose stream works is drawn as before

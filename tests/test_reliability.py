@@ -431,6 +431,31 @@ def test_a_store_that_fails_is_retried_and_then_requeued_uncharged(sessions, one
         assert job.error == "requeued: store failed (OperationalError)"
 
 
+def test_a_store_retried_through_an_outage_longer_than_staleness_keeps_its_job(
+    sessions, one_job, monkeypatch
+):
+    """The soak found it: the heartbeat stopped when planning ended, so a store retried for
+    longer than MENTALSIM_STALE_AFTER (a PostgreSQL restart) had the job reaped and its attempt
+    spent. The heartbeat now beats until the samples are stored."""
+    monkeypatch.setattr(factory, "STORE_RETRIES", (0.5, 0.5, 0.5))
+    real, calls, reaped = factory._store, [], []
+
+    def store_after_an_outage(*args):
+        calls.append(1)
+        reaped.extend(reap_stale_jobs(sessions, stale_after=0.8))  # the reaper, meanwhile
+        if len(calls) < 4:  # 1.5 s of outage: longer than the staleness limit
+            raise OperationalError("INSERT INTO samples", {}, Exception("connection is bad"))
+        return real(*args)
+
+    monkeypatch.setattr(factory, "_store", store_after_an_outage)
+    assert execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=0.2,
+                       stale_after=0.8, work=plan_variant) == "done"  # fmt: skip
+    assert reaped == [] and len(calls) == 4
+    with sessions() as session:
+        job = session.get(Job, one_job)
+        assert (job.status, job.attempts) == ("done", 1)
+
+
 def test_a_reaped_workers_late_writes_leave_the_new_attempts_claim_alone(sessions, one_job):
     """R6: a worker presumed lost (reaped) that is still alive used to write over the job that
     a second worker had taken: requeue it under it, or flip its state."""

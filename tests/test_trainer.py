@@ -46,7 +46,6 @@ from mentalsim.training import (
     rollback,
     scene_split,
     training_rows,
-    unpin,
 )
 from mentalsim.training_benchmark import LABELS, synthetic_campaign
 

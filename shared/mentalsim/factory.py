@@ -367,6 +367,14 @@ def execute_job(
         claim = _Claim(job_id, job.attempts, worker)
     beat = _Heartbeat(sessions, claim, heartbeat)
     beat.start()
+    try:  # beating until stored: a store retried through an outage is no lost worker
+        return _plan_and_store(sessions, claim, variant.id, work, scene_json, params, entropy)
+    finally:
+        beat.stop()
+
+
+def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entropy) -> str:
+    """Plan the claimed job, then store it (:data:`STORE_RETRIES`) or queue it again."""
     start = time.perf_counter()
     try:
         samples, features = work(scene_json, params, entropy)
@@ -391,19 +399,18 @@ def execute_job(
                 )  # fmt: skip
             ).rowcount
         return "retry" if changed else "superseded"
-    finally:
-        beat.stop()
     seconds = time.perf_counter() - start
-    for wait in (*STORE_RETRIES, None):
+    for wait in STORE_RETRIES:
         try:
-            return _store(sessions, claim, variant.id, samples, features, seconds)
+            return _store(sessions, claim, variant_id, samples, features, seconds)
         except SQLAlchemyError as error:  # the database, not the job: retry, then requeue
-            if wait is None:
-                reason = f"store failed ({type(error).__name__})"
-                return requeue(sessions, [job_id], reason, fence=claim.fence)
-            log.warning("job %s: store failed (%s), again in %g s", job_id, error, wait)
+            log.warning("job %s: store failed (%s), again in %g s", claim.job_id, error, wait)
             time.sleep(wait)
-    raise AssertionError("unreachable")
+    try:
+        return _store(sessions, claim, variant_id, samples, features, seconds)
+    except SQLAlchemyError as error:
+        reason = f"store failed ({type(error).__name__})"
+        return requeue(sessions, [claim.job_id], reason, fence=claim.fence)
 
 
 #: Seconds between the tries of storing a planned job before it is requeued uncharged.

@@ -1,5 +1,5 @@
 """Factory commands of ``mentalsim``: ``up``, ``api``, ``dashboard``, ``worker``, ``enqueue``,
-``status`` and ``migrate``."""
+``status``, ``soak`` and ``migrate``."""
 
 from __future__ import annotations
 
@@ -244,6 +244,12 @@ def _check_worker(workers: list[dict], stale_after: float) -> int:
     return 1
 
 
+def _cmd_soak(args) -> int:
+    from mentalsim.soak import run_command
+
+    return run_command(args.minutes, args.seed, args.out, as_json=args.json)
+
+
 def add_commands(commands, *, positive, scale) -> None:
     """Register the factory subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
     the argument types of the main parser for positive integers and noise scales)."""
@@ -292,6 +298,15 @@ def add_commands(commands, *, positive, scale) -> None:
         help="exit 1 unless a worker on this host reported within MENTALSIM_STALE_AFTER",
     )
     status.set_defaults(func=_cmd_status)
+
+    soak = commands.add_parser(
+        "soak", help="a seeded chaos soak of a real factory: faults, then the invariants"
+    )
+    soak.add_argument("--minutes", required=True, help="length of the fault phase (e.g. 4)")
+    soak.add_argument("--seed", type=int, default=0, help="seed of the faults and the scenes")
+    soak.add_argument("--out", help="directory of everything it starts (default: a new temp dir)")
+    soak.add_argument("--json", action="store_true")
+    soak.set_defaults(func=_cmd_soak)
 
     migrate = commands.add_parser("migrate", help="bring the database to the newest schema")
     migrate.set_defaults(func=_cmd_migrate)

@@ -14,6 +14,7 @@ settle it again.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections import Counter
 from dataclasses import dataclass
@@ -37,6 +38,11 @@ _SETTLE_SECONDS = 4.0
 _REST_LINEAR = 0.001  # m/s: a training scene is settled more strictly than a removal
 _REST_ANGULAR = 0.01  # rad/s
 _MAX_ATTEMPTS = 50
+_REDRAWS = 3  # further random streams tried for a scene index whose stream gives no stable scene
+
+
+class UnstableSceneError(SceneError):
+    """No stable scene came out of a random stream (``generate_scene``)."""
 
 
 @dataclass(frozen=True)
@@ -154,7 +160,7 @@ def generate_scene(
             variant = _drop(scenario, _vary(settled, rng))
             if variant is not None:
                 scenes.append(variant)
-    raise SceneError(f"could not generate a stable {scenario.name} scene of {names}")
+    raise UnstableSceneError(f"could not generate a stable {scenario.name} scene of {names}")
 
 
 def generate_scenes(
@@ -168,14 +174,23 @@ def generate_scenes(
     progress: bool = False,
 ) -> list[list[Scene]]:
     """Scenes ``first``.. ``first + n_scenes - 1`` with their variants; scene s is drawn from
-    ``SeedSequence([seed, s])``, so a campaign can grow without repeating a scene."""
+    ``SeedSequence([seed, s])``, so a campaign can grow without repeating a scene. A stream
+    that gives no stable scene (rare: one scene in a few hundred) is drawn again from
+    ``SeedSequence([seed, s, k])``, k = 1, 2, ...: a campaign never stalls on one index."""
+
+    def draw(s: int, k: int) -> list[Scene]:
+        entropy = [seed, s] if k == 0 else [seed, s, k]
+        rng = np.random.default_rng(np.random.SeedSequence(entropy))
+        return generate_scene(scenario, rng, types=types, variants=variants)
+
+    def one(s: int) -> list[Scene]:
+        for k in range(_REDRAWS):
+            with contextlib.suppress(UnstableSceneError):
+                return draw(s, k)
+        return draw(s, _REDRAWS)  # the last stream's error, if it fails too, is raised
+
     return [
-        generate_scene(
-            scenario,
-            np.random.default_rng(np.random.SeedSequence([seed, s])),
-            types=types,
-            variants=variants,
-        )
+        one(s)
         for s in tqdm(
             range(first, first + n_scenes), desc="generating", unit="scene", disable=not progress
         )
