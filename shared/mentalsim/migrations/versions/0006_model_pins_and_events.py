@@ -15,10 +15,11 @@ depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table("models") as table:
-        table.add_column(
-            sa.Column("pinned", sa.Boolean(), nullable=False, server_default=sa.false())
-        )
+    # a plain ADD COLUMN (SQLite has it): a batch copy of "models" would drop the table that
+    # evaluations reference, which SQLite's enforced foreign keys refuse on a populated database
+    op.add_column(
+        "models", sa.Column("pinned", sa.Boolean(), nullable=False, server_default=sa.false())
+    )
     op.create_table(
         "model_events",
         sa.Column("id", sa.Integer(), primary_key=True),
@@ -34,5 +35,4 @@ def upgrade() -> None:
 def downgrade() -> None:
     op.drop_index("ix_model_events_version", "model_events")
     op.drop_table("model_events")
-    with op.batch_alter_table("models") as table:
-        table.drop_column("pinned")
+    op.drop_column("models", "pinned")
