@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sqlalchemy import select, update
+from sqlalchemy.exc import OperationalError
 
 from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
 from mentalsim.campaigns import learning_curve
@@ -698,3 +699,35 @@ def test_two_trainers_retraining_one_batch_record_it_once_and_leave_no_training_
         states = sorted(session.scalars(select(Training.status)))
         evaluations = session.scalars(select(Evaluation.batch)).all()
     assert states == ["done", "failed"] and evaluations == [0]
+
+
+def test_a_trainer_that_lost_the_database_mid_training_closes_its_row_when_it_tries_again(
+    sessions, monkeypatch
+):
+    """The soak found it: with PostgreSQL down, a live trainer could store neither the
+    training nor its failure; it trained the batch again under a new row and the first stayed
+    'running', a trainer that died mid-training to every reader."""
+    from mentalsim import training
+
+    campaign = _two_batches(sessions)
+    real, sessions_down = training._mark_failed, []
+
+    def database_down(*args, **kwargs):  # storing the failure fails as well
+        sessions_down.append(1)
+        raise OperationalError("UPDATE trainings", {}, Exception("server closed the connection"))
+
+    def record_fails(*args, **kwargs):
+        raise OperationalError("INSERT INTO models", {}, Exception("server closed the connection"))
+
+    monkeypatch.setattr(training, "_mark_failed", database_down)
+    monkeypatch.setattr(training, "_train_and_record", record_fails)
+    with pytest.raises(OperationalError):
+        retrain(sessions, campaign, 0)
+    monkeypatch.undo()
+    assert sessions_down and training._mark_failed is real
+    outcome = retrain(sessions, campaign, 0)  # the same trainer, the database back
+    assert outcome is not None
+    with sessions() as session:
+        rows = session.execute(select(Training.status, Training.error).order_by(Training.id)).all()
+    assert [status for status, _ in rows] == ["failed", "done"]
+    assert rows[0].error.startswith("not recorded (the database was lost); tried again")

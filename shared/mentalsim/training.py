@@ -504,6 +504,14 @@ def retrain(
         session.add(training)
         session.flush()
         training_id = training.id
+        session.execute(  # this trainer's earlier try of the batch, if the database went away
+            update(Training)  # before it could record how that try ended
+            .where(Training.campaign_id == campaign_id, Training.batch == batch,
+                   Training.trainer == training.trainer, Training.status == "running",
+                   Training.id != training_id)
+            .values(status="failed", finished_at=utcnow(), error="not recorded (the database "
+                    f"was lost); tried again as training {training_id}")
+        )  # fmt: skip
     try:
         outcome = _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause)
         if outcome is None:  # lost a race: the row must not look like a trainer still running
