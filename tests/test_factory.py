@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -308,9 +309,7 @@ def test_a_queued_job_whose_message_was_lost_is_sent_again_once_the_queue_is_emp
         engine.dispose()
 
 
-def test_the_worker_healthcheck_fails_once_the_worker_on_this_host_stops_reporting(
-    broker, tmp_path
-):
+def test_a_killed_worker_fails_the_healthcheck_and_shows_as_lost_in_status(broker, tmp_path):
     with fresh_database("sqlite", tmp_path) as database:
         env = factory_env(database, broker.url, tmp_path, MENTALSIM_STALE_AFTER="3")
         check = [sys.executable, "-m", "mentalsim.cli", "status", "--check-worker"]
@@ -329,3 +328,5 @@ def test_the_worker_healthcheck_fails_once_the_worker_on_this_host_stops_reporti
         after = healthcheck()
         assert after.returncode == 1
         assert "no heartbeat from a worker on" in after.stderr
+        status = subprocess.run([*check[:-1], "--json"], env=env, capture_output=True, text=True)
+        assert [w["state"] for w in json.loads(status.stdout)["workers"]] == ["lost"]

@@ -92,3 +92,22 @@ def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_pa
     )  # fmt: skip
     curve = json.loads(show.stdout)
     assert [e["batch"] for e in curve["evaluations"]] == [0, 1, 2]  # one point per batch
+
+
+def test_a_killed_up_leaves_no_process_of_its_factory_running(tmp_path):
+    import psutil
+
+    env = up_env(tmp_path)
+    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115
+    up = subprocess.Popen([*CLI, "up", "--workers", "1"], env=env, stdout=log, stderr=log)
+    try:
+        api = f"http://127.0.0.1:{env['MENTALSIM_API_PORT']}"
+        wait_for(lambda: _get(f"{api}/healthz") == 200, 90, "the API to answer")
+        factory = psutil.Process(up.pid).children(recursive=True)  # redis, services, pools
+        assert len(factory) >= 5
+        up.kill()  # SIGKILL: no chance to stop anything itself
+        up.wait(timeout=10)
+        _, alive = psutil.wait_procs(factory, timeout=45)
+    finally:
+        log.close()
+    assert [p.pid for p in alive] == [], [" ".join(p.cmdline()[:4]) for p in alive]

@@ -58,7 +58,8 @@ class RedisServer:
         except redis.RedisError:
             return False
 
-    def start(self) -> RedisServer:
+    def start(self, *, preexec_fn=None) -> RedisServer:
+        """Start it (``preexec_fn``: run in the child before ``exec``, as for ``Popen``)."""
         if self.ping():
             raise BrokerError(f"something already listens on port {self.port}: {self.url}")
         self.data_dir.mkdir(parents=True, exist_ok=True)
@@ -72,7 +73,9 @@ class RedisServer:
             "--protected-mode", "yes",
             "--logfile", str(self.data_dir / "redis.log"),
         ]  # fmt: skip
-        self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self.process = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=preexec_fn
+        )
         deadline = time.monotonic() + _START_TIMEOUT
         while time.monotonic() < deadline:
             if self.process.poll() is not None:

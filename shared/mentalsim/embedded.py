@@ -9,11 +9,13 @@ append-only file.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
 import sys
 import time
+from functools import partial
 from urllib.parse import urlparse
 
 from mentalsim.broker import RedisServer
@@ -22,6 +24,8 @@ from mentalsim.storage import make_engine, make_sessions, migrate
 
 _STOP_GRACE = 15.0  # seconds a worker gets to finish its shutdown before it is killed
 _LINE_EVERY = 10.0  # seconds between progress lines when stderr is not a terminal
+_PR_SET_PDEATHSIG = 1  # prctl(2)
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C, kill, closed terminal
 
 
 def worker_command(concurrency: int, name: str = "worker") -> list[str]:
@@ -73,6 +77,18 @@ def open_browser(url: str) -> bool:
     return webbrowser.open(url)
 
 
+def die_with_parent(death_signal: int = signal.SIGTERM) -> None:
+    """``preexec_fn`` of the factory's processes: on Linux the child gets ``death_signal`` when
+    the thread that started it ends, however its process dies (SIGKILL, a crash), so nothing
+    is left running without its ``mentalsim up``. Elsewhere it does nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, death_signal)
+    if os.getppid() != parent:  # the parent died before the call: it will never be signalled
+        os._exit(1)
+
+
 def _local(url: str) -> bool:
     return urlparse(url).hostname in ("127.0.0.1", "localhost")
 
@@ -101,7 +117,7 @@ class Factory:
         self._logs: list = []
         self.logs = settings.var_dir / "logs"
 
-    def _spawn(self, name: str, command: list[str]) -> None:
+    def _spawn(self, name: str, command: list[str], death_signal=signal.SIGTERM) -> None:
         log = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop()
         self._logs.append(log)
         self.processes.append(
@@ -110,6 +126,7 @@ class Factory:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,  # its own process group: stopped as a whole
+                preexec_fn=partial(die_with_parent, death_signal),
                 env=self.env,
             )
         )
@@ -118,9 +135,11 @@ class Factory:
         self.logs.mkdir(parents=True, exist_ok=True)
         redis = RedisServer(self.settings.redis_url, self.settings.var_dir / "redis")
         if _local(self.settings.redis_url) and not redis.ping():
-            self.redis = redis.start()
+            self.redis = redis.start(preexec_fn=die_with_parent)
         migrate(self.settings.database_url)
-        self._spawn("worker", worker_command(self.workers))
+        # SIGKILL: a worker's warm shutdown would retry its broker forever once the Redis
+        # beside it is gone too; its running jobs are requeued (acks late, the reaper)
+        self._spawn("worker", worker_command(self.workers), death_signal=signal.SIGKILL)
         if self.trainer:
             self._spawn("trainer", trainer_command())
         if self.api:
@@ -187,7 +206,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
 
     # Ctrl-C and SIGTERM only set the flag: no KeyboardInterrupt that a library on the loop's
     # path could swallow, and the loop ends within a second, wherever it was
-    previous = {number: signal.signal(number, _stop) for number in (signal.SIGINT, signal.SIGTERM)}
+    previous = {number: signal.signal(number, _stop) for number in _STOP_SIGNALS}
     with Factory(settings, workers=workers, api=True, dashboard=True) as factory:
         if on_start is not None:
             on_start()
@@ -197,7 +216,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
         try:
             while not stop["now"]:
                 with sessions() as session:
-                    summary = status_summary(session)
+                    summary = status_summary(session, stale_after=settings.stale_after)
                     training = until_done and pending_work(session)
                 jobs = summary["jobs"]
                 total = sum(jobs.values())

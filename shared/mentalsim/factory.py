@@ -620,8 +620,14 @@ def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:
         ))  # fmt: skip
 
 
-def status_summary(session: Session, *, window: float = 600.0) -> dict[str, Any]:
-    """Jobs by state, throughput over the last ``window`` seconds, workers and their states."""
+def status_summary(
+    session: Session, *, stale_after: float, window: float = 600.0
+) -> dict[str, Any]:
+    """Jobs by state, throughput over the last ``window`` seconds, workers and their states.
+
+    A worker that has not reported for ``stale_after`` seconds (killed, frozen, cut off) is
+    ``lost``, whatever it last wrote; a stopped one stays ``stopped``.
+    """
     counts = dict.fromkeys(("queued", "running", "done", "failed"), 0)
     for state, n in session.execute(select(Job.status, func.count()).group_by(Job.status)):
         counts[state] = n
@@ -633,13 +639,14 @@ def status_summary(session: Session, *, window: float = 600.0) -> dict[str, Any]
     workers = [
         {
             "name": w.name,
-            "state": w.state,
-            "heartbeat_age": (now - w.heartbeat_at).total_seconds(),
+            "state": "lost" if w.state != "stopped" and age > stale_after else w.state,
+            "heartbeat_age": age,
             "host_cpu": w.host_cpu,
             "other_cpu": w.other_cpu,
             "concurrency": w.concurrency,
         }
         for w in session.scalars(select(Worker).order_by(Worker.name))
+        for age in [(now - w.heartbeat_at).total_seconds()]
     ]
     return {
         "jobs": counts,

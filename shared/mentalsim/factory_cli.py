@@ -191,7 +191,7 @@ def _cmd_status(args) -> int:
     settings = load_settings()
     migrate(settings.database_url)
     with make_sessions(make_engine(settings.database_url))() as session:
-        summary = status_summary(session)
+        summary = status_summary(session, stale_after=settings.stale_after)
     if args.check_worker:
         return _check_worker(summary["workers"], settings.stale_after)
     if args.json:

@@ -162,10 +162,12 @@ def queue_depth(redis_url: str) -> int | None:
         return None
 
 
-def factory_overview(session: Session, redis_url: str, *, window: float = 600.0) -> dict:
+def factory_overview(
+    session: Session, redis_url: str, *, stale_after: float, window: float = 600.0
+) -> dict:
     """:func:`mentalsim.factory.status_summary` plus ``queue_depth`` and the jobs of each
     campaign by state."""
-    summary = status_summary(session, window=window)
+    summary = status_summary(session, stale_after=stale_after, window=window)
     per_campaign: dict[str, dict[str, int]] = {}
     for name, state, n in session.execute(
         select(Campaign.name, Job.status, func.count())

@@ -57,9 +57,14 @@ class State:
             pool.submit(time.sleep, 0.05)
 
     def close(self) -> None:
+        """Stop the planning processes now, abandoning plans in progress: left to finish,
+        they (and the forkserver that waits for them) would outlive the API."""
         with self._lock:
             if self._planning is not None:
+                processes = list((self._planning._processes or {}).values())
                 self._planning.shutdown(wait=False, cancel_futures=True)
+                for process in processes:
+                    process.terminate()
                 self._planning = None
 
     def visibility(self, scene) -> VisibilityCalibration:

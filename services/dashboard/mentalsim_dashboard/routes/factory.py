@@ -15,7 +15,9 @@ router = APIRouter(prefix="/api", tags=["factory"])
 @router.get("/factory")
 def get_factory(session: SessionDep, state: StateDep) -> dict[str, Any]:
     """Jobs by state, jobs per hour (last 10 min), queue depth and each worker's state."""
-    return factory_overview(session, state.settings.redis_url)
+    return factory_overview(
+        session, state.settings.redis_url, stale_after=state.settings.stale_after
+    )
 
 
 @router.get("/models")

@@ -22,6 +22,7 @@
     outside_window: "outside the time window",
     starting: "starting",
     stopped: "stopped",
+    lost: "lost (no heartbeat)",
   };
   const HISTOGRAM_ROWS = 10;
 
