@@ -7,12 +7,13 @@ import json
 from dataclasses import replace
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from mentalsim import shipped
 from mentalsim.campaigns import learning_curve
-from mentalsim.storage import Model, make_engine, make_sessions
+from mentalsim.storage import Model, Sample, make_engine, make_sessions
 from mentalsim.training import (
+    SHIPPED_MIN_TEST_SCENES,
     current_champion,
     fit_ranker,
     load_campaign_data,
@@ -22,10 +23,11 @@ from mentalsim.training import (
 from mentalsim.training_benchmark import OBJECT_SET, synthetic_campaign
 
 
-def _campaign(sessions, name="night"):
+def _campaign(sessions, name="night", scenes=24, **policy):
     return synthetic_campaign(
-        sessions, name, scenes=24, variants=2, repetitions=6, initial=24, batch=1, n_features=16
-    )
+        sessions, name, scenes=scenes, variants=2, repetitions=6, initial=scenes, batch=1,
+        n_features=16, **policy,
+    )  # fmt: skip
 
 
 def _ship(sessions, campaign, directory, *, reversed_labels=False):
@@ -71,15 +73,39 @@ def test_a_campaigns_model_does_not_replace_a_better_shipped_champion(sessions, 
 
 
 def test_a_campaigns_model_replaces_a_worse_shipped_champion_through_the_gate(sessions, tmp_path):
-    campaign = _campaign(sessions)
+    campaign = _campaign(sessions, scenes=72)
     (version,) = _ship(sessions, campaign, tmp_path / "champions", reversed_labels=True)
     outcome = retrain(sessions, campaign, 0)
+    with sessions() as session:
+        assert (
+            len(load_campaign_data(session, campaign, up_to_batch=0).split("test"))
+            >= SHIPPED_MIN_TEST_SCENES
+        )
     assert outcome.promoted and outcome.champion_median is not None  # compared, then promoted
     with sessions() as session:
         assert session.get(Model, version).status == "retired"
         assert session.get(Model, outcome.version).status == "champion"
         (evaluation,) = learning_curve(session, "night")["evaluations"]
     assert evaluation["champion_version"] == version and evaluation["champion_shipped"]
+
+
+def test_a_small_campaign_does_not_replace_even_a_worse_shipped_champion_and_keeps_its_samples(
+    sessions, tmp_path
+):
+    campaign = _campaign(sessions, rejected_samples="discard")  # 24 scenes: 8 test scenes
+    (version,) = _ship(sessions, campaign, tmp_path / "champions", reversed_labels=True)
+    outcome = retrain(sessions, campaign, 0)
+    assert outcome.median > outcome.champion_median  # the gate alone would promote it
+    assert not outcome.promoted
+    assert f"shipped champion v{version} is replaced on >= {SHIPPED_MIN_TEST_SCENES}" in (
+        outcome.reason
+    )
+    with sessions() as session:
+        assert session.get(Model, version).status == "champion"
+        assert session.scalar(select(func.count()).where(Sample.rejected)) == 0  # no verdict
+        against = learning_curve(session, "night")["against_shipped"]  # what the dashboard says
+    assert against == {"version": version, "compared": 1, "beaten": None, "test_scenes": 8,
+                       "min_test_scenes": SHIPPED_MIN_TEST_SCENES}  # fmt: skip
 
 
 def test_campaign_show_says_whether_the_shipped_champion_was_beaten(sessions, tmp_path, capsys):

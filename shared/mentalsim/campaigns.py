@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from mentalsim.errors import ConflictError, MentalsimError
 from mentalsim.factory import CampaignSpec, enqueue_scenes, new_campaign, send_queued
 from mentalsim.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
-from mentalsim.training import Outcome, Policy, retrain, scene_split
+from mentalsim.training import SHIPPED_MIN_TEST_SCENES, Outcome, Policy, retrain, scene_split
 
 log = logging.getLogger("mentalsim.trainer")
 
@@ -259,7 +259,8 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
     be fitted. ``champion_version`` is the champion the model was compared with, and
     ``champion_shipped`` whether that was a shipped champion (:mod:`mentalsim.shipped`), not a
     campaign's model. ``policy`` is the campaign's training policy
-    (:class:`mentalsim.training.Policy`).
+    (:class:`mentalsim.training.Policy`). ``against_shipped`` says whether the campaign's
+    models have beaten the shipped champion they were compared with (None if none was).
     """
     campaign = find_campaign(session, campaign_name)
     rows = session.scalars(
@@ -290,6 +291,24 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
             Training.campaign_id == campaign.id, Training.status == "running"
         )
     ).all()
+    evaluations = [
+        {
+            "batch": e.batch,
+            "training_scenes": e.training_scenes,
+            "test_scenes": e.test_scenes,
+            "tau_w_median": e.median,
+            "tau_w_q1": e.q1,
+            "tau_w_q3": e.q3,
+            "champion_tau_w_median": e.champion_median,
+            "promoted": e.promoted,
+            "retrained": fitted[e.batch],
+            "model_version": e.model_version,
+            "champion_version": compared.get(e.batch),
+            "champion_shipped": compared.get(e.batch) in shipped,
+            "seconds": e.seconds,
+        }
+        for e in rows
+    ]
     return {
         "campaign": campaign.name,
         "scenario": campaign.scenario,
@@ -298,22 +317,24 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
         "policy": asdict(Policy.of(campaign.params)) if "initial" in campaign.params else None,
         "state": campaign_state(session, campaign) if "initial" in campaign.params else None,
         "trainings_not_finished": list(running),
-        "evaluations": [
-            {
-                "batch": e.batch,
-                "training_scenes": e.training_scenes,
-                "test_scenes": e.test_scenes,
-                "tau_w_median": e.median,
-                "tau_w_q1": e.q1,
-                "tau_w_q3": e.q3,
-                "champion_tau_w_median": e.champion_median,
-                "promoted": e.promoted,
-                "retrained": fitted[e.batch],
-                "model_version": e.model_version,
-                "champion_version": compared.get(e.batch),
-                "champion_shipped": compared.get(e.batch) in shipped,
-                "seconds": e.seconds,
-            }
-            for e in rows
-        ],
+        "evaluations": evaluations,
+        "against_shipped": _against_shipped(evaluations),
     }
+
+
+def _against_shipped(evaluations: list[dict]) -> dict | None:
+    """The shipped champion the campaign's fitted models were compared with: its ``version``,
+    how many were ``compared``, the first that ``beaten`` it (batch and version, or None), and
+    the test scenes a campaign needs to replace it (:data:`SHIPPED_MIN_TEST_SCENES`)."""
+    against = [e for e in evaluations if e["champion_shipped"] and e["retrained"]]
+    if not against:
+        return None
+    beaten = next((e for e in against if e["promoted"]), None)
+    return {
+        "version": against[0]["champion_version"],
+        "compared": len(against),
+        "beaten": None if beaten is None else {"batch": beaten["batch"],
+                                               "version": beaten["model_version"]},
+        "test_scenes": against[-1]["test_scenes"],
+        "min_test_scenes": SHIPPED_MIN_TEST_SCENES,
+    }  # fmt: skip

@@ -84,16 +84,14 @@ def _cmd_campaign_show(args) -> int:
             verdict += f" (against{shipped} v{e['champion_version']})"
         print(f"{e['batch']:5d}  {e['training_scenes']:5d}  {e['test_scenes']:4d}  {median:>12} "
               f"{quartiles:<16} {_number(e['champion_tau_w_median']):>8}  {verdict}")  # fmt: skip
-    against = [e for e in curve["evaluations"] if e["champion_shipped"] and e["retrained"]]
-    if against:
-        beaten = [e for e in against if e["promoted"]]
-        print(
-            f"the shipped champion v{against[0]['champion_version']}: beaten at batch "
-            f"{beaten[0]['batch']} by v{beaten[0]['model_version']}"
-            if beaten
-            else f"the shipped champion v{against[0]['champion_version']}: not beaten yet "
-            f"({len(against)} model(s) scored below it on the campaign's test scenes)"
-        )
+    against = curve["against_shipped"]
+    if against and against["beaten"]:
+        print(f"the shipped champion v{against['version']}: beaten at batch "
+              f"{against['beaten']['batch']} by v{against['beaten']['version']}")  # fmt: skip
+    elif against:
+        print(f"the shipped champion v{against['version']}: not beaten yet ({against['compared']} "
+              f"model(s) compared on {against['test_scenes']} test scenes; it is replaced on >= "
+              f"{against['min_test_scenes']} only)")  # fmt: skip
     return 0
 
 

@@ -2,26 +2,27 @@
 lines 6-8; Sections 6.2.6-6.2.7), and the model registry.
 
 After a batch of a campaign is planned, :func:`retrain` fits an RPC ranker (soft voting, no
-preference weights, the configuration chosen in Section 6.2.6) on the features of the
-campaign's training variants and the sequences of their samples (every variant weighing 1),
-with its ridge strength chosen by cross-validation over the training base scenes, and
-evaluates it on the test scenes: each test base scene has its **first-ranked sequence** (the
-most frequent over all its samples) as reference and its own preference weights ``w_ij``
-(Eq. 4.5, from all its samples); the model's prediction on each variant's features gives a
-``tau_w`` (Eq. 4.8-4.10), averaged per scene; the evaluation keeps the median and quartiles
-over the test scenes. The current champion of the object set is evaluated on the same test
-scenes; the new model is promoted if ``tau_w`` did not drop (new median >= champion median),
-otherwise it is stored as rejected, and what happens to the batch's samples is the campaign's
-:class:`Policy`: ``discard`` marks them rejected (kept for audit, excluded from later training
-and tests: Algorithm 4 line 8), ``keep`` leaves them in the pool. When the training set is the
-champion's own (a batch of test scenes only), the fit would reproduce the champion: it is not
-refitted, only scored on the grown test set. With the ``regret`` pair weights every pairwise
-training example weighs what getting that pair wrong costs in the planner's own search
-(beyond the paper, :func:`training_rows`).
+preference weights, the configuration chosen in Section 6.2.6) on the features of the campaign's
+training variants and the sequences of their samples (every variant weighing 1), with its ridge
+strength chosen by cross-validation over the training base scenes, and evaluates it on the test
+scenes: each test base scene has its **first-ranked sequence** (the most frequent over all its
+samples) as reference and its own preference weights ``w_ij`` (Eq. 4.5, from all its samples);
+the model's prediction on each variant's features gives a ``tau_w`` (Eq. 4.8-4.10), averaged per
+scene; the evaluation keeps the median and quartiles over the test scenes. The current champion
+of the object set is evaluated on the same test scenes; the new model is promoted if ``tau_w``
+did not drop (new median >= champion median), unless the champion is held (pinned by hand, or
+shipped and the test scenes fewer than :data:`SHIPPED_MIN_TEST_SCENES`); otherwise it is stored
+as rejected, and what happens to the batch's samples is the campaign's :class:`Policy`:
+``discard`` marks them rejected (kept for audit, excluded from later training and tests:
+Algorithm 4 line 8), ``keep`` leaves them in the pool. When the training set is the champion's
+own (a batch of test scenes only), the fit would reproduce the champion: it is not refitted,
+only scored on the grown test set. With the ``regret`` pair weights every pairwise training
+example weighs what getting that pair wrong costs in the planner's own search (beyond the paper,
+:func:`training_rows`).
 
-Crash safety: fitting and evaluating happen outside any transaction; one transaction then
-stores the model, the evaluation, the status flips and the rejections. A trainer killed before
-that commit leaves only a ``trainings`` row in state ``running`` and the old champion intact.
+Crash safety: fitting and evaluating happen outside any transaction; one transaction then stores
+the model, the evaluation, the status flips and the rejections. A trainer killed before that
+commit leaves only a ``trainings`` row in state ``running`` and the old champion intact.
 """
 
 from __future__ import annotations
@@ -92,6 +93,10 @@ REGRET_SCALE = 1.0
 #: and lost fewer objects (docs/trainer.md).
 BASES = ("logistic", "boosted_trees")
 DEFAULT_DEPLOYMENT_BASE = "boosted_trees"
+#: A shipped champion was chosen on 120 validation scenes of executed damage (docs/trainer.md);
+#: a campaign's model replaces one only on at least this many test scenes: a median over the 3
+#: of a demo says little (a 6-scene demo model once beat a 180-scene champion 1.000 to 0.933).
+SHIPPED_MIN_TEST_SCENES = 20
 
 
 class ModelError(MentalsimError):
@@ -575,15 +580,9 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         if (None if current is None else current.version) != champion_version:
             return None  # rolled back or promoted meanwhile: compare again
         version = None if retrained else champion_version
-        pinned = promoted and retrained and current is not None and current.pinned
-        if pinned:  # chosen by hand (a rollback): the gate's verdict does not replace it
-            promoted, reason = (
-                False,
-                (
-                    f"{reason}; not promoted: champion v{current.version} is pinned (chosen by "
-                    "hand), unpin it to let the gate replace it"
-                ),
-            )
+        held = _held(current, len(references)) if promoted and retrained else None
+        if held:  # the gate's verdict does not replace this champion (yet)
+            promoted, reason = False, f"{reason}; not promoted: {held}"
         if promoted and retrained and current is not None:  # retired first: one champion
             current.status = "retired"
             session.flush()
@@ -614,8 +613,8 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         if promoted and retrained and current is not None:
             current.reason = f"replaced by v{version}"
             record_event(session, current, _trainer_name())
-        discard = not promoted and not pinned and policy.rejected_samples == "discard"
-        if discard and model is not None:  # a pin is no verdict on the batch: samples stay
+        discard = not promoted and not held and policy.rejected_samples == "discard"
+        if discard and model is not None:  # a hold is no verdict on the batch: samples stay
             session.execute(
                 update(Sample)
                 .where(
@@ -652,6 +651,24 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         batch, version, promoted, new.median, None if old is None else old.median,
         n_train, seconds, reason, retrained,
     )  # fmt: skip
+
+
+def _held(champion: Model | None, test_scenes: int) -> str | None:
+    """Why a champion that the gate would replace stays, or None: it is pinned (chosen by
+    hand), or it is shipped and the campaign has fewer than :data:`SHIPPED_MIN_TEST_SCENES`."""
+    if champion is None:
+        return None
+    if champion.pinned:
+        return (
+            f"champion v{champion.version} is pinned (chosen by hand), unpin it to let the "
+            "gate replace it"
+        )
+    if champion.metrics.get("shipped") and test_scenes < SHIPPED_MIN_TEST_SCENES:
+        return (
+            f"shipped champion v{champion.version} is replaced on >= "
+            f"{SHIPPED_MIN_TEST_SCENES} test scenes only ({test_scenes} here)"
+        )
+    return None
 
 
 def _evaluation(session: Session, campaign_id: int, batch: int) -> Evaluation | None:

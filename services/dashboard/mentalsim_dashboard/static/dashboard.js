@@ -192,9 +192,17 @@
       ? `; training batch ${curve.trainings_not_finished.join(", ")} now`
       : "";
     const slope = curve.fit ? `; best fit slope ${fixed(curve.fit.slope * 10)} per 10 scenes` : "";
+    const shipped = curve.against_shipped;
+    const versus = !shipped
+      ? ""
+      : shipped.beaten
+        ? `; beat the shipped champion v${shipped.version} at batch ${shipped.beaten.batch}`
+        : `; the shipped champion v${shipped.version} not beaten yet (it is replaced on ` +
+          `≥ ${shipped.min_test_scenes} test scenes only, ${shipped.test_scenes} here)`;
     $("curve-caption").textContent =
       `${curve.campaign}: ${curve.scenario}, objects ${curve.object_set.join(", ")}; ` +
-      `${points.length}${batches ? " of " + batches : ""} batches evaluated${training}${slope}`;
+      `${points.length}${batches ? " of " + batches : ""} batches evaluated` +
+      `${training}${slope}${versus}`;
     const at = (key) => points.map((e) => ({ x: e.training_scenes, y: e[key] }));
     const chart = curveChart();
     const [q1, q3, median, promoted, rejected, fit] = chart.data.datasets;
