@@ -23,7 +23,7 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 from threadpoolctl import threadpool_limits
 
 from mentalsim.errors import RankingInputError
-from mentalsim.ranking import _SHARED_CHECKS, FORMAT, RPCRanker, _merge
+from mentalsim.ranking import _SHARED_CHECKS, FORMAT, RPCRanker, _merge, json_params
 
 BASE = "boosted_trees"  # the model file's "base"
 FORMAT_VERSION = 3  # the first version with "base"
@@ -181,11 +181,7 @@ class BoostedRPCRanker(RPCRanker):
     def to_dict(self) -> dict[str, Any]:
         """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
         self._check_fitted()
-        params = self.get_params()
-        if not (
-            params["preference_weights"] is None or isinstance(params["preference_weights"], str)
-        ):
-            params["preference_weights"] = np.asarray(params["preference_weights"]).tolist()
+        params = json_params(self.get_params())
         first, second = np.triu_indices(len(self.label_names_), k=1)
         pairs = [
             {"labels": [int(i), int(j)], **pair}

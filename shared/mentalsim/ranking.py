@@ -75,6 +75,14 @@ _CV_CHECKS = {
 }
 
 
+def json_params(params: dict[str, Any]) -> dict[str, Any]:
+    """A ranker's ``get_params()`` as JSON data: a matrix of ``preference_weights`` as lists."""
+    weights = params["preference_weights"]
+    if not (weights is None or isinstance(weights, str)):
+        params["preference_weights"] = np.asarray(weights).tolist()
+    return params
+
+
 class RPCRanker(BaseEstimator):
     """Label ranking by pairwise comparison with ridge logistic base classifiers.
 
@@ -302,11 +310,7 @@ default=None
     def to_dict(self) -> dict[str, Any]:
         """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
         self._check_fitted()
-        params = self._ranker_params()
-        if not (
-            params["preference_weights"] is None or isinstance(params["preference_weights"], str)
-        ):
-            params["preference_weights"] = np.asarray(params["preference_weights"]).tolist()
+        params = json_params(self._ranker_params())
         params["C"], params["tol"] = float(params["C"]), float(params["tol"])
         params["max_iter"] = int(params["max_iter"])
         pairs = []
