@@ -1,12 +1,46 @@
-# One image for every service of the factory (see docker-compose.yml).
-FROM python:3.11-slim
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+# One image for every service of the factory (see docker-compose.yml). Build it with
+# scripts/docker-build: the engine needs no registry and no network, because the Python
+# dependencies come from var/wheelhouse (scripts/wheelhouse, pinned by constraints.txt) and
+# the base from scripts/docker-base. On a host with a registry, BASE may stay python:3.11-slim.
+ARG BASE=python:3.11-slim
+
+# The dependencies, in a stage of their own so that the wheels never reach the image.
+FROM ${BASE} AS deps
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY constraints.txt /tmp/build/constraints.txt
+COPY var/wheelhouse /tmp/build/wheelhouse
+RUN python3 -m venv /opt/mentalsim \
+ && /opt/mentalsim/bin/pip install --no-index --find-links /tmp/build/wheelhouse \
+      -c /tmp/build/constraints.txt -r /tmp/build/wheelhouse/requirements.txt
+
+# mentalsim itself (--no-deps), installed into an empty venv at the same path and staged
+# under /stage: the image takes it in one layer. Each build step on the small base is quick;
+# on the full image every step costs seconds (fuse-overlayfs), so code changes build here.
+FROM ${BASE} AS code
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY constraints.txt /tmp/build/constraints.txt
+COPY var/wheelhouse/setuptools-*.whl var/wheelhouse/wheel-*.whl var/wheelhouse/packaging-*.whl \
+     /tmp/build/backend/
+RUN python3 -m venv /opt/mentalsim \
+ && /opt/mentalsim/bin/pip install --no-index --find-links /tmp/build/backend \
+      -c /tmp/build/constraints.txt setuptools wheel
+COPY pyproject.toml README.md /src/
+COPY shared /src/shared
+COPY services /src/services
+RUN /opt/mentalsim/bin/pip install --no-index --no-deps --no-build-isolation --root /stage /src
+
+FROM ${BASE}
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 VIRTUAL_ENV=/opt/mentalsim PATH=/opt/mentalsim/bin:$PATH
+# runtime data (MENTALSIM_VAR) and computed calibrations (MENTALSIM_CACHE/visibility) in a
+# directory the user owns; /app (examples/) and the venv are root's
+RUN useradd --create-home --uid 1000 mentalsim \
+ && mkdir /home/mentalsim/var && chown mentalsim:mentalsim /home/mentalsim/var
+ENV MENTALSIM_VAR=/home/mentalsim/var MENTALSIM_CACHE=/home/mentalsim/var
 WORKDIR /app
-COPY pyproject.toml README.md ./
-COPY shared shared
-COPY services services
-RUN pip install .
-RUN useradd --create-home mentalsim
+COPY examples examples
+COPY --from=deps /opt/mentalsim /opt/mentalsim
 USER mentalsim
-ENV MENTALSIM_VAR=/home/mentalsim/var
 CMD ["mentalsim", "--help"]
+# last, the only layer a code change rebuilds
+COPY --from=code /stage/opt/mentalsim /opt/mentalsim

@@ -7,8 +7,11 @@
 # REDIS_URL and DATABASE_URL. Settings come from the environment (mentalsim/settings.py).
 
 x-mentalsim: &mentalsim
-  image: mentalsim:latest
-  build: .
+  image: mentalsim:latest  # scripts/docker-build builds it with no registry (docs/benchmarks.md)
+  build:
+    context: .
+    args:
+      BASE: "${BASE:-python:3.11-slim}"  # scripts/docker-base's: BASE=mentalsim-base:bookworm
   environment: &environment
     DATABASE_URL: postgresql://mentalsim:mentalsim@postgres:5432/mentalsim
     REDIS_URL: redis://redis:6379/0
