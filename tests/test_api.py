@@ -93,6 +93,41 @@ def test_model_mode_uses_the_model_and_refuses_an_object_set_without_one(client)
     assert "no model for object set 'can,cornflakes_box,salt_box,tomato_sauce_box'" in shelf.text
 
 
+def test_a_reshaped_dhl_box_never_changes_the_answers_for_genuine_scenes(
+    client, tmp_path, monkeypatch
+):
+    """S3: a scene that names a re-shaped box ``dhl_box`` is a 422 naming the command that
+    calibrates it, and nothing is calibrated or cached in the request. The genuine scene of that
+    object set, asked after it (the poisoning order, on a fresh app) and again after a second
+    re-shaped one, gets the champion's answer both times."""
+    monkeypatch.setenv("MENTALSIM_CACHE", str(tmp_path))  # an empty calibration cache
+    genuine = _example_in_the_trained_object_set()
+    reshaped = copy.deepcopy(genuine)
+    for o in reshaped["objects"]:
+        if o["type"] == "dhl_box":
+            o.update(shape="box", size=[0.3, 0.1, 0.25], mass=0.25)
+
+    def answers(scene):
+        responses = {
+            m: client.post(f"/v1/sequence?mode={m}", json=scene) for m in ("auto", "model")
+        }
+        return {m: (r.status_code, {k: v for k, v in r.json().items() if k != "seconds"})
+                for m, r in responses.items()}  # fmt: skip
+
+    genuine_answers = []
+    for _ in range(2):
+        for status, body in answers(reshaped).values():
+            assert status == 422
+            assert "object type 'dhl_box'" in body["detail"]
+            assert "calibrate it first with `mentalsim features SCENE.json" in body["detail"]
+        genuine_answers.append(answers(genuine))
+    assert not (tmp_path / "visibility").exists()  # nothing was calibrated into the cache
+    first, second = genuine_answers
+    assert first == second
+    for status, body in first.values():
+        assert status == 200 and body["method"] == "model" and body["model_version"] == 1
+
+
 def test_auto_mode_without_a_model_falls_back_to_planning_and_says_so(client):
     body = client.post("/v1/sequence", json=_scene("supermarket_scene.json")).json()
     assert body["method"] == "plan"

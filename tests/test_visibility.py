@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from sklearn.mixture import GaussianMixture
 
 from conftest import make_scene
 from mentalsim import visibility
-from mentalsim.catalogue import BUILTIN_TYPES
+from mentalsim.catalogue import BUILTIN_TYPES, Shape
 from mentalsim.cli import main
 from mentalsim.errors import CalibrationError, SceneError
 from mentalsim.scenarios import BUILTIN_SCENARIOS, load_scenario, scenario_from_dict
@@ -168,6 +170,38 @@ def test_a_calibration_that_cannot_be_cached_is_still_used(table, tmp_path):
         scenario, [BUILTIN_TYPES["can"]], cache_dir=blocked / "visibility", placements=12
     )
     assert calibration.types["can"].placements == 12
+
+
+def test_without_compute_a_missing_type_is_refused_naming_the_command_that_calibrates_it(
+    tmp_path, monkeypatch, capsys
+):
+    """S3: the API's lookup (``compute=False``) calibrates nothing; the command it names makes
+    the calibration it then finds."""
+    monkeypatch.setenv("MENTALSIM_CACHE", str(tmp_path))
+    logistics, types = (
+        BUILTIN_SCENARIOS["logistics"],
+        [BUILTIN_TYPES["dhl_box"], BUILTIN_TYPES["can"]],
+    )
+    command = "`mentalsim calibrate-visibility --scenario logistics --types can`"
+    with pytest.raises(CalibrationError, match=re.escape(command)):
+        load_calibration(logistics, types, compute=False)
+    assert not tmp_path.joinpath("visibility").exists()
+    calibrate = command.strip("`").split()[1:] + ["--placements", "12"]
+    assert main(calibrate) == 0
+    found = load_calibration(logistics, types, compute=False)
+    assert found.types["can"].placements == 12 and found.covers(BUILTIN_TYPES["dhl_box"])
+
+
+def test_a_reshaped_type_in_the_cache_never_shadows_the_genuine_types_shipped_entry(tmp_path):
+    """S3: the cache's ``dhl_box`` is a re-shaped box; the genuine one still gets its shipped
+    entry, also next to a type that only the cache has."""
+    logistics, can = BUILTIN_SCENARIOS["logistics"], BUILTIN_TYPES["can"]
+    genuine = BUILTIN_TYPES["dhl_box"]
+    reshaped = dataclasses.replace(genuine, shape=Shape("box", (0.3, 0.1, 0.25)))
+    load_calibration(logistics, [reshaped, can], cache_dir=tmp_path, placements=12)
+    found = load_calibration(logistics, [genuine, can], cache_dir=tmp_path, compute=False)
+    assert found.types["dhl_box"] == shipped_calibration(logistics).types["dhl_box"]
+    assert found.types["can"].placements == 12
 
 
 def test_a_file_that_is_no_calibration_is_refused_in_one_line(table, capsys):

@@ -21,7 +21,8 @@ covariance type are chosen by the Bayesian information criterion.
 
 Calibrations are JSON (:class:`VisibilityCalibration`), never pickles: shipped for the built-in
 scenarios in ``mentalsim/data/visibility/<scenario>.json`` and computed on demand for any other
-scenario or object type, cached in ``$MENTALSIM_CACHE/visibility`` (default ``var/visibility``).
+scenario or object type, cached in ``$MENTALSIM_CACHE/visibility`` (default ``var/visibility``);
+an entry serves a type by its geometry (:func:`type_key`), never by its name alone.
 """
 
 from __future__ import annotations
@@ -565,34 +566,41 @@ def load_calibration(
     cache_dir: str | Path | None = None,
     placements: int = DEFAULT_PLACEMENTS,
     progress: bool = False,
+    compute: bool = True,
 ) -> VisibilityCalibration:
     """A calibration of the scenario that covers every given object type.
 
-    Taken from the shipped file, then the cache (:func:`cache_path` in ``cache_dir``); the
-    types neither covers are calibrated now with ``placements`` per type (seed 0) and added to
-    the cache.
+    Each type's entry is found by its geometry (:func:`type_key`), not its name: first in the
+    shipped file, then in the cache (:func:`cache_path` in ``cache_dir``). The types neither
+    covers are calibrated now with ``placements`` per type (seed 0) and added to the cache; with
+    ``compute=False`` (the API) they are a :class:`CalibrationError` naming the command that
+    calibrates them.
     """
     key = scenario_key(scenario)
-    calibration = shipped_calibration(scenario) or VisibilityCalibration(
-        scenario.name, key, scenario.camera
-    )
-    missing = _missing(calibration, object_types)
-    if not missing:
-        return calibration
+    sources = [c for c in (shipped_calibration(scenario),) if c is not None]
+    missing = _missing(sources, object_types)
     path = cache_path(scenario, cache_dir)
-    cached = VisibilityCalibration.load(path) if path.is_file() else None
+    cached = VisibilityCalibration.load(path) if missing and path.is_file() else None
     if cached is not None and cached.scenario_key == key:
-        calibration = calibration.merged(cached)
-        missing = _missing(calibration, object_types)
+        sources.append(cached)
+        missing = _missing(sources, object_types)
+    else:
+        cached = None
+    if missing and not compute:
+        raise CalibrationError(_uncalibrated(scenario, missing))
     if missing:
         new = calibrate(scenario, missing, placements=placements, progress=progress)
-        calibration = calibration.merged(new)
-        keep = cached.merged(new) if cached is not None and cached.scenario_key == key else new
+        sources.append(new)
         try:
-            keep.save(path)
+            (new if cached is None else cached.merged(new)).save(path)
         except OSError as error:  # a read-only cache (a container's /app): calibrate again later
             log.warning("visibility calibration not cached at %s: %s", path, error)
-    return calibration
+    entries: dict[str, TypeCalibration] = {}
+    for t in object_types:  # two geometries of one name: the second has no entry (rho refuses)
+        found = [c.types[t.name] for c in sources if c.covers(t)]
+        if found:
+            entries.setdefault(t.name, found[0])
+    return VisibilityCalibration(scenario.name, key, scenario.camera, entries)
 
 
 def calibrate_scenario(
@@ -634,9 +642,27 @@ def calibrate_scenario(
     return calibration, path
 
 
-def _missing(calibration: VisibilityCalibration, object_types: list[ObjectType]):
+def _missing(sources: list[VisibilityCalibration], object_types: list[ObjectType]):
+    """The object types no source covers, once per name."""
     missing: dict[str, ObjectType] = {}
     for t in object_types:
-        if not calibration.covers(t):
+        if not any(c.covers(t) for c in sources):
             missing.setdefault(t.name, t)
     return list(missing.values())
+
+
+def _uncalibrated(scenario: Scenario, missing: list[ObjectType]) -> str:
+    """Why the calibration of ``missing`` types is refused, and the command that makes it."""
+    names = ", ".join(repr(t.name) for t in missing)
+    if all(
+        t.name in BUILTIN_TYPES and type_key(BUILTIN_TYPES[t.name]) == type_key(t) for t in missing
+    ):
+        types = ",".join(dict.fromkeys(t.name for t in missing))
+        command = f"mentalsim calibrate-visibility --scenario {scenario.name} --types {types}"
+    else:  # a type the scene defines (a shape and a mass): calibrated from the scene itself
+        command = "mentalsim features SCENE.json (this scene saved as a file)"
+    return (
+        f"no visibility calibration of object type {names} (by its shape, size and mass) in "
+        f"scenario {scenario.name!r} is shipped or cached, and none is computed here: "
+        f"calibrate it first with `{command}`, which caches it in $MENTALSIM_CACHE/visibility"
+    )

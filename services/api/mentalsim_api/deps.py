@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from mentalsim.repetitions import default_processes
 from mentalsim.settings import Settings
 from mentalsim.storage import migrate
-from mentalsim.visibility import VisibilityCalibration, load_calibration
+from mentalsim.visibility import VisibilityCalibration, load_calibration, scenario_key, type_key
 from mentalsim_api.champions import Champions
 from mentalsim_api.security import key_matches
 
@@ -68,14 +68,16 @@ class State:
                 self._planning = None
 
     def visibility(self, scene) -> VisibilityCalibration:
-        """The visibility calibration of a scene's scenario and types, loaded once."""
-        types = tuple(sorted({o.type.name for o in scene.objects}))
-        key = (scene.scenario.name, types)
-        if key not in self._visibility:
-            self._visibility[key] = load_calibration(
-                scene.scenario, [o.type for o in scene.objects], cache_dir=self.settings.var_dir
-            )
-        return self._visibility[key]
+        """The shipped or cached visibility calibration of a scene's types, kept by scenario and
+        type geometry, never by name (S3). Never computed in a request: a type without one is a
+        :class:`CalibrationError` (422) naming the command that calibrates it."""
+        types = [o.type for o in scene.objects]
+        key = (scenario_key(scene.scenario), frozenset((t.name, type_key(t)) for t in types))
+        calibration = self._visibility.get(key)
+        if calibration is None:
+            calibration = load_calibration(scene.scenario, types, compute=False)
+            self._visibility[key] = calibration
+        return calibration
 
 
 def _state(request: Request) -> State:
