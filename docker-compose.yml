@@ -82,6 +82,8 @@ services:
       MENTALSIM_API_PORT: "8000"
       MENTALSIM_API_WORKERS: "2"
       MENTALSIM_API_KEY: "${MENTALSIM_API_KEY:?set MENTALSIM_API_KEY for the API}"
+      # Host names it answers (else 400): the host's port, and `api` from the other containers
+      MENTALSIM_API_ALLOWED_HOSTS: "${MENTALSIM_API_ALLOWED_HOSTS:-127.0.0.1,localhost,api}"
     ports:
       - "127.0.0.1:8000:8000"
     depends_on:

@@ -38,6 +38,12 @@ def _scene(name="logistics_scene.json"):
     return json.loads((ROOT / "examples" / name).read_text())
 
 
+@pytest.fixture(autouse=True)
+def _testclient_host(monkeypatch):
+    """Starlette's TestClient sends ``Host: testserver``: allowed by the setting, not by default."""
+    monkeypatch.setenv("MENTALSIM_API_ALLOWED_HOSTS", "testserver")
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A database whose champion was trained on really planned logistics scenes."""
@@ -294,6 +300,31 @@ def test_malformed_json_is_a_400_and_an_oversized_body_a_413(client):
         "/v1/sequence", content=b" " * 300_000, headers={"content-type": "application/json"}
     )
     assert huge.status_code == 413
+
+
+def test_a_host_outside_the_allow_list_gets_400(trained, monkeypatch):
+    """S6: a page that DNS-rebinds its own name to 127.0.0.1 sends that name as Host and gets
+    400. By default only 127.0.0.1 and localhost are answered; the setting replaces them."""
+    url, tmp = trained
+    monkeypatch.setenv("DATABASE_URL", url)
+    monkeypatch.setenv("MENTALSIM_VAR", str(tmp / "var"))
+    monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+    from mentalsim_api.main import create_app
+
+    monkeypatch.delenv("MENTALSIM_API_ALLOWED_HOSTS")
+    default = TestClient(create_app())
+    monkeypatch.setenv("MENTALSIM_API_ALLOWED_HOSTS", "api, robots.example")
+    configured = TestClient(create_app())
+    cases = [
+        (default, "127.0.0.1:8000", 200), (default, "localhost", 200),
+        (default, "evil.example", 400), (default, "testserver", 400),
+        (configured, "api:8000", 200), (configured, "robots.example", 200),
+        (configured, "127.0.0.1", 400),
+    ]  # fmt: skip
+    for client, host, status in cases:
+        assert client.get("/healthz", headers={"Host": host}).status_code == status, host
+    rebound = default.post("/v1/sequence", json=_scene(), headers={"Host": "evil.example"})
+    assert rebound.status_code == 400 and rebound.text == "Invalid host header"
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
 | ``MENTALSIM_STALE_AFTER`` | 120 s | a running job silent this long is requeued by the reaper |
 | ``MENTALSIM_LOAD_THRESHOLD`` | 50 % | host CPU used by *other* work above which workers pause |
 | ``MENTALSIM_WINDOW`` | (always) | daily window such as ``22:00-06:00``; outside it workers pause |
+| ``MENTALSIM_API_ALLOWED_HOSTS`` | ``127.0.0.1,localhost`` | Host names the API answers; else 400 |
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ class Settings:
     stale_after: float
     load_threshold: float
     window: tuple[time, time] | None
+    api_allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost")
 
     @property
     def visibility_timeout(self) -> float:
@@ -117,4 +119,11 @@ def load_settings(environ: Mapping[str, str] | None = None) -> Settings:
         stale_after=_number(environ, "MENTALSIM_STALE_AFTER", 120),
         load_threshold=_number(environ, "MENTALSIM_LOAD_THRESHOLD", 50),
         window=parse_window(environ.get("MENTALSIM_WINDOW")),
+        api_allowed_hosts=_hosts(environ.get("MENTALSIM_API_ALLOWED_HOSTS")),
     )
+
+
+def _hosts(text: str | None) -> tuple[str, ...]:
+    """``"api, 10.0.0.5"`` -> ("api", "10.0.0.5"); empty -> the default (this machine only)."""
+    hosts = tuple(h.strip() for h in (text or "").split(",") if h.strip())
+    return hosts or Settings.api_allowed_hosts

@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.trustedhost import TrustedHostMiddleware
 from fastapi.responses import JSONResponse
 from prometheus_client import Counter, Histogram
 from sqlalchemy.exc import DataError, IntegrityError, OperationalError
@@ -174,4 +175,6 @@ def create_app() -> FastAPI:
         return response
 
     app.add_middleware(BodyLimit)
+    # S6: a page that DNS-rebinds its own name to this machine sends that name as Host: 400
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(settings.api_allowed_hosts))
     return app
