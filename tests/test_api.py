@@ -300,6 +300,7 @@ def test_malformed_json_is_a_400_and_an_oversized_body_a_413(client):
         "/v1/sequence", content=b" " * 300_000, headers={"content-type": "application/json"}
     )
     assert huge.status_code == 413
+    assert huge.json() == {"detail": "request body larger than 262144 bytes"}
 
 
 def test_a_host_outside_the_allow_list_gets_400(trained, monkeypatch):
@@ -325,6 +326,39 @@ def test_a_host_outside_the_allow_list_gets_400(trained, monkeypatch):
         assert client.get("/healthz", headers={"Host": host}).status_code == status, host
     rebound = default.post("/v1/sequence", json=_scene(), headers={"Host": "evil.example"})
     assert rebound.status_code == 400 and rebound.text == "Invalid host header"
+
+
+def test_an_oversized_chunked_body_is_a_413_not_a_400(client):
+    """S7: a body sent in chunks, without Content-Length, is counted as it arrives and refused
+    with 413 once it passes 256 KiB, in 64 KiB chunks of one request (not one whole body)."""
+    import asyncio
+
+    import httpx
+
+    received = []
+
+    async def chunks():
+        for _ in range(400 * 1024 // 65536 + 1):
+            received.append(65536)
+            yield b" " * 65536
+
+    async def post():
+        transport = httpx.ASGITransport(app=client.app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://testserver") as http:
+            request = http.build_request(
+                "POST",
+                "/v1/sequence",
+                content=chunks(),
+                headers={"content-type": "application/json"},
+            )
+            assert "content-length" not in request.headers
+            assert request.headers["transfer-encoding"] == "chunked"
+            return await http.send(request)
+
+    response = asyncio.run(post())
+    assert response.status_code == 413, response.text
+    assert response.json() == {"detail": "request body larger than 262144 bytes"}
+    assert sum(received) <= 256 * 1024 + 65536  # refused at the first chunk past the limit
 
 
 @pytest.mark.parametrize(

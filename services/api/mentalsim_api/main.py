@@ -6,7 +6,7 @@ import logging
 import time
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.trustedhost import TrustedHostMiddleware
 from fastapi.responses import JSONResponse
@@ -24,6 +24,7 @@ from mentalsim_api.routes import campaigns, health, models, sequence
 from mentalsim_api.security import load_or_create_key
 
 MAX_BODY = 256 * 1024  # bytes: a 12-object scene is about 3 kB
+TOO_LARGE = f"request body larger than {MAX_BODY} bytes"
 RETRY_AFTER = 5  # seconds a client waits before retrying after a 503
 
 log = logging.getLogger("mentalsim.api")
@@ -43,32 +44,19 @@ class BodyLimit:
             return await self.app(scope, receive, send)
         declared = dict(scope.get("headers", [])).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > MAX_BODY:
-            return await _too_large(send)
+            response = JSONResponse({"detail": TOO_LARGE}, status_code=413)
+            return await response(scope, receive, send)
         seen = 0
 
         async def counted():
             nonlocal seen
             message = await receive()
             seen += len(message.get("body", b""))
-            if seen > MAX_BODY:
-                raise _TooLarge
+            if seen > MAX_BODY:  # an HTTPException: the body parser lets it through
+                raise HTTPException(413, TOO_LARGE)
             return message
 
-        try:
-            await self.app(scope, counted, send)
-        except _TooLarge:
-            await _too_large(send)
-
-
-class _TooLarge(Exception):
-    pass
-
-
-async def _too_large(send) -> None:
-    body = b'{"detail":"request body larger than 262144 bytes"}'
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": 413, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
+        await self.app(scope, counted, send)
 
 
 def _message(error: dict) -> str:
@@ -164,6 +152,10 @@ def create_app() -> FastAPI:
     async def _domain(request: Request, error: MentalsimError):
         return JSONResponse({"detail": str(error)}, status_code=422)
 
+    # inside _measure (added later, so outside): BaseHTTPMiddleware reads the body in a task
+    # group, whose ExceptionGroup the body parser would turn from a 413 into a 400 (S7)
+    app.add_middleware(BodyLimit)
+
     @app.middleware("http")
     async def _measure(request: Request, call_next):
         start = time.perf_counter()
@@ -174,7 +166,6 @@ def create_app() -> FastAPI:
         LATENCY.labels(name).observe(time.perf_counter() - start)
         return response
 
-    app.add_middleware(BodyLimit)
     # S6: a page that DNS-rebinds its own name to this machine sends that name as Host: 400
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(settings.api_allowed_hosts))
     return app
