@@ -16,6 +16,8 @@ Determinism: ``deterministicOverlappingPairs`` makes a restored state simulate e
 first time, whatever ran in between (``../shared/notes/pybullet-facts.md``). A closed
 ``Physics`` empties its client (``resetSimulation``) and keeps it for the next one in the same
 process: connecting costs about 11 ms, and an emptied client simulates exactly as a new one.
+The spare clients and the stdout redirect around a connect are locked: the API creates
+``Physics`` in many threads at once.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import ctypes
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -37,24 +40,29 @@ from mentalsim.grasping import APPROACH_OFFSET, Grasp
 from mentalsim.scene import Scene, SceneObject
 
 _LIBC = ctypes.CDLL(None)
+_OUTPUT_LOCK = threading.Lock()  # fd 1 is the process's: one redirect at a time (E4)
 
 
 @contextlib.contextmanager
 def _quiet_output(fds=(1,)):
-    """Silence what pybullet's C code prints on import and connect: stdout may carry JSON."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(fd) for fd in fds]
-    try:
-        with open(os.devnull, "w") as devnull:
-            for fd in fds:
-                os.dup2(devnull.fileno(), fd)
-            yield
-    finally:
-        _LIBC.fflush(None)  # C's stdio buffers still hold the text: drop it into /dev/null
-        for fd, copy in zip(fds, saved, strict=True):
-            os.dup2(copy, fd)
-            os.close(copy)
+    """Silence what pybullet's C code prints on import and connect: stdout may carry JSON.
+
+    Threads take turns: overlapping redirects would restore each other's /dev/null for good.
+    """
+    with _OUTPUT_LOCK:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = [os.dup(fd) for fd in fds]
+        try:
+            with open(os.devnull, "w") as devnull:
+                for fd in fds:
+                    os.dup2(devnull.fileno(), fd)
+                yield
+        finally:
+            _LIBC.fflush(None)  # C's stdio buffers still hold the text: drop it into /dev/null
+            for fd, copy in zip(fds, saved, strict=True):
+                os.dup2(copy, fd)
+                os.close(copy)
 
 
 with _quiet_output(fds=(1, 2)):  # the import prints its build time
@@ -91,22 +99,44 @@ _PARKING_SPACING = 2.0  # metres between parked objects
 
 _SPARE_CLIENTS: list[BulletClient] = []  # connecting costs ~11 ms, emptying one ~0.1 ms
 _MAX_SPARE_CLIENTS = 2
-os.register_at_fork(after_in_child=_SPARE_CLIENTS.clear)  # a child starts its own clients
+_SPARE_LOCK = threading.Lock()  # the API's threads share the spares (E4)
+
+
+def _before_fork() -> None:  # no thread is inside a redirect or the pool while it forks
+    _OUTPUT_LOCK.acquire()
+    _SPARE_LOCK.acquire()
+
+
+def _after_fork(child: bool) -> None:
+    if child:
+        _SPARE_CLIENTS.clear()  # a child starts its own clients
+    _SPARE_LOCK.release()
+    _OUTPUT_LOCK.release()
+
+
+os.register_at_fork(
+    before=_before_fork,
+    after_in_parent=partial(_after_fork, False),
+    after_in_child=partial(_after_fork, True),
+)
 
 
 def _take_client() -> BulletClient:
-    if _SPARE_CLIENTS:
-        return _SPARE_CLIENTS.pop()
+    with _SPARE_LOCK:
+        if _SPARE_CLIENTS:
+            return _SPARE_CLIENTS.pop()
     with _quiet_output():
         return BulletClient(connection_mode=pybullet.DIRECT)
 
 
 def _return_client(client: BulletClient) -> None:
-    if len(_SPARE_CLIENTS) >= _MAX_SPARE_CLIENTS:
-        client.disconnect()
-        return
     client.resetSimulation()
-    _SPARE_CLIENTS.append(client)
+    with _SPARE_LOCK:
+        kept = len(_SPARE_CLIENTS) < _MAX_SPARE_CLIENTS
+        if kept:
+            _SPARE_CLIENTS.append(client)
+    if not kept:
+        client.disconnect()
 
 
 @dataclass
