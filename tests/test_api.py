@@ -38,6 +38,12 @@ def _scene(name="logistics_scene.json"):
     return json.loads((ROOT / "examples" / name).read_text())
 
 
+@pytest.fixture(autouse=True)
+def _testclient_host(monkeypatch):
+    """Starlette's TestClient sends ``Host: testserver``: allowed by the setting, not by default."""
+    monkeypatch.setenv("MENTALSIM_API_ALLOWED_HOSTS", "testserver")
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A database whose champion was trained on really planned logistics scenes."""
@@ -91,6 +97,41 @@ def test_model_mode_uses_the_model_and_refuses_an_object_set_without_one(client)
     shelf = client.post("/v1/sequence?mode=model", json=_scene("supermarket_scene.json"))
     assert shelf.status_code == 404
     assert "no model for object set 'can,cornflakes_box,salt_box,tomato_sauce_box'" in shelf.text
+
+
+def test_a_reshaped_dhl_box_never_changes_the_answers_for_genuine_scenes(
+    client, tmp_path, monkeypatch
+):
+    """S3: a scene that names a re-shaped box ``dhl_box`` is a 422 naming the command that
+    calibrates it, and nothing is calibrated or cached in the request. The genuine scene of that
+    object set, asked after it (the poisoning order, on a fresh app) and again after a second
+    re-shaped one, gets the champion's answer both times."""
+    monkeypatch.setenv("MENTALSIM_CACHE", str(tmp_path))  # an empty calibration cache
+    genuine = _example_in_the_trained_object_set()
+    reshaped = copy.deepcopy(genuine)
+    for o in reshaped["objects"]:
+        if o["type"] == "dhl_box":
+            o.update(shape="box", size=[0.3, 0.1, 0.25], mass=0.25)
+
+    def answers(scene):
+        responses = {
+            m: client.post(f"/v1/sequence?mode={m}", json=scene) for m in ("auto", "model")
+        }
+        return {m: (r.status_code, {k: v for k, v in r.json().items() if k != "seconds"})
+                for m, r in responses.items()}  # fmt: skip
+
+    genuine_answers = []
+    for _ in range(2):
+        for status, body in answers(reshaped).values():
+            assert status == 422
+            assert "object type 'dhl_box'" in body["detail"]
+            assert "calibrate it first with `mentalsim features SCENE.json" in body["detail"]
+        genuine_answers.append(answers(genuine))
+    assert not (tmp_path / "visibility").exists()  # nothing was calibrated into the cache
+    first, second = genuine_answers
+    assert first == second
+    for status, body in first.values():
+        assert status == 200 and body["method"] == "model" and body["model_version"] == 1
 
 
 def test_auto_mode_without_a_model_falls_back_to_planning_and_says_so(client):
@@ -259,6 +300,65 @@ def test_malformed_json_is_a_400_and_an_oversized_body_a_413(client):
         "/v1/sequence", content=b" " * 300_000, headers={"content-type": "application/json"}
     )
     assert huge.status_code == 413
+    assert huge.json() == {"detail": "request body larger than 262144 bytes"}
+
+
+def test_a_host_outside_the_allow_list_gets_400(trained, monkeypatch):
+    """S6: a page that DNS-rebinds its own name to 127.0.0.1 sends that name as Host and gets
+    400. By default only 127.0.0.1 and localhost are answered; the setting replaces them."""
+    url, tmp = trained
+    monkeypatch.setenv("DATABASE_URL", url)
+    monkeypatch.setenv("MENTALSIM_VAR", str(tmp / "var"))
+    monkeypatch.setenv("MENTALSIM_API_KEY", KEY)
+    from mentalsim_api.main import create_app
+
+    monkeypatch.delenv("MENTALSIM_API_ALLOWED_HOSTS")
+    default = TestClient(create_app())
+    monkeypatch.setenv("MENTALSIM_API_ALLOWED_HOSTS", "api, robots.example")
+    configured = TestClient(create_app())
+    cases = [
+        (default, "127.0.0.1:8000", 200), (default, "localhost", 200),
+        (default, "evil.example", 400), (default, "testserver", 400),
+        (configured, "api:8000", 200), (configured, "robots.example", 200),
+        (configured, "127.0.0.1", 400),
+    ]  # fmt: skip
+    for client, host, status in cases:
+        assert client.get("/healthz", headers={"Host": host}).status_code == status, host
+    rebound = default.post("/v1/sequence", json=_scene(), headers={"Host": "evil.example"})
+    assert rebound.status_code == 400 and rebound.text == "Invalid host header"
+
+
+def test_an_oversized_chunked_body_is_a_413_not_a_400(client):
+    """S7: a body sent in chunks, without Content-Length, is counted as it arrives and refused
+    with 413 once it passes 256 KiB, in 64 KiB chunks of one request (not one whole body)."""
+    import asyncio
+
+    import httpx
+
+    received = []
+
+    async def chunks():
+        for _ in range(400 * 1024 // 65536 + 1):
+            received.append(65536)
+            yield b" " * 65536
+
+    async def post():
+        transport = httpx.ASGITransport(app=client.app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://testserver") as http:
+            request = http.build_request(
+                "POST",
+                "/v1/sequence",
+                content=chunks(),
+                headers={"content-type": "application/json"},
+            )
+            assert "content-length" not in request.headers
+            assert request.headers["transfer-encoding"] == "chunked"
+            return await http.send(request)
+
+    response = asyncio.run(post())
+    assert response.status_code == 413, response.text
+    assert response.json() == {"detail": "request body larger than 262144 bytes"}
+    assert sum(received) <= 256 * 1024 + 65536  # refused at the first chunk past the limit
 
 
 @pytest.mark.parametrize(
