@@ -1,10 +1,10 @@
 """docker-compose.yml, run without Docker: every service's command as a local process.
 
 The stack has not yet run in containers (issue 15), so the compose file is read, hosts are
-mapped to 127.0.0.1, and each of our services runs with its own command and environment against the machine's real
-Redis (127.0.0.1:6379) and PostgreSQL (127.0.0.1:5432): those stand in for the redis and
-postgres services. On a machine without them the test starts a real Redis and PostgreSQL of
-its own and maps the service hosts to those instead.
+mapped to 127.0.0.1, and each of our services runs with its own command and environment
+against the machine's real Redis (127.0.0.1:6379) and PostgreSQL (127.0.0.1:5432): those
+stand in for the redis and postgres services. On a machine without them the test starts a
+real Redis and PostgreSQL of its own and maps the service hosts to those instead.
 """
 
 from __future__ import annotations
