@@ -139,6 +139,29 @@ def test_a_heartbeat_that_meets_a_database_error_beats_on_and_the_job_is_not_rea
         assert (status, job.status, job.attempts) == ("done", "done", 1)
 
 
+def test_a_job_claimed_while_the_database_is_locked_runs_once_the_lock_is_gone(sessions, one_job):
+    """A claim that met "database is locked" used to leave the job queued, unclaimed, until
+    its message was resent minutes later (seen in CI: a 300 s timeout)."""
+    import sqlite3
+
+    from sqlalchemy import event
+
+    engine = sessions.kw["bind"]
+    engine.dispose()  # new connections wait only 0.1 s for a lock: the claim fails at once
+    event.listen(engine, "connect", lambda c, _: c.execute("PRAGMA busy_timeout=100"))
+    locker = sqlite3.connect(engine.url.database, isolation_level=None, check_same_thread=False)
+    locker.execute("BEGIN EXCLUSIVE")  # another process holding the write lock for 2 s
+    threading.Timer(2.0, locker.rollback).start()
+    start = time.monotonic()
+    status = execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=60,
+                         stale_after=120)  # fmt: skip
+    locker.close()
+    assert status == "done" and 2.0 <= time.monotonic() - start < 60
+    with sessions() as session:
+        job = session.get(Job, one_job)
+        assert (job.status, job.attempts) == ("done", 1)
+
+
 @pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
 def test_a_worker_whose_clock_is_five_minutes_behind_keeps_its_job_alive(
     kind, tmp_path, monkeypatch

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy import Text, func, literal, or_, select, update
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError, SceneError
@@ -335,8 +335,37 @@ def execute_job(
     worker holds it), ``superseded`` (this attempt was reaped and another took the job over:
     nothing of it is written) or ``missing``.
 
-    Safe to call twice for the same job: a finished job is left alone.
+    Safe to call twice for the same job: a finished job is left alone. A database that is
+    locked or away while the job is claimed is tried again (:data:`CLAIM_RETRIES`): left
+    unclaimed, the job would wait for its message to be resent.
     """
+    for wait in (*CLAIM_RETRIES, None):
+        try:
+            claimed = _claim(sessions, job_id, worker, max_attempts, stale_after)
+            break
+        except OperationalError as error:  # locked, restarting: nothing of the claim is written
+            if wait is None:
+                raise
+            log.warning("job %s: claim failed (%s), again in %g s", job_id, error, wait)
+            time.sleep(wait)
+    if isinstance(claimed, str):
+        return claimed
+    claim, variant_id, scene_json, params, entropy = claimed
+    beat = _Heartbeat(sessions, claim, heartbeat)
+    beat.start()
+    try:  # beating until stored: a store retried through an outage is no lost worker
+        return _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entropy)
+    finally:
+        beat.stop()
+
+
+#: Seconds between the tries of claiming a job while its database is locked or away.
+CLAIM_RETRIES = (1.0, 4.0, 16.0)
+
+
+def _claim(sessions, job_id, worker, max_attempts, stale_after):
+    """Claim job ``job_id`` for ``worker`` in one transaction: what :func:`execute_job` returns
+    if it cannot be run, else the claim, the variant's id and scene, the params and entropy."""
     with sessions.begin() as session:
         job = session.get(Job, job_id, with_for_update=True)
         if job is None:
@@ -365,12 +394,7 @@ def execute_job(
         scene_json, params = variant.scene_json, dict(campaign.params)
         entropy = (int(params.get("seed", 0)), scene.index, variant.variant)
         claim = _Claim(job_id, job.attempts, worker)
-    beat = _Heartbeat(sessions, claim, heartbeat)
-    beat.start()
-    try:  # beating until stored: a store retried through an outage is no lost worker
-        return _plan_and_store(sessions, claim, variant.id, work, scene_json, params, entropy)
-    finally:
-        beat.stop()
+        return claim, variant.id, scene_json, params, entropy
 
 
 def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entropy) -> str:
