@@ -195,10 +195,11 @@ def test_a_reused_physics_client_plans_exactly_like_a_new_one(stacked_boxes):
     assert reused.simulated_nodes == fresh.simulated_nodes
 
 
-def test_a_plan_out_of_time_returns_the_best_sequence_found_so_far(stacked_boxes):
+def test_a_plan_out_of_time_stops_even_before_it_found_a_complete_sequence(stacked_boxes):
+    """The deadline holds before the first complete sequence too (S1): no sequence, and the
+    caller decides (the robust plan answers nearest-first)."""
     result = plan(stacked_boxes, exhaustive=True, time_budget=0.0)
-    assert not result.complete
-    assert sorted(result.sequence) == sorted(stacked_boxes.ids)  # the first complete sequence
+    assert not result.complete and result.sequence is None and result.simulated_nodes == 0
     assert plan(stacked_boxes, exhaustive=True).complete
 
 

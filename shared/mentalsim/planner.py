@@ -135,7 +135,7 @@ class _Search:
         self.physics, self.scene, self.draw = physics, scene, draw
         self.rng = draw.search_rng()
         self.weights, self.exhaustive, self.relaxed = weights, exhaustive, relaxed
-        self.deadline = deadline  # perf_counter time after which the best sequence so far wins
+        self.deadline = deadline  # perf_counter time at which the search stops
         self.interrupted = False
         self.extra = [i for i in scene.ids if i not in active]
         self.index = {object_id: k for k, object_id in enumerate(active)}
@@ -209,7 +209,7 @@ class _Search:
         if self.draw.noise.shuffle:
             self.rng.shuffle(order)
         for active in order:
-            if math.isfinite(self.best[0]) and time.perf_counter() > self.deadline:
+            if time.perf_counter() > self.deadline:
                 self.interrupted = True  # anytime: out of time, keep the best sequence found
                 self.bound(prefix, acc + 1 + min_rest)
                 break
@@ -300,9 +300,9 @@ def plan(
         The objects to remove (a cluster, Section 6.1.3); the others stay in the scene as
         passive objects throughout. All objects by default.
     time_budget : float
-        Seconds after which the search stops and returns the best complete sequence found so
-        far (``PlanResult.complete`` is then false); the first complete sequence is always
-        finished.
+        Seconds after which the search stops (``PlanResult.complete`` is then false) and
+        returns the best complete sequence found so far, or none (``sequence`` is ``None``)
+        if it found none yet; the relaxed search too only runs within the budget.
     """
     if draw is None:
         draw = NoiseDraw.from_rng(np.random.default_rng(0) if rng is None else rng, noise)
@@ -323,7 +323,7 @@ def plan(
                 deadline=start + time_budget,
             )
             result = search.expand(root, tuple(active), 0.0, (), (), ())
-            if math.isfinite(search.best[0]):
+            if math.isfinite(search.best[0]) or search.interrupted:
                 break
         physics.discard(root)
         physics_seconds = physics.timer.seconds
