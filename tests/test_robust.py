@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mentalsim.cost import LOST_COST, NODE_COST_CAP
-from mentalsim.damage import execute
+from mentalsim.damage import BASELINES, execute
 from mentalsim.noise import NOISELESS, Noise, NoiseDraw
 from mentalsim.planner import plan
 from mentalsim.removal import remove_object, start_scene
@@ -125,6 +125,15 @@ def test_a_robust_answer_is_the_same_in_one_process_and_in_two(regrasp_scene):
 def test_a_robust_plan_keeps_to_its_time_budget(regrasp_scene):
     answer = plan_robust(regrasp_scene, seed=2, time_budget=1.0, processes=2)
     assert answer.seconds <= 1.3
+
+
+def test_a_robust_plan_out_of_time_before_any_search_finished_answers_nearest_first_and_says_so(
+    regrasp_scene,
+):
+    answer = plan_robust(regrasp_scene, seed=2, time_budget=0.0, processes=1)
+    nearest = BASELINES["nearest_first"](regrasp_scene, np.random.default_rng(0))
+    assert answer.sequence == nearest and answer.source == "nearest-first"
+    assert not answer.complete and answer.nominal is None and answer.seconds < 0.5
 
 
 def test_a_box_dropped_off_the_shelf_is_reported_as_lost_with_a_bounded_node_cost():

@@ -22,7 +22,12 @@ uses those repetitions to answer:
    ``ENOUGH_RUNS`` runs, or every one left with ``MAX_RUNS``);
 4. **answer**: of the live candidates with at least three runs, the one with the lowest mean
    damage over the draws all of them saw, with its spread over its runs; with none, the
-   nominal plan's sequence.
+   nominal plan's sequence, and without one (the budget ended before the nominal search found
+   a complete order) the nearest-first order.
+
+The budget is a deadline: a plan queued behind other work in a shared pool only gets what is
+left of it when it starts, and at the deadline the race stops waiting for plans and runs still
+in progress (they stop at it too, or take one run's time).
 
 A draw whose world does not settle inside the workspace is a failed repetition (or run), not
 a failed request. Repetition ``k`` draws from ``SeedSequence([seed, 1, k])``, fresh draw ``j``
@@ -114,11 +119,15 @@ class RobustPlan:
     candidates: list[Candidate]
     seconds: float
     final_poses: dict[str, list[float]] = field(default_factory=dict)  # extra passive objects
+    complete: bool = True  # False: the budget ended the nominal search (or it never returned)
+    source: str | None = None  # where the answer was proposed: "nominal", "nearest-first", ...
 
     def to_dict(self) -> dict:
         finite = math.isfinite(self.expected_damage)
         return {
             "sequence": self.sequence,
+            "complete": self.complete,
+            "source": self.source,
             "expected_damage": self.expected_damage if finite else None,
             "damage_std": self.damage_std,
             "damage_range": list(self.damage_range) if finite else None,
@@ -134,7 +143,8 @@ class RobustPlan:
 
 
 def _plan_task(job) -> PlanResult | None:
-    scene, draw, active, weights, budget = job
+    scene, draw, active, weights, deadline = job
+    budget = max(deadline - time.time(), 0.0)  # wall clock: the deadline crosses processes
     try:
         if active is None:
             return plan_scene(scene, draw=draw, weights=weights, time_budget=budget)
@@ -191,8 +201,10 @@ def plan_robust(
     noise : Noise
         The noise a real robot meets (``Noise()`` by default).
     time_budget : float
-        Seconds for the whole answer. The nominal plan always finishes; no run is started that
-        would end after the budget by its measured duration.
+        Seconds for the whole answer: no plan runs and no run is started past it (by its
+        measured duration). With ``active``, where the answer leaves the other objects
+        (``final_poses``) is the nominal plan's, or the answer carried out once more if that
+        fits in the budget; else they keep their poses (empty ``final_poses``).
     active : list of str, optional
         Plan only these objects (a cluster); the others stay in the scene as passive objects.
     processes : int, optional
@@ -214,7 +226,10 @@ def plan_robust(
             executor = _Inline()
     slots = getattr(executor, "_max_workers", 1)
     try:
-        race = _Race(scene, entropy, noise, weights, active, executor, slots, start, deadline)
+        race = _Race(
+            scene, entropy, noise, weights, active, executor, slots, start, deadline,
+            start + time_budget,
+        )  # fmt: skip
         return race.run()
     finally:
         if own is not None:
@@ -224,10 +239,13 @@ def plan_robust(
 class _Race:
     """The scheduler of :func:`plan_robust`: fills free slots with plans, then with runs."""
 
-    def __init__(self, scene, entropy, noise, weights, active, executor, slots, start, deadline):
+    def __init__(
+        self, scene, entropy, noise, weights, active, executor, slots, start, deadline, end
+    ):
         self.scene, self.entropy, self.noise, self.weights = scene, entropy, noise, weights
         self.active, self.executor, self.slots = active, executor, slots
-        self.start, self.deadline = start, deadline
+        self.start, self.deadline, self.end = start, deadline, end
+        self.abandoned = False  # the race stopped waiting for tasks at the end of the budget
         self.plan_until = start + PLANNING_SHARE * (deadline - start)
         self.nominal: PlanResult | None = None
         self.repetitions: dict[int, PlanResult | None] = {}
@@ -250,13 +268,13 @@ class _Race:
         """Plan repetition ``k`` within the planning share, or (``None``) the nominal plan,
         which may take the whole budget."""
         until = self.deadline if k is None else self.plan_until
-        budget = max(until - time.perf_counter(), 0.0)
+        deadline = time.time() + until - time.perf_counter()
         if k is None:
             draw = NoiseDraw(NOISELESS, self.entropy)
         else:
             draw = self.draw(_REPETITION_STREAM, k)
             self.next_repetition = k + 1
-        self._submit("plan", _plan_task, (self.scene, draw, self.active, self.weights, budget), k)
+        self._submit("plan", _plan_task, (self.scene, draw, self.active, self.weights, deadline), k)
 
     def _estimate(self, seconds: list[float], default: float) -> float:
         """A cautious duration: the 90th percentile of those measured so far."""
@@ -378,9 +396,15 @@ class _Race:
             self._fill()
             if not self.pending:
                 break
-            done, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
+            left = self.end - time.perf_counter()
+            done, _ = wait(list(self.pending), timeout=max(left, 0.0), return_when=FIRST_COMPLETED)
             for future in done:
                 self._record(future, *self.pending.pop(future))
+            if not done and left <= 0:  # out of time: abandon what is queued or still running
+                for future in self.pending:
+                    future.cancel()
+                self.abandoned = bool(self.pending)
+                break
         return self._answer()
 
     def _answer(self) -> RobustPlan:
@@ -396,9 +420,10 @@ class _Race:
         repetitions = [self.repetitions[k] for k in sorted(self.repetitions)]
         final_poses = {}
         if best is not None and self.active is not None:  # where the cluster leaves the others
+            carry_out = self._estimate(self.run_seconds, 0.07)
             if self.nominal is not None and best.sequence == self.nominal.sequence:
                 final_poses = self.nominal.final_poses
-            else:
+            elif time.perf_counter() + carry_out <= self.end:  # else: they keep their poses
                 draw = NoiseDraw(NOISELESS, self.entropy)
                 run = execute(self.scene, best.sequence, draw=draw, active=self.active)
                 final_poses = run.final_poses
@@ -415,4 +440,6 @@ class _Race:
             candidates=self.candidates,
             seconds=time.perf_counter() - self.start,
             final_poses=final_poses,
+            complete=self.nominal is not None and self.nominal.complete,
+            source=("nominal" if "nominal" in best.sources else best.sources[0]) if best else None,
         )
