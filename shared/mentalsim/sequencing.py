@@ -6,20 +6,23 @@ budget (Sections 2-3), robustly: the order with the least expected damage under 
 real robot meets (:func:`mentalsim.robust.plan_robust`). Scenes of more than four objects are
 split into clusters (Section 6.1.3) and each cluster is decided on its own: a cluster with a
 model is predicted from the features of its own objects, one without is planned with every
-object still in the scene.
+object still in the scene. The time budget is the whole scene's: each cluster gets what is left
+of it in proportion to its objects (S1), and a cluster whose plan the budget cuts short says
+so (``plan_complete``, ``plan_source``).
 
 In ``auto`` mode a predicted order is *verified* before it is answered, when the budget allows
 (:data:`VERIFY_BUDGET`): carried out once in physics without noise
 (:func:`mentalsim.damage.execute`, the removal the planner simulates), from the state the
 previous clusters left. If it loses an object, cannot remove one, or costs more than
 :data:`VERIFY_COST_PER_NODE` per node, the cluster is planned instead with what remains of its
-budget, and the answer says why.
+share of the budget, and the answer says why.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, ExitStack
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -43,7 +46,8 @@ MODES = ("auto", "plan", "model")
 #: 4-object scenes of both scenarios this rule kept 155 of the 174 orders within 0.5 of the
 #: cheapest and rejected all 968 orders more than 5 worse than it (most of them lose an object).
 VERIFY_COST_PER_NODE = SIGNIFICANT_COST
-#: The least budget (seconds per cluster) with which a predicted order is verified: the slowest
+#: The least share of the budget (seconds) a cluster needs for its predicted order to be
+#: verified: the slowest
 #: nominal run of a 4-object scene measured (0.25 s; median 0.06 s) with some room.
 VERIFY_BUDGET = 0.3
 
@@ -64,6 +68,7 @@ class ClusterDecision:
     confidences: list[list[float]]  # P(row removed before column), objects x objects
     model_version: int | None = None
     plan_complete: bool | None = None  # plan: whether the nominal search finished in its budget
+    plan_source: str | None = None  # plan: who proposed the answer ("nominal", "nearest-first")
     expected_damage: float | None = None  # plan: mean damage of the order carried out under noise
     damage_std: float | None = None
     lost_per_run: float | None = None  # plan: objects lost (or not removable) per run
@@ -127,8 +132,10 @@ def _verify(
     return run, None
 
 
-def _plan(scene, sub, key, *, seed, time_budget, executor) -> tuple[ClusterDecision, dict]:
-    """The robust plan of cluster ``sub`` in ``scene``, and where it leaves the other objects."""
+def _plan(scene, sub, key, *, seed, time_budget, executor, reserve) -> tuple[ClusterDecision, dict]:
+    """The robust plan of cluster ``sub`` in ``scene``, and where it leaves the other objects;
+    ``reserve()`` first takes the request's planning slot."""
+    reserve()
     result = plan_robust(
         scene, seed=seed, active=sub.ids, time_budget=time_budget, executor=executor
     )
@@ -137,7 +144,7 @@ def _plan(scene, sub, key, *, seed, time_budget, executor) -> tuple[ClusterDecis
     finite = result.runs > 0
     decision = ClusterDecision(
         sub.ids, key, "plan", result.sequence, _plan_matrix(result.sequence, sub.ids).tolist(),
-        plan_complete=result.nominal.complete if result.nominal else None,
+        plan_complete=result.complete, plan_source=result.source,
         expected_damage=result.expected_damage if finite else None,
         damage_std=result.damage_std if finite else None,
         lost_per_run=result.lost_per_run if finite else None,
@@ -146,7 +153,9 @@ def _plan(scene, sub, key, *, seed, time_budget, executor) -> tuple[ClusterDecis
     return decision, result.final_poses
 
 
-def _predicted(scene, sub, key, champion, *, verify, seed, time_budget, executor, visibility):
+def _predicted(
+    scene, sub, key, champion, *, verify, seed, time_budget, executor, visibility, reserve
+):
     """Cluster ``sub``'s order predicted by ``champion``; with ``verify``, carried out once in
     ``scene`` and planned instead if it fails. Returns the decision, where it leaves the other
     objects, and why the prediction was rejected (``None``: kept, or not verified)."""
@@ -166,7 +175,9 @@ def _predicted(scene, sub, key, champion, *, verify, seed, time_budget, executor
             "planned by mental simulation"
         )
         left = max(time_budget - (time.perf_counter() - start), 0.0)
-        decision, final = _plan(scene, sub, key, seed=seed, time_budget=left, executor=executor)
+        decision, final = _plan(
+            scene, sub, key, seed=seed, time_budget=left, executor=executor, reserve=reserve
+        )
         decision.model_sequence = sequence
     decision.verified = problem is None
     decision.simulated_cost = run.cost
@@ -183,6 +194,7 @@ def decide(
     seed: int = 0,
     visibility=None,
     executor=None,
+    admit: Callable[[float], AbstractContextManager] | None = None,
 ) -> Decision:
     """The removal sequence of ``scene`` and how it was decided.
 
@@ -198,55 +210,72 @@ def decide(
         :class:`mentalsim.errors.UnavailableError` (the registry is down): ``auto`` then plans
         and says so, ``model`` raises it.
     time_budget : float
-        Seconds per cluster: of the verification and the robust plan after it, or of the
-        robust plan alone.
+        Seconds for the whole scene. Each cluster gets the budget left in proportion to its
+        share of the objects left: for the verification and the robust plan after it, or for
+        the robust plan alone.
     visibility : callable, optional
         Scene -> visibility calibration, to reuse calibrations between calls.
     executor : concurrent.futures.Executor, optional
         A process pool for the robust plans (default: one per call, a process per core).
+    admit : callable, optional
+        Seconds left of the budget -> a context manager, entered before the first cluster is
+        planned and held until the end; it may raise to refuse the planning (the API's 429).
     """
     if mode not in MODES:
         raise MentalsimError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     start = time.perf_counter()
+    deadline = start + time_budget
     groups = clusters(scene) if len(scene.objects) > MAX_CLUSTER else [scene.ids]
+    objects_left = len(scene.objects)
     current = scene
     decisions: list[ClusterDecision] = []
     missing: list[str] = []
     rejected: list[str] = []
     unreachable: list[str] = []
-    for group in groups:
-        sub = scene.with_objects(scene.object(i) for i in group)
-        key = object_set_key(o.type.name for o in sub.objects)
-        try:
-            champion = None if mode == "plan" else champions(key)
-        except UnavailableError as error:  # planning needs no registry: auto plans
-            if mode == "model":
-                raise
-            champion = None
-            unreachable.append(str(error))
-        if champion is None and mode == "model":
-            raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
-        if champion is None:
-            if mode == "auto" and not unreachable:
-                missing.append(key)
-            decision, final = _plan(
-                current, sub, key, seed=seed, time_budget=time_budget, executor=executor
-            )
-        else:
-            decision, final, reason = _predicted(
-                current, sub, key, champion, seed=seed, time_budget=time_budget,
-                verify=mode == "auto" and time_budget >= VERIFY_BUDGET,
-                executor=executor, visibility=visibility,
-            )  # fmt: skip
-            if reason is not None:
-                rejected.append(reason)
-        decisions.append(decision)
-        removed = set(group)
-        left = [o for o in current.objects if o.id not in removed]
-        if left:
-            current = current.with_objects(
-                o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o for o in left
-            )
+    with ExitStack() as held:
+        slot: list = []
+
+        def reserve() -> None:  # the planning slot, from the first planned cluster to the end
+            if admit is not None and not slot:
+                slot.append(held.enter_context(admit(max(deadline - time.perf_counter(), 0.0))))
+
+        for group in groups:
+            share = max(deadline - time.perf_counter(), 0.0) * len(group) / objects_left
+            objects_left -= len(group)
+            sub = scene.with_objects(scene.object(i) for i in group)
+            key = object_set_key(o.type.name for o in sub.objects)
+            try:
+                champion = None if mode == "plan" else champions(key)
+            except UnavailableError as error:  # planning needs no registry: auto plans
+                if mode == "model":
+                    raise
+                champion = None
+                unreachable.append(str(error))
+            if champion is None and mode == "model":
+                raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
+            if champion is None:
+                if mode == "auto" and not unreachable:
+                    missing.append(key)
+                decision, final = _plan(
+                    current, sub, key, seed=seed, time_budget=share, executor=executor,
+                    reserve=reserve,
+                )  # fmt: skip
+            else:
+                decision, final, reason = _predicted(
+                    current, sub, key, champion, seed=seed, time_budget=share,
+                    verify=mode == "auto" and share >= VERIFY_BUDGET,
+                    executor=executor, visibility=visibility, reserve=reserve,
+                )  # fmt: skip
+                if reason is not None:
+                    rejected.append(reason)
+            decisions.append(decision)
+            removed = set(group)
+            left = [o for o in current.objects if o.id not in removed]
+            if left:
+                current = current.with_objects(
+                    o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o
+                    for o in left
+                )
     methods = {d.method for d in decisions}
     reasons = [
         f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental simulation"

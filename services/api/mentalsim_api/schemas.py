@@ -76,7 +76,16 @@ class ClusterPublic(BaseModel):
     sequence: list[str]
     confidences: list[list[float]]
     model_version: int | None
-    plan_complete: bool | None
+    plan_complete: bool | None = Field(
+        description="plan: whether the nominal search finished within the cluster's share of "
+        "the budget; false: the budget cut it short, and the answer is the best order found "
+        "by then (see plan_source)"
+    )
+    plan_source: str | None = Field(
+        None,
+        description="plan: who proposed the answer: nominal, repetition k, runner-up, or "
+        "nearest-first / highest-first when no search found a better order in time",
+    )
     expected_damage: float | None = Field(
         None, description="plan: mean damage of the order carried out under perception noise"
     )

@@ -32,7 +32,8 @@ def post_sequence(
         Query(
             gt=0,
             le=600,
-            description="seconds per cluster: of verifying the model's order (auto, from "
+            description="seconds for the whole request, shared by its clusters in proportion to "
+            "their objects: of verifying the model's order (auto, from a share of "
             f"{VERIFY_BUDGET:g} s) and of robust planning",
         ),
     ] = DEFAULT_BUDGET,
