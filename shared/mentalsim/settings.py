@@ -15,6 +15,7 @@ pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
 | ``MENTALSIM_LOAD_THRESHOLD`` | 50 % | host CPU used by *other* work above which workers pause |
 | ``MENTALSIM_WINDOW`` | (always) | daily window such as ``22:00-06:00``; outside it workers pause |
 | ``MENTALSIM_API_ALLOWED_HOSTS`` | ``127.0.0.1,localhost`` | Host names the API answers; else 400 |
+| ``MENTALSIM_API_MAX_PLANS`` | 1 per core | requests an API worker plans at once; more: 429 |
 """
 
 from __future__ import annotations
@@ -91,6 +92,7 @@ class Settings:
     load_threshold: float
     window: tuple[time, time] | None
     api_allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost")
+    api_max_plans: int | None = None  # None: one per planning process
 
     @property
     def visibility_timeout(self) -> float:
@@ -120,7 +122,18 @@ def load_settings(environ: Mapping[str, str] | None = None) -> Settings:
         load_threshold=_number(environ, "MENTALSIM_LOAD_THRESHOLD", 50),
         window=parse_window(environ.get("MENTALSIM_WINDOW")),
         api_allowed_hosts=_hosts(environ.get("MENTALSIM_API_ALLOWED_HOSTS")),
+        api_max_plans=_count(environ, "MENTALSIM_API_MAX_PLANS"),
     )
+
+
+def _count(environ, name: str) -> int | None:
+    """A positive whole number, or None when unset."""
+    text = environ.get(name)
+    if text is None or text == "":
+        return None
+    if not text.strip().isdigit() or int(text) < 1:
+        raise SettingsError(f"{name} must be a whole number of at least 1, got {text!r}")
+    return int(text)
 
 
 def _hosts(text: str | None) -> tuple[str, ...]:

@@ -16,6 +16,7 @@ from mentalsim.repetitions import default_processes
 from mentalsim.settings import Settings
 from mentalsim.storage import migrate
 from mentalsim.visibility import VisibilityCalibration, load_calibration, scenario_key, type_key
+from mentalsim_api.admission import Admission
 from mentalsim_api.champions import Champions
 from mentalsim_api.security import key_matches
 
@@ -27,9 +28,13 @@ class State:
     champions: Champions
     api_key: str
     migrated: bool = True  # False: the database was down at start; /readyz migrates it
+    admission: Admission = field(init=False)
     _visibility: dict[tuple, VisibilityCalibration] = field(default_factory=dict)
     _planning: ProcessPoolExecutor | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.admission = Admission(self.settings.api_max_plans or default_processes())
 
     def ensure_migrated(self) -> None:
         """Migrate the database if that failed at start (it was down); raises while it is."""

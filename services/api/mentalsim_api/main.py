@@ -18,6 +18,7 @@ from mentalsim.errors import ConflictError, MentalsimError, UnavailableError
 from mentalsim.sequencing import NoModelError
 from mentalsim.settings import load_settings
 from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim_api.admission import PlanningBusy
 from mentalsim_api.champions import Champions
 from mentalsim_api.deps import State
 from mentalsim_api.routes import campaigns, health, models, sequence
@@ -136,6 +137,14 @@ def create_app() -> FastAPI:
                        "character, a number out of range)"},
             status_code=422,
         )  # fmt: skip
+
+    @app.exception_handler(PlanningBusy)
+    async def _busy(request: Request, error: PlanningBusy):  # S1: refused at once, not queued
+        return JSONResponse(
+            {"detail": str(error)},
+            status_code=429,
+            headers={"Retry-After": str(error.retry_after)},
+        )
 
     @app.exception_handler(UnavailableError)
     @app.exception_handler(OperationalError)

@@ -19,6 +19,11 @@ ERRORS = {
     404: {"model": Message, "description": "mode=model and no model for the object set"},
     413: {"model": Message, "description": "body too large"},
     422: {"model": Message, "description": "invalid scene, with the field that is wrong"},
+    429: {
+        "model": Message,
+        "description": "planning is at its limit (MENTALSIM_API_MAX_PLANS): retry after "
+        "Retry-After seconds, or use mode=model",
+    },
 }
 
 
@@ -43,11 +48,12 @@ def post_sequence(
     with the least expected damage under perception noise, with that damage and its lost
     objects. ``mode=auto`` simulates the predicted order once and plans instead if it loses an
     object or costs more than 2.0 a node (``verified``, ``fallback``); ``mode=model`` only
-    predicts."""
+    predicts. A request that plans takes one of ``MENTALSIM_API_MAX_PLANS`` slots, or gets 429."""
     scene = parse_scene(scene_in.to_scene_json())
     decision = decide(
         scene, mode=mode, champions=state.champions, time_budget=budget,
         visibility=state.visibility, executor=state.planning_pool(),
+        admit=state.admission.slot,
     )  # fmt: skip
     versions = [c.model_version for c in decision.clusters if c.model_version is not None]
     planned = all(c.expected_damage is not None for c in decision.clusters)
