@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from typing import Annotated
@@ -29,6 +29,10 @@ class State:
     api_key: str
     migrated: bool = True  # False: the database was down at start; /readyz migrates it
     admission: Admission = field(init=False)
+    # /readyz's blocking checks, off the event loop and out of the pool that requests share
+    readiness: ThreadPoolExecutor = field(
+        default_factory=lambda: ThreadPoolExecutor(2, thread_name_prefix="mentalsim-readyz")
+    )
     _visibility: dict[tuple, VisibilityCalibration] = field(default_factory=dict)
     _planning: ProcessPoolExecutor | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -64,6 +68,7 @@ class State:
     def close(self) -> None:
         """Stop the planning processes now, abandoning plans in progress: left to finish,
         they (and the forkserver that waits for them) would outlive the API."""
+        self.readiness.shutdown(wait=False, cancel_futures=True)
         with self._lock:
             if self._planning is not None:
                 processes = list((self._planning._processes or {}).values())

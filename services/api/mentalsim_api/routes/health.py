@@ -1,6 +1,13 @@
-"""``/healthz`` (alive), ``/readyz`` (database, broker, registry), ``/metrics`` (Prometheus)."""
+"""``/healthz`` (alive), ``/readyz`` (database, broker, registry), ``/metrics`` (Prometheus).
+
+They are ``async``, so they never wait for a thread of the pool that the other (sync) routes
+share, however busy planning keeps it (S1); ``/readyz`` runs its blocking checks in a small
+executor of its own, bounded by :data:`READY_TIMEOUT`.
+"""
 
 from __future__ import annotations
+
+import asyncio
 
 import redis
 from fastapi import APIRouter, Response
@@ -9,19 +16,18 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import func, select, text
 
 from mentalsim.storage import Model
-from mentalsim_api.deps import StateDep
+from mentalsim_api.deps import State, StateDep
 
 router = APIRouter(tags=["health"])
+READY_TIMEOUT = 5.0  # seconds: checks slower than this count as unreachable
 
 
 @router.get("/healthz")
-def healthz() -> dict[str, str]:
+async def healthz() -> dict[str, str]:
     return {"status": "alive"}
 
 
-@router.get("/readyz", responses={503: {"description": "a dependency is unreachable"}})
-def readyz(state: StateDep):
-    checks: dict[str, str] = {}
+def _database(state: State) -> tuple[str, str | None]:
     try:
         state.ensure_migrated()
         with state.sessions() as session:
@@ -29,15 +35,39 @@ def readyz(state: StateDep):
             champions = session.scalar(
                 select(func.count()).select_from(Model).where(Model.status == "champion")
             )
-        checks["database"] = "ok"
-        checks["models"] = f"{champions} champion(s)"
+        return "ok", f"{champions} champion(s)"
     except Exception as error:  # any driver error means: not ready
-        checks["database"] = f"unreachable: {type(error).__name__}"
+        return f"unreachable: {type(error).__name__}", None
+
+
+def _broker(state: State) -> str:
     try:
         redis.Redis.from_url(state.settings.redis_url, socket_timeout=1).ping()
-        checks["broker"] = "ok"
+        return "ok"
     except redis.RedisError as error:
-        checks["broker"] = f"unreachable: {type(error).__name__}"
+        return f"unreachable: {type(error).__name__}"
+
+
+async def _check(state: State, check):
+    loop = asyncio.get_running_loop()
+    return await asyncio.wait_for(
+        loop.run_in_executor(state.readiness, check, state), READY_TIMEOUT
+    )
+
+
+@router.get("/readyz", responses={503: {"description": "a dependency is unreachable"}})
+async def readyz(state: StateDep):
+    checks: dict[str, str] = {}
+    try:
+        checks["database"], models = await _check(state, _database)
+        if models is not None:
+            checks["models"] = models
+    except TimeoutError:
+        checks["database"] = f"unreachable: no answer within {READY_TIMEOUT:g} s"
+    try:
+        checks["broker"] = await _check(state, _broker)
+    except TimeoutError:
+        checks["broker"] = f"unreachable: no answer within {READY_TIMEOUT:g} s"
     ready = checks["database"] == "ok" and checks["broker"] == "ok"
     return JSONResponse({"ready": ready, **checks}, status_code=200 if ready else 503)
 
@@ -47,5 +77,5 @@ def readyz(state: StateDep):
     response_class=PlainTextResponse,
     responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format"}},
 )
-def metrics() -> Response:
+async def metrics() -> Response:
     return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
