@@ -1,0 +1,123 @@
+"""Admission control of ``POST /v1/sequence`` (issue 16, S1) against a real uvicorn server."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from mentalsim.api_benchmark import _free_port
+from mentalsim.embedded import api_command
+
+DATA = Path(__file__).parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+MAX_PLANS = 2
+
+
+def _scene(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    """A uvicorn process of the API on a fresh SQLite database, with no broker, its planning
+    processes started and warmed up by one plan."""
+    tmp = tmp_path_factory.mktemp("admission")
+    port = _free_port()
+    env = dict(
+        os.environ, DATABASE_URL=f"sqlite:///{tmp / 'api.db'}", MENTALSIM_VAR=str(tmp / "var"),
+        MENTALSIM_API_PORT=str(port), MENTALSIM_API_KEY="test-key-0123456789",
+        MENTALSIM_API_MAX_PLANS=str(MAX_PLANS), REDIS_URL="redis://127.0.0.1:1/0",
+    )  # fmt: skip
+    log = open(tmp / "api.log", "w")  # noqa: SIM115 - closed below
+    server = subprocess.Popen(api_command(), env=env, stdout=log, stderr=log)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert server.poll() is None and time.monotonic() < deadline, "the API did not start"
+            time.sleep(0.2)
+        warm = httpx.post(
+            f"{url}/v1/sequence", params={"mode": "plan", "budget": 0.5}, timeout=30,
+            json=_scene(ROOT / "examples" / "logistics_scene.json"),
+        )  # fmt: skip
+        assert warm.status_code == 200, warm.text
+        yield url
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+        log.close()
+
+
+def test_the_whole_request_budget_is_honoured_on_a_12_object_scene(api):
+    """budget=1 on 12 objects (3 clusters) answers a complete, usable order within 1.2 s, in
+    the answer's ``seconds`` and on the wall clock; a cluster the budget cut short says so."""
+    scene = _scene(DATA / "logistics_12_scene.json")
+    start = time.perf_counter()
+    response = httpx.post(
+        f"{api}/v1/sequence", params={"mode": "plan", "budget": 1}, json=scene, timeout=30
+    )
+    wall = time.perf_counter() - start
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["seconds"] <= 1.2 and wall <= 1.2, (body["seconds"], wall)
+    assert sorted(body["sequence"]) == sorted(o["id"] for o in scene["objects"])
+    assert len(body["clusters"]) == 3
+    for cluster in body["clusters"]:
+        assert isinstance(cluster["plan_complete"], bool) and cluster["plan_source"]
+        if cluster["plan_source"] in ("nearest-first", "highest-first"):
+            assert cluster["plan_complete"] is False  # no search found an order in time
+
+
+def test_a_burst_gets_429_while_healthz_answers(api):
+    """More concurrent ``mode=plan`` requests than MENTALSIM_API_MAX_PLANS: the excess gets 429
+    at once with Retry-After and a detail naming the setting, none gets 5xx; /healthz and
+    /readyz answer within 1 s throughout, and ``mode=model`` is not limited."""
+    scene = _scene(DATA / "logistics_12_scene.json")
+    burst = 3 * MAX_PLANS + 2
+
+    def plan(_):
+        start = time.perf_counter()
+        response = httpx.post(
+            f"{api}/v1/sequence", params={"mode": "plan", "budget": 4}, json=scene, timeout=30
+        )
+        return response, time.perf_counter() - start
+
+    with ThreadPoolExecutor(burst) as pool:
+        answers = pool.map(plan, range(burst))
+        time.sleep(0.5)  # the burst has arrived: the admitted requests are planning
+        health, ready, model = [], [], None
+        while len(health) < 10:
+            start = time.perf_counter()
+            assert httpx.get(f"{api}/healthz", timeout=5).status_code == 200
+            health.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            assert httpx.get(f"{api}/readyz", timeout=5).status_code == 503  # no broker
+            ready.append(time.perf_counter() - start)
+            if model is None:
+                model = httpx.post(
+                    f"{api}/v1/sequence", params={"mode": "model"}, timeout=5,
+                    json=_scene(ROOT / "examples" / "logistics_scene.json"),
+                )  # fmt: skip
+            time.sleep(0.1)
+        answers = list(answers)
+    statuses = sorted(r.status_code for r, _ in answers)
+    assert statuses == [200] * MAX_PLANS + [429] * (burst - MAX_PLANS), statuses
+    for response, seconds in answers:
+        if response.status_code == 429:
+            assert seconds < 1.0
+            assert 1 <= int(response.headers["Retry-After"]) <= 4
+            assert "MENTALSIM_API_MAX_PLANS" in response.json()["detail"]
+    assert max(health) < 1.0 and max(ready) < 1.0, (health, ready)
+    assert model.status_code in (200, 404), model.text  # answered or no model: never 429
