@@ -31,14 +31,23 @@ class Admission:
         self._ids = itertools.count()
         self._lock = threading.Lock()
 
+    def _refuse_if_full(self, now: float) -> None:
+        if len(self._ends) >= self.limit:
+            raise PlanningBusy(self.limit, max(1, math.ceil(min(self._ends.values()) - now)))
+
+    def refuse_if_full(self) -> None:
+        """:class:`PlanningBusy` now if no slot is free: a request that will plan is refused
+        before any work (its slot is taken later, by :meth:`slot`)."""
+        with self._lock:
+            self._refuse_if_full(time.monotonic())
+
     @contextmanager
     def slot(self, seconds: float) -> Iterator[None]:
         """Hold a slot for a request with ``seconds`` of budget left; :class:`PlanningBusy` when
         none is free."""
         with self._lock:
             now = time.monotonic()
-            if len(self._ends) >= self.limit:
-                raise PlanningBusy(self.limit, max(1, math.ceil(min(self._ends.values()) - now)))
+            self._refuse_if_full(now)
             key = next(self._ids)
             self._ends[key] = now + seconds
         try:

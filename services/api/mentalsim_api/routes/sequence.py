@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
@@ -49,9 +50,13 @@ def post_sequence(
     objects. ``mode=auto`` simulates the predicted order once and plans instead if it loses an
     object or costs more than 2.0 a node (``verified``, ``fallback``); ``mode=model`` only
     predicts. A request that plans takes one of ``MENTALSIM_API_MAX_PLANS`` slots, or gets 429."""
+    start = time.perf_counter()  # the budget counts from here: parsing a scene takes time too
+    if mode == "plan":
+        state.admission.refuse_if_full()  # before parsing: a burst's excess costs nothing
     scene = parse_scene(scene_in.to_scene_json())
     decision = decide(
-        scene, mode=mode, champions=state.champions, time_budget=budget,
+        scene, mode=mode, champions=state.champions,
+        time_budget=max(budget - (time.perf_counter() - start), 0.0),
         visibility=state.visibility, executor=state.planning_pool(),
         admit=state.admission.slot,
     )  # fmt: skip
@@ -64,7 +69,7 @@ def post_sequence(
         object_set=object_set_key(o.type.name for o in scene.objects),
         clusters=[c.__dict__ for c in decision.clusters],
         fallback=decision.fallback,
-        seconds=decision.seconds,
+        seconds=time.perf_counter() - start,
         expected_damage=sum(c.expected_damage for c in decision.clusters) if planned else None,
         lost_per_run=sum(c.lost_per_run for c in decision.clusters) if planned else None,
         verified=decision.verified,
