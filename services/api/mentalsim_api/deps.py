@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from typing import Annotated
@@ -16,6 +16,7 @@ from mentalsim.repetitions import default_processes
 from mentalsim.settings import Settings
 from mentalsim.storage import migrate
 from mentalsim.visibility import VisibilityCalibration, load_calibration, scenario_key, type_key
+from mentalsim_api.admission import Admission
 from mentalsim_api.champions import Champions
 from mentalsim_api.security import key_matches
 
@@ -27,9 +28,17 @@ class State:
     champions: Champions
     api_key: str
     migrated: bool = True  # False: the database was down at start; /readyz migrates it
+    admission: Admission = field(init=False)
+    # /readyz's blocking checks, off the event loop and out of the pool that requests share
+    readiness: ThreadPoolExecutor = field(
+        default_factory=lambda: ThreadPoolExecutor(2, thread_name_prefix="mentalsim-readyz")
+    )
     _visibility: dict[tuple, VisibilityCalibration] = field(default_factory=dict)
     _planning: ProcessPoolExecutor | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.admission = Admission(self.settings.api_max_plans or default_processes())
 
     def ensure_migrated(self) -> None:
         """Migrate the database if that failed at start (it was down); raises while it is."""
@@ -59,6 +68,7 @@ class State:
     def close(self) -> None:
         """Stop the planning processes now, abandoning plans in progress: left to finish,
         they (and the forkserver that waits for them) would outlive the API."""
+        self.readiness.shutdown(wait=False, cancel_futures=True)
         with self._lock:
             if self._planning is not None:
                 processes = list((self._planning._processes or {}).values())

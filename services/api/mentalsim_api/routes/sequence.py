@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
@@ -19,6 +20,11 @@ ERRORS = {
     404: {"model": Message, "description": "mode=model and no model for the object set"},
     413: {"model": Message, "description": "body too large"},
     422: {"model": Message, "description": "invalid scene, with the field that is wrong"},
+    429: {
+        "model": Message,
+        "description": "planning is at its limit (MENTALSIM_API_MAX_PLANS): retry after "
+        "Retry-After seconds, or use mode=model",
+    },
 }
 
 
@@ -32,7 +38,8 @@ def post_sequence(
         Query(
             gt=0,
             le=600,
-            description="seconds per cluster: of verifying the model's order (auto, from "
+            description="seconds for the whole request, shared by its clusters in proportion to "
+            "their objects: of verifying the model's order (auto, from a share of "
             f"{VERIFY_BUDGET:g} s) and of robust planning",
         ),
     ] = DEFAULT_BUDGET,
@@ -42,11 +49,16 @@ def post_sequence(
     with the least expected damage under perception noise, with that damage and its lost
     objects. ``mode=auto`` simulates the predicted order once and plans instead if it loses an
     object or costs more than 2.0 a node (``verified``, ``fallback``); ``mode=model`` only
-    predicts."""
+    predicts. A request that plans takes one of ``MENTALSIM_API_MAX_PLANS`` slots, or gets 429."""
+    start = time.perf_counter()  # the budget counts from here: parsing a scene takes time too
+    if mode == "plan":
+        state.admission.refuse_if_full()  # before parsing: a burst's excess costs nothing
     scene = parse_scene(scene_in.to_scene_json())
     decision = decide(
-        scene, mode=mode, champions=state.champions, time_budget=budget,
+        scene, mode=mode, champions=state.champions,
+        time_budget=max(budget - (time.perf_counter() - start), 0.0),
         visibility=state.visibility, executor=state.planning_pool(),
+        admit=state.admission.slot,
     )  # fmt: skip
     versions = [c.model_version for c in decision.clusters if c.model_version is not None]
     planned = all(c.expected_damage is not None for c in decision.clusters)
@@ -57,7 +69,7 @@ def post_sequence(
         object_set=object_set_key(o.type.name for o in scene.objects),
         clusters=[c.__dict__ for c in decision.clusters],
         fallback=decision.fallback,
-        seconds=decision.seconds,
+        seconds=time.perf_counter() - start,
         expected_damage=sum(c.expected_damage for c in decision.clusters) if planned else None,
         lost_per_run=sum(c.lost_per_run for c in decision.clusters) if planned else None,
         verified=decision.verified,
