@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -24,7 +25,8 @@ from mentalsim.storage import (
 )
 
 CLI = [sys.executable, "-m", "mentalsim.cli"]
-MINUTES, SEED = "1.5", 0
+#: .ci/run sets MENTALSIM_TEST_SOAK_MINUTES=4: this test is then the issue's 4-minute CI soak
+MINUTES, SEED = os.environ.get("MENTALSIM_TEST_SOAK_MINUTES", "1.5"), 0
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +35,7 @@ def soak(tmp_path_factory):
     out = tmp_path_factory.mktemp("soak") / "run"
     done = subprocess.run(
         [*CLI, "soak", "--minutes", MINUTES, "--seed", str(SEED), "--out", str(out), "--json"],
-        capture_output=True, text=True, timeout=600,
+        capture_output=True, text=True, timeout=float(MINUTES) * 60 + 480,
     )  # fmt: skip
     return done.returncode, json.loads(done.stdout), out
 
