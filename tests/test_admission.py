@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from mentalsim.api_benchmark import _free_port
+from factory_support import free_port, wait_for
 from mentalsim.embedded import api_command
 
 DATA = Path(__file__).parent / "data"
@@ -29,7 +29,7 @@ def api(tmp_path_factory):
     """A uvicorn process of the API on a fresh SQLite database, with no broker, its planning
     processes started and warmed up by one plan."""
     tmp = tmp_path_factory.mktemp("admission")
-    port = _free_port()
+    port = free_port()
     env = dict(
         os.environ, DATABASE_URL=f"sqlite:///{tmp / 'api.db'}", MENTALSIM_VAR=str(tmp / "var"),
         MENTALSIM_API_PORT=str(port), MENTALSIM_API_KEY="test-key-0123456789",
@@ -39,15 +39,15 @@ def api(tmp_path_factory):
     server = subprocess.Popen(api_command(), env=env, stdout=log, stderr=log)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
+
+        def answers() -> bool:
+            assert server.poll() is None, "the API exited at start (see api.log)"
             try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
+                return httpx.get(f"{url}/healthz", timeout=1).status_code == 200
             except httpx.HTTPError:
-                pass
-            assert server.poll() is None and time.monotonic() < deadline, "the API did not start"
-            time.sleep(0.2)
+                return False
+
+        wait_for(answers, 60, "the API to answer /healthz")
         warm = httpx.post(
             f"{url}/v1/sequence", params={"mode": "plan", "budget": 0.5}, timeout=30,
             json=_scene(ROOT / "examples" / "logistics_scene.json"),
