@@ -154,6 +154,54 @@ def _print_plan(report: dict) -> None:
             print(f"  {label:<{width}}{cells}")
 
 
+def _cmd_simulate(args) -> int:
+    from mentalsim.robust import DEFAULT_BUDGET
+    from mentalsim.scene import load_scene
+    from mentalsim.whatif import STRATEGIES, simulate
+
+    scene = load_scene(args.scene)
+    order = args.order if args.order in STRATEGIES else [i.strip() for i in args.order.split(",")]
+    champions = _registry_champions() if order == "model" else None
+    answer = simulate(
+        scene, order, seed=args.seed, trajectories=args.trajectories, champions=champions,
+        time_budget=args.budget or DEFAULT_BUDGET,
+    ).to_dict(trajectories=args.trajectories)  # fmt: skip
+    if args.json or args.trajectories:
+        print(json.dumps(answer, indent=None if args.trajectories else 2))
+        return 0
+    print(f"order ({answer['strategy']}): " + " -> ".join(answer["order"]))
+    for step in answer["steps"]:
+        cost = "    -  " if step["cost"] is None else f"{step['cost']:7.3f}"
+        lost = f"  lost {', '.join(step['lost'])}" if step["lost"] else ""
+        print(f"  {cost}  {step['object']} {step['outcome']}{lost}")
+    print(
+        f"cost {answer['cost']:.3f}, damage {answer['damage']:.3f} (lost: "
+        f"{', '.join(answer['lost']) or 'none'}; not removable: "
+        f"{', '.join(answer['failures']) or 'none'}), seed {answer['seed']}, "
+        f"{answer['seconds']:.2f} s"
+    )
+    return 0
+
+
+def _registry_champions():
+    """Object set key -> (version, model) of its champion in the configured database."""
+    from mentalsim.ranking import RPCRanker
+    from mentalsim.settings import load_settings
+    from mentalsim.storage import make_engine, make_sessions, migrate
+    from mentalsim.training import champion_row
+
+    url = load_settings().database_url
+    migrate(url)  # a new embedded database starts with the shipped champions
+    sessions = make_sessions(make_engine(url))
+
+    def champions(key: str):
+        with sessions() as session:
+            row = champion_row(session, key)
+            return None if row is None else (row.version, RPCRanker.from_dict(row.model))
+
+    return champions
+
+
 def _cmd_generate(args) -> int:
     from mentalsim.generation import generate_scenes, write_scenes
     from mentalsim.scenarios import load_scenario
@@ -256,6 +304,14 @@ def _cmd_bench_api(args) -> int:
 
     report = run_benchmark(requests=args.requests, workers=args.workers, mode=args.mode)
     return _print_report(report, args.json)
+
+
+def _cmd_bench_simulate(args) -> int:
+    from mentalsim.whatif_benchmark import run_benchmark, summary
+
+    result = run_benchmark(requests=args.requests, seed=args.seed)
+    print(json.dumps(result) if args.json else summary(result))
+    return 0
 
 
 def _cmd_bench_planner(args) -> int:
@@ -370,6 +426,23 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.set_defaults(func=_cmd_plan)
 
+    w = commands.add_parser(
+        "simulate", help="carry out one removal order in physics: what if the robot took this?"
+    )
+    w.add_argument("scene", help="scene JSON file")
+    w.add_argument(
+        "--order", required=True,
+        help="object ids in removal order (a,b,c), or planner, model, random, highest_first, "
+        "nearest_first",
+    )  # fmt: skip
+    w.add_argument("--seed", type=int, default=0, help="seed of the noise draw (0)")
+    w.add_argument("--budget", type=_seconds, help="seconds for --order planner (1.5)")
+    w.add_argument(
+        "--trajectories", action="store_true", help="print the replay's poses too (JSON)"
+    )
+    w.add_argument("--json", action="store_true", help="print the result as JSON")
+    w.set_defaults(func=_cmd_simulate)
+
     g = commands.add_parser("generate", help="generate training scenes (Section 2.2)")
     g.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
     g.add_argument("--scenes", type=_positive, required=True, help="base scenes")
@@ -475,6 +548,12 @@ def _build_parser() -> argparse.ArgumentParser:
     strategy.add_argument("--budget", type=_seconds, help="seconds per robust plan (1.5)")
     strategy.add_argument("--json", action="store_true")
     strategy.set_defaults(func=_cmd_bench_strategy)
+
+    simulate = benches.add_parser("simulate", help="POST /v1/simulate latency, 4 objects, 1 core")
+    simulate.add_argument("--requests", type=_positive, default=60, help="requests of each kind")
+    simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument("--json", action="store_true")
+    simulate.set_defaults(func=_cmd_bench_simulate)
 
     features = benches.add_parser("features", help="feature extraction time per scene")
     features.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")

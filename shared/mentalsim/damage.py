@@ -8,6 +8,10 @@ same draw. What the planner prunes has to be lived with here: an object that is 
 away after its re-grasp, or has no plannable grasp, is tried again after the others, and an
 object that falls out of the workspace is lost. :data:`BASELINES` are the orders a user might
 pick without mental simulation.
+
+With ``replay_fps`` an execution also keeps what a viewer needs to replay it (issue 17): the
+settled start, and for every removal the poses of the objects, the active one and the gripper,
+sampled at that rate of simulated time.
 """
 
 from __future__ import annotations
@@ -21,7 +25,21 @@ from mentalsim.cost import DEFAULT_WEIGHTS, sequence_damage
 from mentalsim.noise import Noise, NoiseDraw
 from mentalsim.removal import removal_cost, remove_object, start_scene
 from mentalsim.scene import Scene
-from mentalsim.simulation import Physics
+from mentalsim.simulation import TIMESTEP, Physics
+
+Pose = list[float] | None  # (x, y, z, qx, qy, qz, qw); None: out of the scene (removed, lost)
+
+
+@dataclass
+class Step:
+    """One attempt at one object, in the order carried out."""
+
+    object: str
+    outcome: str  # "removed", "pushed" (pushed away: tried again later), "no_grasp", "failed"
+    cost: float | None = None  # its node cost; None: not a node (no grasp, or the last object)
+    lost: list[str] = field(default_factory=list)  # objects it pushed out of the workspace
+    # with ``replay_fps``: object id (and "gripper") -> its sampled poses during this attempt
+    frames: dict[str, list[Pose]] = field(default_factory=dict)
 
 
 @dataclass
@@ -34,6 +52,8 @@ class Execution:
     lost: list[str] = field(default_factory=list)  # fell out of the workspace
     failures: list[str] = field(default_factory=list)  # could not be removed at all
     final_poses: dict[str, list[float]] = field(default_factory=dict)  # objects not in ``active``
+    steps: list[Step] = field(default_factory=list)
+    start_poses: dict[str, list[float]] = field(default_factory=dict)  # settled, with replay_fps
 
     @property
     def damage(self) -> float:
@@ -58,12 +78,15 @@ def execute(
     weights=DEFAULT_WEIGHTS,
     draw: NoiseDraw | None = None,
     active: list[str] | None = None,
+    replay_fps: float | None = None,
 ) -> Execution:
     """Carry out ``sequence`` (every object of ``scene``, or of ``active``, once) under one draw.
 
     The draw is ``NoiseDraw.from_rng(rng, noise)`` (``noise`` defaults to ``Noise()``), as in
     :func:`mentalsim.planner.plan`, or ``draw`` itself. Objects not in ``active`` stay in the
-    scene as passive objects throughout (a cluster, Section 6.1.3).
+    scene as passive objects throughout (a cluster, Section 6.1.3). ``replay_fps`` keeps the
+    start and every step's poses at that many frames per simulated second (the costs are the
+    same with and without).
 
     Raises
     ------
@@ -73,7 +96,9 @@ def execute(
         If the drawn world does not settle inside the workspace.
     """
     draw = _draw_of(rng, noise, draw)
-    return execute_many(scene, [sequence], draw=draw, weights=weights, active=active)[0]
+    return execute_many(
+        scene, [sequence], draw=draw, weights=weights, active=active, replay_fps=replay_fps
+    )[0]
 
 
 def execute_many(
@@ -83,6 +108,7 @@ def execute_many(
     draw: NoiseDraw,
     weights=DEFAULT_WEIGHTS,
     active: list[str] | None = None,
+    replay_fps: float | None = None,
 ) -> list[Execution]:
     """Carry out each of ``sequences`` under the same draw; the same as :func:`execute` for each.
 
@@ -93,6 +119,8 @@ def execute_many(
     for sequence in sequences:
         if sorted(sequence) != sorted(objects) or not set(objects) <= set(scene.ids):
             raise ValueError(f"sequence {sequence} is not an order of the scene's objects")
+    if replay_fps is not None and not 0 < replay_fps <= 1 / TIMESTEP:
+        raise ValueError(f"replay_fps must be in (0, {1 / TIMESTEP:g}], got {replay_fps}")
     trie: dict = {}
     for k, sequence in enumerate(sequences):
         node = trie
@@ -103,25 +131,51 @@ def execute_many(
     with Physics(scene) as physics:
         start_scene(physics, scene, draw)
         extra = [i for i in scene.ids if i not in set(objects)]
-        _Run(physics, scene, draw, weights, extra).walk(trie, set(objects), results)
+        run = _Run(physics, scene, draw, weights, extra, replay_fps)
+        if replay_fps is not None:
+            run.done.start_poses = {i: _rounded(physics.pose(i)) for i in scene.ids}
+        run.walk(trie, set(objects), results)
     return results
+
+
+def _rounded(pose) -> list[float]:
+    return [round(float(v), 4) for v in pose]  # 0.1 mm, 1e-4 of a unit quaternion
+
+
+def _frames(removal, every: int) -> dict[str, list[Pose]]:
+    """A removal's recorded poses, every ``every``-th step and the last; parked ones as None."""
+    frames = {}
+    for object_id, poses in {**removal.trajectories, **removal.watched}.items():
+        rows = list(range(0, len(poses), every))
+        if rows[-1] != len(poses) - 1:
+            rows.append(len(poses) - 1)
+        frames[object_id] = [
+            None if poses[r, 2] < _PARKED_BELOW else _rounded(poses[r]) for r in rows
+        ]
+    return frames
+
+
+_PARKED_BELOW = -5.0  # metres: a taken-out object rests far below (Physics.park)
 
 
 class _Run:
     """One execution in progress: what has been done, and the objects tried once and left."""
 
-    def __init__(self, physics, scene, draw, weights, extra):
+    def __init__(self, physics, scene, draw, weights, extra, replay_fps=None):
         self.physics, self.scene, self.draw, self.weights = physics, scene, draw, weights
         self.done = Execution(sequence=[], cost=0.0)
         self.extra = extra  # objects outside the planned cluster: always passive
         self.deferred: list[str] = []  # pushed away or without a grasp: tried after the others
+        self.replay_fps = replay_fps
 
     def copy(self) -> _Run:
-        other = _Run(self.physics, self.scene, self.draw, self.weights, list(self.extra))
+        other = _Run(
+            self.physics, self.scene, self.draw, self.weights, list(self.extra), self.replay_fps
+        )
         done = self.done
         other.done = Execution(
             list(done.sequence), done.cost, list(done.node_costs), list(done.lost),
-            list(done.failures),
+            list(done.failures), steps=list(done.steps), start_poses=done.start_poses,
         )  # fmt: skip
         other.deferred = list(self.deferred)
         return other
@@ -153,10 +207,16 @@ class _Run:
         passive = [i for i in self.scene.ids if i in waiting and i not in done.lost]
         if not passive:  # the last object disturbs nothing: not a node (Eq. 6.1)
             done.sequence.append(active)
+            done.steps.append(Step(active, "removed"))
             return
-        removal = remove_object(physics, self.scene, active, passive, self.draw)
+        watch = self.replay_fps is not None
+        removal = remove_object(physics, self.scene, active, passive, self.draw, watch=watch)
+        step = Step(active, "no_grasp")
         if removal is not None:
             cost = removal_cost(physics, removal, self.weights)
+            step.cost, step.lost = cost, list(removal.out_of_workspace)
+            if watch:
+                step.frames = _frames(removal, max(1, round(1 / (self.replay_fps * TIMESTEP))))
             done.node_costs.append(cost)
             done.cost += cost
             for object_id in removal.out_of_workspace:
@@ -168,10 +228,14 @@ class _Run:
             self.extra = [i for i in self.extra if i not in fallen]
         if removal is not None and not removal.active_moved:
             done.sequence.append(active)
+            step.outcome = "removed"
         elif retry:
             done.failures.append(active)
+            step.outcome = "failed"
         else:
             self.deferred.append(active)
+            step.outcome = "pushed" if removal is not None else "no_grasp"
+        done.steps.append(step)
 
 
 def _random(scene: Scene, rng: np.random.Generator) -> list[str]:

@@ -53,13 +53,20 @@ def start_scene(physics: Physics, scene: Scene, draw: NoiseDraw) -> None:
 
 
 def remove_object(
-    physics: Physics, scene: Scene, active: str, passive: list[str], draw: NoiseDraw
+    physics: Physics,
+    scene: Scene,
+    active: str,
+    passive: list[str],
+    draw: NoiseDraw,
+    *,
+    watch: bool = False,
 ) -> Removal | None:
     """Remove ``active`` with at most one re-grasp; ``None``: no grasp could be planned.
 
     The passive objects' trajectories of both attempts are joined, so a re-grasp costs what
     the push moved too. ``Removal.active_moved`` is true when the re-grasp pushed it as well
-    (or found no grasp): the object is still in the scene.
+    (or found no grasp): the object is still in the scene. ``watch`` records the active object
+    and the gripper too (``Removal.watched``), for a replay.
     """
     shape = scene.object(active).type.shape
     removal = None
@@ -70,11 +77,14 @@ def remove_object(
         grasp = physics.choose_grasp(candidates, passive)
         if grasp is None:
             return removal
-        this = physics.remove(active, grasp, passive)
+        this = physics.remove(active, grasp, passive, watch=watch)
         if removal is not None:
             this.trajectories = {
                 p: np.concatenate([removal.trajectories[p], this.trajectories[p][1:]])
                 for p in passive
+            }
+            this.watched = {
+                k: np.concatenate([removal.watched[k], v[1:]]) for k, v in this.watched.items()
             }
             this.regrasped = True
         removal = this

@@ -149,6 +149,9 @@ class Removal:
     out_of_workspace: list[str]  # passive objects that left the workspace
     steps: int = 0
     regrasped: bool = False  # the first grasp pushed the object: this is the second attempt
+    # with ``remove(..., watch=True)``: poses (m, 7) of the active object and of "gripper" at
+    # the same steps as ``trajectories`` (a replay of the removal, not part of its cost)
+    watched: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -517,12 +520,21 @@ class Physics:
                 best, best_clearance = grasp, clearance
         return best
 
-    def remove(self, active: str, grasp: Grasp, passive: list[str]) -> Removal:
-        """Remove ``active`` with ``grasp``; ``passive``: the other objects still in the scene."""
+    def remove(
+        self, active: str, grasp: Grasp, passive: list[str], *, watch: bool = False
+    ) -> Removal:
+        """Remove ``active`` with ``grasp``; ``passive``: the other objects still in the scene.
+
+        ``watch`` also records the active object and the gripper (``Removal.watched``).
+        """
         client = self._client
         get_pose = self._get_pose
         bodies = [(self.bodies[p], []) for p in passive]
         trajectories = dict(zip(passive, (poses for _, poses in bodies), strict=True))
+        watched = {}
+        if watch:
+            watched = {active: [], "gripper": []}
+            bodies += [(self.bodies[active], watched[active]), (self._gripper, watched["gripper"])]
 
         def record() -> None:
             for body, poses in bodies:
@@ -550,8 +562,9 @@ class Physics:
             or rotation > _MOVED_ROTATION
         ):
             return Removal(
-                active, self._stack(trajectories), True, [], self.timer.steps - steps_before
-            )
+                active, self._stack(trajectories), True, [], self.timer.steps - steps_before,
+                watched=self._stack(watched),
+            )  # fmt: skip
 
         # grasp and extract T2: lift, then pull out through the open front towards the robot
         gripper_pose = client.getBasePositionAndOrientation(self._gripper)
@@ -592,8 +605,9 @@ class Physics:
         self.settle(passive, _MAX_SETTLE, record)
         out = [p for p in passive if not self.in_workspace(p)]
         return Removal(
-            active, self._stack(trajectories), False, out, self.timer.steps - steps_before
-        )
+            active, self._stack(trajectories), False, out, self.timer.steps - steps_before,
+            watched=self._stack(watched),
+        )  # fmt: skip
 
     def _extraction_clear(self, active_body: int, passive: list[str], exit_x: float) -> bool:
         """Whether the rest of the extraction path touches nothing: then it can be skipped."""

@@ -21,7 +21,7 @@ from mentalsim.storage import make_engine, make_sessions, migrate
 from mentalsim_api.admission import PlanningBusy
 from mentalsim_api.champions import Champions
 from mentalsim_api.deps import State
-from mentalsim_api.routes import campaigns, health, models, sequence
+from mentalsim_api.routes import campaigns, health, models, sequence, simulate
 from mentalsim_api.security import load_or_create_key
 
 MAX_BODY = 256 * 1024  # bytes: a 12-object scene is about 3 kB
@@ -101,7 +101,13 @@ def create_app() -> FastAPI:
         api_key=load_or_create_key(settings.var_dir),
         migrated=migrated,
     )
-    for router in (sequence.router, campaigns.router, models.router, health.router):
+    for router in (
+        sequence.router,
+        simulate.router,
+        campaigns.router,
+        models.router,
+        health.router,
+    ):
         app.include_router(router)
 
     @app.exception_handler(RequestValidationError)

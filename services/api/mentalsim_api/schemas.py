@@ -21,8 +21,11 @@ from pydantic import (
     model_validator,
 )
 
+from mentalsim.cost import LOST_COST
+from mentalsim.damage import BASELINES
 from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
 from mentalsim.training import PAIR_WEIGHTS, REJECTED_SAMPLES
+from mentalsim.whatif import REPLAY_FPS, STRATEGIES
 
 MAX_OBJECTS = 12
 #: Variant scenes one request may generate (batch 0: ``initial`` x ``variants``, about 0.1 s
@@ -42,6 +45,7 @@ Number = Annotated[StrictFloat | StrictInt, AfterValidator(_finite)]
 Vector3 = Annotated[list[Number], Field(min_length=3, max_length=3)]
 Quaternion = Annotated[list[Number], Field(min_length=4, max_length=4)]
 Name = Annotated[str, Field(min_length=1, max_length=200)]
+Strategy = Literal[STRATEGIES]
 
 
 class ObjectIn(BaseModel):
@@ -179,3 +183,57 @@ class ScenesEnqueue(BaseModel):
 
 class Message(BaseModel):
     detail: str
+
+
+class SimulateIn(BaseModel):
+    """``POST /v1/simulate``: a scene and the order to carry out in it (issue 17)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scene: SceneIn
+    order: list[Annotated[str, Field(min_length=1, max_length=64)]] | Strategy = Field(
+        description="the objects' ids in removal order, or who picks it: planner (robust "
+        "planning, Section 3), model (the champion of the object set) or a baseline "
+        f"({', '.join(BASELINES)})"
+    )
+    seed: Annotated[StrictInt, Field(ge=0, le=2**32 - 1)] = Field(
+        0, description="the perception and grasp noise draw (as damage.execute's rng)"
+    )
+    trajectories: bool = Field(
+        False, description=f"also every step's sampled poses, {REPLAY_FPS:g} frames per second"
+    )
+
+
+class StepPublic(BaseModel):
+    object: str
+    outcome: Literal["removed", "pushed", "no_grasp", "failed"] = Field(
+        description="removed; pushed away (tried again after the others); no plannable grasp; "
+        "failed (pushed or no grasp at its second try: left in the scene)"
+    )
+    cost: float | None = Field(description="its node cost (Eq. 3.1); null: not a node")
+    lost: list[str] = Field(description="objects this step pushed out of the workspace")
+    frames: dict[str, list[list[float] | None]] | None = Field(
+        None,
+        description="trajectories=true: object id (and gripper) -> poses (x, y, z, qx, qy, qz, "
+        "qw) per frame; null: out of the scene",
+    )
+
+
+class ReplayPublic(BaseModel):
+    fps: float
+    start: dict[str, list[float]] = Field(description="each object's settled pose at the start")
+
+
+class SimulationPublic(BaseModel):
+    order: list[str] = Field(description="the order carried out, as asked or as picked")
+    strategy: str = Field(description="given, planner, model or the baseline's name")
+    seed: int
+    sequence: list[str] = Field(description="the order as carried out (pushed objects later)")
+    node_costs: list[float]
+    cost: float = Field(description="summed node costs")
+    lost: list[str]
+    failures: list[str]
+    damage: float = Field(description=f"cost plus {LOST_COST:g} per lost object")
+    steps: list[StepPublic]
+    seconds: float
+    replay: ReplayPublic | None = None

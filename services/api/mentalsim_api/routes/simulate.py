@@ -1,0 +1,44 @@
+"""``POST /v1/simulate``: what an order does when carried out once (issue 17)."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from mentalsim.robust import DEFAULT_BUDGET
+from mentalsim.scene import parse_scene
+from mentalsim.whatif import simulate
+from mentalsim_api.deps import StateDep
+from mentalsim_api.routes.sequence import ERRORS
+from mentalsim_api.schemas import SimulateIn, SimulationPublic
+
+router = APIRouter(tags=["simulate"])
+
+
+@router.post("/v1/simulate", response_model=SimulationPublic, responses=ERRORS)
+def post_simulate(
+    body: SimulateIn,
+    state: StateDep,
+    budget: Annotated[
+        float,
+        Query(gt=0, le=600, description="seconds for planning the order (order=planner)"),
+    ] = DEFAULT_BUDGET,
+) -> SimulationPublic:
+    """Carry out an order in physics once, under the noise draw of ``seed``, as a robot would
+    (``damage.execute``): each step's node cost, the objects lost and those that could not be
+    removed, and with ``trajectories`` every step's sampled poses for a replay. The order is
+    given, or picked by the planner, the champion model or a baseline. It takes one of the
+    ``MENTALSIM_API_MAX_PLANS`` planning slots, or gets 429."""
+    start = time.perf_counter()
+    state.admission.refuse_if_full()
+    scene = parse_scene(body.scene.to_scene_json())
+    order = body.order if isinstance(body.order, str) else list(body.order)
+    with state.admission.slot(budget):
+        answer = simulate(
+            scene, order, seed=body.seed, trajectories=body.trajectories,
+            champions=state.champions, executor=state.planning_pool(),
+            time_budget=max(budget - (time.perf_counter() - start), 0.0),
+        )  # fmt: skip
+    return SimulationPublic(**answer.to_dict(trajectories=body.trajectories))
