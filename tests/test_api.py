@@ -683,6 +683,121 @@ def test_an_empty_api_key_header_is_no_key(client):
     assert response.status_code == 401
 
 
+def _operations(document):
+    for path, methods in document["paths"].items():
+        for method, operation in methods.items():
+            yield method, path, operation
+
+
+def _valid(value, schema, document) -> bool:
+    """Whether ``value`` validates against ``schema`` of the OpenAPI ``document`` (with
+    schemathesis's validator)."""
+    import jsonschema_rs
+
+    root = {**schema, "components": document["components"]}
+    return jsonschema_rs.Draft202012Validator(root).is_valid(value)
+
+
+def test_every_operation_declares_the_schema_of_its_2xx_answer_and_the_package_version(client):
+    """Issue 16: no untyped success (a generated client gets types, not ``Dict[str, Any]``); a
+    non-JSON answer (/metrics) declares its media type; the version is the package's."""
+    from importlib.metadata import version
+
+    document = client.get("/openapi.json").json()
+    assert document["info"]["version"] == version("mentalsim")
+    operations = list(_operations(document))
+    assert len(operations) == 13
+    for method, path, operation in operations:
+        ok = [s for s in operation["responses"] if s.startswith("2")]
+        assert len(ok) == 1, (method, path)
+        content = operation["responses"][ok[0]]["content"]
+        for media, body in content.items():
+            assert body.get("schema"), (method, path, media)
+            if "$ref" in body["schema"] or body["schema"].get("items", {}).get("$ref"):
+                ref = body["schema"].get("$ref") or body["schema"]["items"]["$ref"]
+                name = ref.rsplit("/", 1)[1]
+                assert document["components"]["schemas"][name]["properties"], name
+
+
+def test_only_the_keyed_operations_declare_the_api_key_and_only_they_answer_401_without_it(
+    client,
+):
+    """The ``ApiKey`` scheme (the ``X-API-Key`` header) is on exactly the operations that answer
+    401 without a key: each operation is called without one."""
+    document = client.get("/openapi.json").json()
+    assert document["components"]["securitySchemes"] == {"ApiKey": {
+        "type": "apiKey", "in": "header", "name": "X-API-Key",
+        "description": "MENTALSIM_API_KEY, or the key generated into var/api-key",
+    }}  # fmt: skip
+    declared, refused = set(), set()
+    for method, path, operation in _operations(document):
+        if operation.get("security"):
+            assert operation["security"] == [{"ApiKey": []}]
+            declared.add((method, path))
+        assert all(p["name"].lower() != "x-api-key" for p in operation.get("parameters", []))
+        url = path.replace("{name}", "api").replace("{version}", "1")
+        if client.request(method, url, json={}).status_code == 401:
+            refused.add((method, path))
+    assert declared == refused == {
+        ("post", "/v1/campaigns"), ("post", "/v1/campaigns/{name}/scenes"),
+        ("post", "/v1/models/{version}/promote"), ("post", "/v1/models/{version}/unpin"),
+    }  # fmt: skip
+
+
+def test_the_request_examples_are_the_example_files_and_answered(client):
+    """Swagger's "Try it out" sends the README's scenes: the examples are ``examples/*.json``
+    as they are, they validate against the request schemas, and the API answers them."""
+    document = client.get("/openapi.json").json()
+    files = {p.stem: json.loads(p.read_text()) for p in (ROOT / "examples").glob("*.json")}
+    assert set(files) == {"logistics_scene", "supermarket_scene"}
+    wraps = {
+        "/v1/sequence": lambda s: s,
+        "/v1/campaigns/{name}/scenes": lambda s: {"scenes": [s]},
+        "/v1/simulate": lambda s: {"scene": s, "order": "planner", "seed": 0},
+    }
+    for path, wrap in wraps.items():
+        body = document["paths"][path]["post"]["requestBody"]["content"]["application/json"]
+        examples = {name: example["value"] for name, example in body["examples"].items()}
+        assert examples == {name: wrap(scene) for name, scene in files.items()}, path
+        for value in examples.values():
+            assert _valid(value, body["schema"], document), (path, value)
+    for scene in files.values():
+        response = client.post("/v1/sequence", params={"budget": 0.5}, json=scene)
+        assert response.status_code == 200, response.text
+
+
+def test_every_error_answer_is_the_declared_message_body(client):
+    """The handlers' 400, 401, 404, 409, 413 and 422 bodies validate against the ``Message``
+    schema that their operation declares for that status; so does every declared 4xx/5xx but
+    /readyz's 503 (its readiness body)."""
+    document = client.get("/openapi.json").json()
+    for _, path, operation in _operations(document):
+        for status, response in operation["responses"].items():
+            if status[0] in "45" and path != "/readyz":
+                schema = response["content"]["application/json"]["schema"]
+                assert schema == {"$ref": "#/components/schemas/Message"}, (path, status)
+    keyed = {"X-API-Key": KEY}
+    campaign = {"name": "api", "scenario": "logistics", "initial": 3, "max_scenes": 3}
+    json_body = {"content-type": "application/json"}
+    answers = [
+        ("post", "/v1/sequence", client.post("/v1/sequence", content=b"{", headers=json_body)),
+        ("post", "/v1/campaigns", client.post("/v1/campaigns", json=campaign)),
+        ("get", "/v1/campaigns/{name}", client.get("/v1/campaigns/nothing")),
+        ("post", "/v1/campaigns", client.post("/v1/campaigns", json=campaign, headers=keyed)),
+        ("post", "/v1/sequence", client.post(
+            "/v1/sequence", content=b" " * 300_000, headers=json_body)),
+        ("post", "/v1/models/{version}/promote",
+         client.post("/v1/models/99/promote", headers=keyed)),
+        ("post", "/v1/sequence", client.post("/v1/sequence", json={"scenario": "mars"})),
+    ]  # fmt: skip
+    assert [a.status_code for _, _, a in answers] == [400, 401, 404, 409, 413, 404, 422]
+    for method, path, answer in answers:
+        declared = document["paths"][path][method]["responses"][str(answer.status_code)]
+        schema = declared["content"]["application/json"]["schema"]
+        assert _valid(answer.json(), schema, document), (path, answer.json())
+        assert answer.json()["detail"]
+
+
 @pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
 def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside_the_schema(
     kind, trained, monkeypatch, tmp_path

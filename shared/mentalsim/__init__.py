@@ -16,4 +16,6 @@ The modules follow the paper (``../shared/paper/mental-simulation-paper.md``):
   Kendall's tau and the preference-weighted tau_w (Section 4.1, 4.5)
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import version
+
+__version__ = version("mentalsim")  # pyproject.toml's

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from typing import Annotated
 
-from fastapi import Depends, Header, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.repetitions import default_processes
@@ -99,9 +100,18 @@ def _session(state: Annotated[State, Depends(_state)]):
         yield session
 
 
+#: The API key's security scheme in the OpenAPI document: declared by the keyed routes only
+API_KEY = APIKeyHeader(
+    name="X-API-Key",
+    scheme_name="ApiKey",
+    description="MENTALSIM_API_KEY, or the key generated into var/api-key",
+    auto_error=False,  # a missing key is our 401 with its message, not FastAPI's 403
+)
+
+
 def _require_key(
     state: Annotated[State, Depends(_state)],
-    x_api_key: Annotated[str | None, Header()] = None,
+    x_api_key: Annotated[str | None, Security(API_KEY)],
 ) -> None:
     if not key_matches(x_api_key, state.api_key):
         raise HTTPException(401, "missing or wrong X-API-Key: this route changes state")

@@ -14,6 +14,7 @@ from prometheus_client import Counter, Histogram
 from sqlalchemy.exc import DataError, IntegrityError, OperationalError
 from sqlalchemy.exc import TimeoutError as SQLAlchemyTimeoutError
 
+from mentalsim import __version__
 from mentalsim.errors import ConflictError, MentalsimError, UnavailableError
 from mentalsim.sequencing import NoModelError
 from mentalsim.settings import load_settings
@@ -92,7 +93,7 @@ def create_app() -> FastAPI:
         lifespan=lifespan,
         title="mentalsim",
         summary="Damage-avoiding removal sequences by mental simulation and learned strategies",
-        version="0.1.0",
+        version=__version__,
     )
     app.state.mentalsim = State(
         settings=settings,

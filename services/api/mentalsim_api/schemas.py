@@ -9,7 +9,7 @@ a scene (known types, the workspace, duplicate ids, interpenetration) is checked
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     AfterValidator,
@@ -181,8 +181,139 @@ class ScenesEnqueue(BaseModel):
     scenes: Annotated[list[SceneIn], Field(min_length=1, max_length=1000)]
 
 
+class CampaignCreated(BaseModel):
+    name: str
+    object_set: list[str] = Field(description="the types of the campaign's scenes")
+    params: dict[str, Any] = Field(description="the options it was created with")
+
+
+class CampaignSummary(BaseModel):
+    name: str
+    scenario: str
+    object_set: list[str]
+
+
+class BatchState(BaseModel):
+    jobs: int
+    unfinished: int = Field(description="jobs queued or running")
+    queued: int
+    evaluated: bool
+
+
+class CampaignState(BaseModel):
+    batches: dict[int, BatchState] = Field(description="batch number -> its jobs")
+    total_batches: int
+    finished: bool
+
+
+class PolicyPublic(BaseModel):
+    rejected_samples: str
+    pair_weights: str
+
+
+class EvaluationPublic(BaseModel):
+    batch: int
+    training_scenes: int
+    test_scenes: int
+    tau_w_median: float | None
+    tau_w_q1: float | None
+    tau_w_q3: float | None
+    champion_tau_w_median: float | None
+    promoted: bool
+    retrained: bool = Field(description="the evaluated model was fitted after this batch")
+    model_version: int | None
+    champion_version: int | None = Field(description="the champion it was compared with")
+    champion_shipped: bool
+    seconds: float
+
+
+class Beaten(BaseModel):
+    batch: int
+    version: int | None
+
+
+class AgainstShipped(BaseModel):
+    version: int | None = Field(description="the shipped champion compared with")
+    compared: int
+    beaten: Beaten | None = Field(description="the first model that beat it")
+    test_scenes: int
+    min_test_scenes: int
+
+
+class LearningCurve(BaseModel):
+    """A campaign's progress and its learning curve: tau_w per evaluation (Fig. 14)."""
+
+    campaign: str
+    scenario: str
+    object_set: list[str]
+    params: dict[str, Any]
+    policy: PolicyPublic | None = Field(description="trained campaigns: the training policy")
+    state: CampaignState | None = Field(description="trained campaigns: jobs per batch")
+    trainings_not_finished: list[int] = Field(description="batches being trained now")
+    evaluations: list[EvaluationPublic]
+    against_shipped: AgainstShipped | None
+
+
+class ScenesQueued(BaseModel):
+    jobs: list[int]
+    sent: bool = Field(
+        description="false: the broker refused them; they stay queued and a worker sends them"
+    )
+    replayed: bool = Field(description="a retry of an earlier post with the same Idempotency-Key")
+
+
+class JobPublic(BaseModel):
+    id: int
+    status: Literal["queued", "running", "done", "failed"]
+    attempts: int
+    worker: str | None = Field(description="host:pid of the worker that ran it last")
+    seconds: float | None = Field(description="planning time of the last attempt")
+    error: str | None
+
+
+class ModelEventPublic(BaseModel):
+    status: str
+    reason: str
+    actor: str
+    at: str = Field(description="ISO 8601, seconds")
+
+
+class ModelPublic(BaseModel):
+    version: int
+    object_set: str
+    campaign_id: int | None = Field(description="null: a shipped champion")
+    status: Literal["champion", "rejected", "retired"]
+    reason: str
+    parent_version: int | None = Field(description="the champion it challenged")
+    training_scenes: int
+    metrics: dict[str, Any]
+    pinned: bool
+    created_at: str = Field(description="ISO 8601, seconds")
+    history: list[ModelEventPublic] = Field(description="its status changes, oldest first")
+
+
+class ModelChanged(BaseModel):
+    version: int
+    object_set: str
+    status: Literal["champion", "rejected", "retired"]
+    pinned: bool
+
+
+class Health(BaseModel):
+    status: Literal["alive"]
+
+
+class Readiness(BaseModel):
+    ready: bool
+    database: str = Field(description="ok, or unreachable: why")
+    broker: str = Field(description="ok, or unreachable: why")
+    models: str | None = Field(None, description="the champions in the registry")
+
+
 class Message(BaseModel):
-    detail: str
+    """The body of every 4xx and 5xx answer the API gives (its exception handlers')."""
+
+    detail: str = Field(description="what is wrong, naming the field or the setting")
 
 
 class SimulateIn(BaseModel):

@@ -15,6 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from mentalsim import __version__
 from mentalsim.campaigns import CampaignError
 from mentalsim.settings import load_settings
 from mentalsim.storage import make_engine, make_sessions, migrate
@@ -46,7 +47,7 @@ def create_app() -> FastAPI:
     app = FastAPI(
         title="mentalsim dashboard",
         summary="Learning curve, preference patterns, Table 2, factory and models, read only",
-        version="0.1.0",
+        version=__version__,
         default_response_class=FiniteJSONResponse,
     )
     app.state.mentalsim = State(

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from functools import partial
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, HTTPException, Query
+from fastapi import APIRouter, Body, Header, HTTPException, Query
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
@@ -17,14 +17,19 @@ from mentalsim.queue import producer, send_jobs
 from mentalsim.scene import parse_scene
 from mentalsim.storage import Campaign, Job
 from mentalsim_api.deps import KeyDep, SessionDep, StateDep
-from mentalsim_api.schemas import CampaignCreate, Message, ScenesEnqueue
+from mentalsim_api.openapi import errors, scene_examples
+from mentalsim_api.schemas import (
+    CampaignCreate,
+    CampaignCreated,
+    CampaignSummary,
+    JobPublic,
+    LearningCurve,
+    ScenesEnqueue,
+    ScenesQueued,
+)
 
 router = APIRouter(tags=["campaigns"])
-ERRORS = {
-    401: {"model": Message, "description": "missing or wrong X-API-Key"},
-    404: {"model": Message, "description": "no such campaign"},
-    422: {"model": Message, "description": "invalid request"},
-}
+NO_CAMPAIGN = {404: "no such campaign"}
 
 
 def _send(state, job_ids: list[int]) -> bool:
@@ -34,9 +39,9 @@ def _send(state, job_ids: list[int]) -> bool:
 
 @router.post(
     "/v1/campaigns", status_code=201, dependencies=[KeyDep],
-    responses=ERRORS | {409: {"model": Message, "description": "a campaign of that name exists"}},
+    responses=errors(400, 401, 413, 422, 503, own={409: "a campaign of that name exists"}),
 )  # fmt: skip
-def post_campaign(body: CampaignCreate, state: StateDep) -> dict[str, Any]:
+def post_campaign(body: CampaignCreate, state: StateDep) -> CampaignCreated:
     """Create a trained campaign (Algorithm 4) and queue its initial scenes."""
     from mentalsim.factory import CampaignSpec
 
@@ -49,18 +54,22 @@ def post_campaign(body: CampaignCreate, state: StateDep) -> dict[str, Any]:
     campaign = create_campaign(
         state.sessions, spec, send=partial(send_jobs, producer(state.settings))
     )
-    return {"name": campaign.name, "object_set": campaign.object_set, "params": campaign.params}
+    return CampaignCreated(
+        name=campaign.name, object_set=campaign.object_set, params=campaign.params
+    )
 
 
-@router.get("/v1/campaigns", responses=ERRORS)
-def get_campaigns(session: SessionDep) -> list[dict[str, Any]]:
+@router.get("/v1/campaigns", responses=errors(503))
+def get_campaigns(session: SessionDep) -> list[CampaignSummary]:
     """All campaigns, newest first."""
     rows = session.scalars(select(Campaign).order_by(Campaign.id.desc()))
-    return [{"name": c.name, "scenario": c.scenario, "object_set": c.object_set} for c in rows]
+    return [
+        CampaignSummary(name=c.name, scenario=c.scenario, object_set=c.object_set) for c in rows
+    ]
 
 
-@router.get("/v1/campaigns/{name}", responses=ERRORS)
-def get_campaign(name: str, session: SessionDep) -> dict[str, Any]:
+@router.get("/v1/campaigns/{name}", responses=errors(422, 503, own=NO_CAMPAIGN))
+def get_campaign(name: str, session: SessionDep) -> LearningCurve:
     """A campaign's progress per batch and its learning curve (τ_w per evaluation)."""
     if session.scalar(select(Campaign.id).where(Campaign.name == name)) is None:
         raise HTTPException(404, f"no campaign {name!r}")
@@ -69,12 +78,20 @@ def get_campaign(name: str, session: SessionDep) -> dict[str, Any]:
 
 @router.post(
     "/v1/campaigns/{name}/scenes", status_code=202, dependencies=[KeyDep],
-    responses=ERRORS | {409: {"model": Message, "description": "a trained campaign, or an "
-                              "Idempotency-Key used with other scenes"}},
+    responses=errors(400, 401, 413, 422, 503, own=NO_CAMPAIGN | {
+        409: "a trained campaign, or an Idempotency-Key used with other scenes"}),
 )  # fmt: skip
 def post_scenes(
     name: str,
-    body: ScenesEnqueue,
+    body: Annotated[
+        ScenesEnqueue,
+        Body(
+            openapi_examples={
+                name: {**example, "value": {"scenes": [example["value"]]}}
+                for name, example in scene_examples().items()
+            }
+        ),
+    ],  # fmt: skip
     state: StateDep,
     idempotency_key: Annotated[
         str | None,
@@ -84,7 +101,7 @@ def post_scenes(
             "nothing again and answers the first request's jobs",
         ),
     ] = None,
-) -> dict[str, Any]:
+) -> ScenesQueued:
     """Queue scenes of a planning campaign (one variant each): of its scenario and object set."""
     scenes = [parse_scene(s.to_scene_json()) for s in body.scenes]
     try:
@@ -101,17 +118,17 @@ def post_scenes(
         with state.sessions() as session:
             unsent = session.scalar(select(func.count()).where(
                 Job.id.in_(job_ids), Job.status == "queued", Job.sent_at.is_(None)))  # fmt: skip
-        return {"jobs": job_ids, "sent": not unsent, "replayed": True}
-    return {"jobs": job_ids, "sent": _send(state, job_ids), "replayed": False}
+        return ScenesQueued(jobs=job_ids, sent=not unsent, replayed=True)
+    return ScenesQueued(jobs=job_ids, sent=_send(state, job_ids), replayed=False)
 
 
-@router.get("/v1/jobs", responses=ERRORS)
+@router.get("/v1/jobs", responses=errors(422, 503))
 def get_jobs(
     session: SessionDep,
     campaign: str | None = None,
     status: Literal["queued", "running", "done", "failed"] | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-) -> list[dict[str, Any]]:
+) -> list[JobPublic]:
     """Jobs, newest first, optionally of one campaign and in one state."""
     query = select(Job).order_by(Job.id.desc()).limit(limit)
     if campaign is not None:
@@ -121,9 +138,7 @@ def get_jobs(
     if status is not None:
         query = query.where(Job.status == status)
     return [
-        {
-            "id": j.id, "status": j.status, "attempts": j.attempts, "worker": j.worker,
-            "seconds": j.seconds, "error": j.error,
-        }
+        JobPublic(id=j.id, status=j.status, attempts=j.attempts, worker=j.worker,
+                  seconds=j.seconds, error=j.error)
         for j in session.scalars(query)
     ]  # fmt: skip

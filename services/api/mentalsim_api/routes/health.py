@@ -11,20 +11,22 @@ import asyncio
 
 import redis
 from fastapi import APIRouter, Response
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import func, select, text
 
 from mentalsim.storage import Model
 from mentalsim_api.deps import State, StateDep
+from mentalsim_api.schemas import Health, Readiness
 
 router = APIRouter(tags=["health"])
 READY_TIMEOUT = 5.0  # seconds: checks slower than this count as unreachable
 
 
 @router.get("/healthz")
-async def healthz() -> dict[str, str]:
-    return {"status": "alive"}
+async def healthz() -> Health:
+    """The process is alive (it never waits behind planning)."""
+    return Health(status="alive")
 
 
 def _database(state: State) -> tuple[str, str | None]:
@@ -55,8 +57,14 @@ async def _check(state: State, check):
     )
 
 
-@router.get("/readyz", responses={503: {"description": "a dependency is unreachable"}})
-async def readyz(state: StateDep):
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    responses={503: {"model": Readiness, "description": "a dependency is unreachable"}},
+)
+async def readyz(state: StateDep) -> JSONResponse:
+    """200 when the database and the broker answer (and the registry is readable), else 503
+    with what failed."""
     checks: dict[str, str] = {}
     try:
         checks["database"], models = await _check(state, _database)
@@ -69,13 +77,18 @@ async def readyz(state: StateDep):
     except TimeoutError:
         checks["broker"] = f"unreachable: no answer within {READY_TIMEOUT:g} s"
     ready = checks["database"] == "ok" and checks["broker"] == "ok"
-    return JSONResponse({"ready": ready, **checks}, status_code=200 if ready else 503)
+    body = Readiness(ready=ready, **checks).model_dump(exclude_none=True)
+    return JSONResponse(body, status_code=200 if ready else 503)
 
 
 @router.get(
     "/metrics",
-    response_class=PlainTextResponse,
-    responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format"}},
-)
+    response_class=Response,  # not JSON: the 200 below is the only answer
+    responses={200: {
+        "content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}},
+        "description": "Prometheus text exposition format",
+    }},
+)  # fmt: skip
 async def metrics() -> Response:
+    """Requests by route and status, latency histograms (Prometheus)."""
     return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)

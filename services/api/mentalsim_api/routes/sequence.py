@@ -5,32 +5,27 @@ from __future__ import annotations
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Body, Query
 
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.sequencing import VERIFY_BUDGET, decide
 from mentalsim.training import object_set_key
 from mentalsim_api.deps import StateDep
-from mentalsim_api.schemas import Message, SceneIn, SequencePublic
+from mentalsim_api.openapi import errors, scene_examples
+from mentalsim_api.schemas import SceneIn, SequencePublic
 
 router = APIRouter(tags=["sequence"])
-ERRORS = {
-    400: {"model": Message, "description": "malformed JSON"},
-    404: {"model": Message, "description": "mode=model and no model for the object set"},
-    413: {"model": Message, "description": "body too large"},
-    422: {"model": Message, "description": "invalid scene, with the field that is wrong"},
-    429: {
-        "model": Message,
-        "description": "planning is at its limit (MENTALSIM_API_MAX_PLANS): retry after "
-        "Retry-After seconds, or use mode=model",
-    },
-}
+ERRORS = errors(400, 413, 429, own={
+    404: "mode=model and no model for the object set",
+    422: "invalid scene: the detail names the field that is wrong",
+    503: "mode=model while the model registry is unavailable",
+})  # fmt: skip
 
 
-@router.post("/v1/sequence", response_model=SequencePublic, responses=ERRORS)
+@router.post("/v1/sequence", responses=ERRORS)
 def post_sequence(
-    scene_in: SceneIn,
+    scene_in: Annotated[SceneIn, Body(openapi_examples=scene_examples())],
     state: StateDep,
     mode: Literal["auto", "plan", "model"] = "auto",
     budget: Annotated[

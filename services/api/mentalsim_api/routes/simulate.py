@@ -5,21 +5,30 @@ from __future__ import annotations
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Body, Query
 
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.whatif import simulate
 from mentalsim_api.deps import StateDep
-from mentalsim_api.routes.sequence import ERRORS
+from mentalsim_api.openapi import errors, scene_examples
 from mentalsim_api.schemas import SimulateIn, SimulationPublic
 
 router = APIRouter(tags=["simulate"])
+ERRORS = errors(400, 413, 429, own={
+    404: "order=model and no model for the object set",
+    422: "invalid scene, or an order that is not the scene's objects: the detail names it",
+    503: "order=model while the model registry is unavailable",
+})  # fmt: skip
+EXAMPLES = {
+    name: {**example, "value": {"scene": example["value"], "order": "planner", "seed": 0}}
+    for name, example in scene_examples().items()
+}
 
 
-@router.post("/v1/simulate", response_model=SimulationPublic, responses=ERRORS)
+@router.post("/v1/simulate", responses=ERRORS)
 def post_simulate(
-    body: SimulateIn,
+    body: Annotated[SimulateIn, Body(openapi_examples=EXAMPLES)],
     state: StateDep,
     budget: Annotated[
         float,
