@@ -23,7 +23,7 @@ import numpy as np
 
 from mentalsim.catalogue import BUILTIN_TYPES, ObjectType, parse_object_type
 from mentalsim.errors import SceneError
-from mentalsim.scenarios import Scenario, load_scenario
+from mentalsim.scenarios import BUILTIN_SCENARIOS, Scenario, load_scenario
 
 WORKSPACE_TOLERANCE = 0.01  # metres an object's bounding box may stick out of the workspace
 _MAX_COORDINATE = 100.0  # metres from the origin: anything further is a unit error
@@ -181,13 +181,21 @@ def check_in_workspace(scenario: Scenario, o: SceneObject, tolerance=WORKSPACE_T
         )
 
 
-def parse_scene(data: Any, *, base_dir: Path | None = None) -> Scene:
-    """Validate a scene's JSON form and build the :class:`Scene`; raises :class:`SceneError`."""
+def parse_scene(data: Any, *, base_dir: Path | None = None, files: bool = True) -> Scene:
+    """Validate a scene's JSON form and build the :class:`Scene`; raises :class:`SceneError`.
+
+    ``files=False`` refuses what would read a file (a scenario file, a mesh): a scene posted to
+    a server must not name the server's files.
+    """
     if not isinstance(data, dict):
         raise SceneError("a scene must be a JSON object with 'scenario' and 'objects'")
     scenario_name = data.get("scenario")
     if not isinstance(scenario_name, str):
         raise SceneError("scene.scenario must be a scenario name or a scenario .json file")
+    if not files and scenario_name not in BUILTIN_SCENARIOS:
+        raise SceneError(
+            f"scene.scenario must be one of {', '.join(BUILTIN_SCENARIOS)}, got {scenario_name!r}"
+        )
     scenario = load_scenario(scenario_name, base_dir)
     specs = data.get("objects")
     if not isinstance(specs, list) or not specs:
@@ -196,6 +204,12 @@ def parse_scene(data: Any, *, base_dir: Path | None = None) -> Scene:
         raise SceneError(
             f"scene has {len(specs)} objects; at most {scenario.max_objects} are supported"
         )
+    for i, spec in enumerate(specs):
+        if not files and isinstance(spec, dict) and spec.get("shape") == "mesh":
+            raise SceneError(
+                f"objects[{i}].shape: a mesh is a file on the server and cannot be posted; "
+                "use a box or a cylinder"
+            )
     types = dict(BUILTIN_TYPES)
     objects = [
         _parse_object(spec, f"objects[{i}]", types, base_dir) for i, spec in enumerate(specs)

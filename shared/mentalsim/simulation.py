@@ -74,7 +74,7 @@ GRAVITY = -9.8  # m/s², as in the original worlds
 PENETRATION_TOLERANCE = 0.005  # metres two bodies of a given scene may overlap
 OUT_OF_WORKSPACE_TOLERANCE = 0.02  # metres an object's centre may leave the workspace
 
-_GRIPPER_HALF = (0.15, 0.04, 0.04)  # metres: palm and wrist link, long axis = approach axis
+GRIPPER_HALF = (0.15, 0.04, 0.04)  # metres: palm and wrist link, long axis = approach axis
 _GRIPPER_MASS = 2.0  # kg
 _GRIPPER_FORCE = 2000.0  # N, the arm does not stop for a parcel in its way
 _GRASP_GAP = 0.003  # metres left between gripper and face at the grasp
@@ -231,11 +231,11 @@ class Physics:
             for i, obj in enumerate(scene.objects)
         }
         self._gripper = self._gripper_body()
-        sweep = _GRIPPER_HALF[0] + (APPROACH_OFFSET - _GRASP_GAP) / 2
+        sweep = GRIPPER_HALF[0] + (APPROACH_OFFSET - _GRASP_GAP) / 2
         self._probes = {  # collision shapes of the gripper at the pre-grasp pose, and its approach
-            "pregrasp": client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=_GRIPPER_HALF),
+            "pregrasp": client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=GRIPPER_HALF),
             "approach": client.createCollisionShape(
-                pybullet.GEOM_BOX, halfExtents=(sweep, *_GRIPPER_HALF[1:])
+                pybullet.GEOM_BOX, halfExtents=(sweep, *GRIPPER_HALF[1:])
             ),
         }
         self._gripper_constraint = client.createConstraint(
@@ -290,8 +290,8 @@ class Physics:
         client = self._client
         collision = client.createCollisionShape(
             pybullet.GEOM_BOX,
-            halfExtents=_GRIPPER_HALF,
-            collisionFramePosition=[-_GRIPPER_HALF[0], 0, 0],  # body origin = tool tip
+            halfExtents=GRIPPER_HALF,
+            collisionFramePosition=[-GRIPPER_HALF[0], 0, 0],  # body origin = tool tip
         )
         return client.createMultiBody(_GRIPPER_MASS, collision, -1, self.scenario.gripper_start)
 
@@ -460,8 +460,8 @@ class Physics:
         end = np.asarray(end, float)
         if others is not None:
             matrix = Rotation.from_quat(orientation).as_matrix()
-            half = np.abs(matrix) @ np.asarray(_GRIPPER_HALF)  # world AABB of the gripper box
-            offset = matrix @ np.array([-_GRIPPER_HALF[0], 0.0, 0.0])
+            half = np.abs(matrix) @ np.asarray(GRIPPER_HALF)  # world AABB of the gripper box
+            offset = matrix @ np.array([-GRIPPER_HALF[0], 0.0, 0.0])
             free = self._first_blocked(start + offset, end + offset, half, others)
             if free > 0:
                 start = start + free * (end - start)
@@ -505,10 +505,10 @@ class Physics:
         best, best_clearance = None, -math.inf
         for grasp in candidates:
             orientation = _quaternion_aligning_x(-grasp.normal)
-            back = grasp.pregrasp + _GRIPPER_HALF[0] * grasp.normal
+            back = grasp.pregrasp + GRIPPER_HALF[0] * grasp.normal
             if self._clearance("pregrasp", back, orientation, passive, 0.0) < 0.0:
                 continue
-            middle = grasp.point + (_GRASP_GAP + APPROACH_OFFSET + 2 * _GRIPPER_HALF[0]) / 2 * (
+            middle = grasp.point + (_GRASP_GAP + APPROACH_OFFSET + 2 * GRIPPER_HALF[0]) / 2 * (
                 grasp.normal
             )
             clearance = self._clearance(
