@@ -5,10 +5,14 @@ The campaign: 6 logistics scenes of three objects in two batches of 3, two varia
 plans per variant, so the trainer evaluates two batches (two points of the learning curve).
 The page is opened before any work starts, so the live test sees the curve grow from nothing.
 Set ``MENTALSIM_SCREENSHOTS=docs`` to write the README's screenshots to ``docs/``.
+
+The 3-D replay's tests need no campaign run: one stored scene (the stacked
+``examples/logistics_scene.json``) in a database with the shipped champions.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -43,7 +47,10 @@ from mentalsim.storage import (
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "mentalsim.cli"]
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--enable-unsafe-swiftshader",  # WebGL in software: the 3-D replay
+]  # fmt: skip
 LAPTOP = {"width": 1440, "height": 900}
 SCENES, BATCH, VARIANTS, REPETITIONS = 6, 3, 2, 5
 OBJECTS = 3  # dhl_box, barrel, detergent_bottle
@@ -73,8 +80,16 @@ def test_the_vendored_files_match_their_recorded_checksums():
     assert files  # the record names the files it vouches for
     for name, digest in files:
         assert hashlib.sha256((STATIC / "vendor" / name).read_bytes()).hexdigest() == digest
-    scripts = re.findall(r'src="([^"]+)"', (STATIC / "index.html").read_text())
-    assert scripts and all(s.startswith("/static/") for s in scripts)  # no CDN
+    vendored = {p.name for p in (STATIC / "vendor").iterdir()} - {"VENDORED.md"}
+    assert vendored == {name for name, _ in files}  # nothing copied without a record
+    integrity = re.findall(r"integrity `sha512-([A-Za-z0-9+/]{86}==)`", record)
+    assert len(integrity) == 2  # chart.js and three: each tarball's sha512
+    page = (STATIC / "index.html").read_text()
+    scripts = re.findall(r'src="([^"]+)"', page)
+    imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', page, re.S)[1])
+    modules = list(imports["imports"].values())
+    assert imports["imports"]["three"] == "/static/vendor/three.module.js"
+    assert scripts and all(s.startswith("/static/") for s in scripts + modules)  # no CDN
 
 
 def test_up_opens_a_browser_only_at_a_terminal_with_a_display(monkeypatch):
@@ -169,10 +184,10 @@ def _points_drawn(page: Page, dataset: int) -> int:
 class Dashboard:
     """A ``mentalsim dashboard`` process on a free port, reading ``database_url``."""
 
-    def __init__(self, env: dict[str, str], log: Path):
+    def __init__(self, env: dict[str, str], log: Path, refresh: str = "0.5"):
         self.port = free_port()
         self.env = dict(env, MENTALSIM_DASHBOARD_PORT=str(self.port))
-        self.env["MENTALSIM_DASHBOARD_REFRESH"] = "0.5"
+        self.env["MENTALSIM_DASHBOARD_REFRESH"] = refresh
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = open(log, "ab")  # noqa: SIM115 - closed in stop()
         self.process = subprocess.Popen(
@@ -270,6 +285,106 @@ def open_page(browser):
     yield _open
     for page in pages:
         page.close()
+
+
+STACKED = ROOT / "examples" / "logistics_scene.json"
+BOTTOM_FIRST = ["box_bottom", "box_top", "bottle", "barrel"]  # loses box_top
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    """A dashboard on a database holding the stacked scene as scene 0 of campaign 'stacked'."""
+    from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign
+    from mentalsim.scene import load_scene
+    from mentalsim.storage import migrate
+
+    tmp = tmp_path_factory.mktemp("replay")
+    url = f"sqlite:///{tmp / 'replay.db'}"
+    migrate(url)  # with the shipped champions, as a new installation has
+    scene = load_scene(STACKED)
+    spec = CampaignSpec("stacked", "logistics", [o.type.name for o in scene.objects], variants=1)
+    engine = make_engine(url)
+    with make_sessions(engine).begin() as session:
+        enqueue_scenes(session, get_or_create_campaign(session, spec), [[scene]])
+    engine.dispose()
+    env = factory_env(url, f"redis://127.0.0.1:{free_port()}/0", tmp / "var")
+    dashboard = Dashboard(env, tmp / "dashboard.log", refresh="3")  # the default polling
+    yield dashboard
+    dashboard.stop()
+
+
+def _replay(url: str, body: dict) -> httpx.Response:
+    return httpx.post(f"{url}/api/replay", json=body, timeout=30)
+
+
+def test_a_replay_of_a_stored_scene_is_the_what_if_simulation_with_its_geometry(stored):
+    import numpy as np
+
+    from mentalsim.damage import execute
+    from mentalsim.scene import parse_scene
+
+    given = _replay(stored.url, {"campaign": "stacked", "scene_index": 0, "order": BOTTOM_FIRST})
+    model = _replay(stored.url, {"campaign": "stacked", "scene_index": 0, "order": "model"})
+    assert given.status_code == model.status_code == 200
+    given, model = given.json(), model.json()
+    run = execute(parse_scene(given["scene"]), BOTTOM_FIRST, rng=np.random.default_rng(0))
+    assert (given["lost"], given["damage"]) == (run.lost, run.damage)
+    assert given["lost"] == ["box_top"]
+    assert model["strategy"] == "model" and model["lost"] == []
+    assert given["replay"]["start"] == model["replay"]["start"]  # one scene, one noise draw
+    shapes = {o["id"]: o["shape"] for o in given["geometry"]["objects"]}
+    assert shapes == {"box_bottom": "box", "box_top": "box", "bottle": "cylinder",
+                      "barrel": "cylinder"}  # fmt: skip
+    assert len(given["geometry"]["statics"]) == 6  # floor, roof, three walls, ground
+    assert given["steps"][0]["frames"]["gripper"]
+
+
+def test_a_replay_names_what_is_wrong_with_its_request(stored):
+    scene = json.loads(STACKED.read_text())
+    mesh = dict(scene, objects=[{**scene["objects"][0], "shape": "mesh", "mesh": "/etc/passwd"}])
+    for body, status, detail in (
+        ({"scene": mesh}, 422, "objects[0].shape: a mesh is a file on the server"),
+        ({"scene": dict(scene, scenario="/tmp/x.json")}, 422, "scene.scenario must be one of"),
+        ({"scene": scene, "order": ["box_top"]}, 422, "missing 'box_bottom'"),
+        ({"scene": scene, "order": "best"}, 422, "order must be a list of the scene's objects"),
+        ({"campaign": "stacked", "scene_index": 7}, 404, "campaign 'stacked' has no scene 7"),
+        ({"campaign": "stacked"}, 422, "give either scene, or campaign and scene_index"),
+    ):
+        response = _replay(stored.url, body)
+        assert response.status_code == status, response.text
+        assert detail in response.json()["detail"]
+
+
+def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page):
+    page = open_page(f"{stored.url}/?campaign=stacked")
+    page.page.wait_for_selector("#replay-scene option[value='0']", state="attached")
+    page.page.select_option("#replay-left-order", "given")
+    page.page.fill("#replay-left-given", ",".join(BOTTOM_FIRST))
+    page.page.click("#replay-load")  # the right side: the champion model's order
+    page.page.wait_for_function("window.mentalsimReplay.stats.readyMs !== null", timeout=20_000)
+    stats = page.page.evaluate("window.mentalsimReplay.stats")
+    page.page.click("#replay-play")
+    page.page.wait_for_function("window.mentalsimReplay.stats.plays === 1", timeout=30_000)
+    played = page.page.evaluate("window.mentalsimReplay.stats")
+    print(
+        f"replay: first frame {stats['firstFrameMs']:.0f} ms, both sides ready "
+        f"{stats['readyMs']:.0f} ms after the click (answers {stats['answeredMs']}); "
+        f"{played['fps']:.1f} fps "
+        f"({played['renders']} renders in {played['playSeconds']:.2f} s)"
+    )
+    assert stats["firstFrameMs"] <= stats["readyMs"] <= 1000
+    assert played["fps"] >= 30
+    assert page.page.get_attribute("#replay-left", "data-lost") == "box_top"
+    assert page.page.inner_text("#replay-left .replay-lost-label") == "lost: box_top"
+    assert page.page.is_hidden("#replay-right .replay-lost-label")
+    colour = "window.mentalsimReplay.views.left.colourOf('box_top')"
+    assert page.page.evaluate(colour) == "#c62828"  # red
+    given = _replay(stored.url, {"campaign": "stacked", "scene_index": 0, "order": BOTTOM_FIRST})
+    summary = page.page.inner_text("#replay-left .replay-summary")
+    assert f"damage {given.json()['damage']:.3f}" in summary and "lost: box_top" in summary
+    assert "lost: none" in page.page.inner_text("#replay-right .replay-summary")
+    _replay_screenshot(page)
+    page.assert_clean()
 
 
 def test_the_live_curve_gains_a_point_when_each_batch_is_evaluated(campaign, open_page):
@@ -408,3 +523,18 @@ def _screenshots(page: Page) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "dashboard.png").write_bytes(whole)
         (folder / "dashboard-preferences.png").write_bytes(panel)
+
+
+def _replay_screenshot(page: Page) -> None:
+    """Both 3-D views as the given order loses box_top; into ``docs/images/replay.png`` with
+    MENTALSIM_SCREENSHOTS."""
+    page.page.set_viewport_size({"width": 1256, "height": 900})  # a 1200 px wide figure
+    lost = "window.mentalsimReplay.views.left.frames.findIndex(f => f.lost.length)"
+    page.page.evaluate(f"window.mentalsimReplay.show({lost})")
+    views = page.page.locator(".replay-views").screenshot()
+    assert views[:8] == b"\x89PNG\r\n\x1a\n"
+    target = os.environ.get("MENTALSIM_SCREENSHOTS")
+    if target:
+        folder = ROOT / target / "images"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "replay.png").write_bytes(views)
