@@ -23,9 +23,8 @@ from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import Scene, parse_scene
 from mentalsim.sequencing import Champions
 from mentalsim.simulation import GRIPPER_HALF
+from mentalsim.storage import Model, Variant
 from mentalsim.storage import Scene as SceneRow
-from mentalsim.storage import Variant
-from mentalsim.training import champion_row
 from mentalsim.whatif import simulate
 
 
@@ -105,12 +104,29 @@ def stored_scene(session: Session, campaign_name: str, scene_index: int) -> Scen
     return parse_scene(data)
 
 
-def registry_champions(session: Session) -> Champions:
-    """The registry's champions, as :func:`mentalsim.sequencing.decide` asks for them."""
+def registry_champions(session: Session, cache: dict | None = None) -> Champions:
+    """The registry's champions, as :func:`mentalsim.sequencing.decide` asks for them.
+
+    ``cache`` (object set -> ``(version, model)``) keeps loaded models between calls: a model is
+    read and loaded again (about 0.3 s for a shipped one) only when its object set's champion
+    changed.
+    """
 
     def champions(key: str):
-        row = champion_row(session, key)
-        return None if row is None else (row.version, RPCRanker.from_dict(row.model))
+        version = session.scalar(
+            select(Model.version)
+            .where(Model.object_set == key, Model.status == "champion")
+            .order_by(Model.version.desc())
+            .limit(1)
+        )
+        if version is None:
+            return None
+        if cache is not None and cache.get(key, (None,))[0] == version:
+            return cache[key]
+        loaded = (version, RPCRanker.from_dict(session.get(Model, version).model))
+        if cache is not None:
+            cache[key] = loaded
+        return loaded
 
     return champions
 

@@ -29,6 +29,7 @@ class State:
     _replays: threading.BoundedSemaphore = field(
         default_factory=lambda: threading.BoundedSemaphore(default_processes())
     )
+    champions: dict = field(default_factory=dict)  # object set -> (version, model) loaded
     _planning: ProcessPoolExecutor | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 

@@ -66,9 +66,10 @@ def post_replay(
         scene = parse_scene(body.scene, files=False)
     else:
         scene = stored_scene(session, body.campaign, body.scene_index)
+    champions = registry_champions(session, state.champions)
+    planning = state.planning_pool() if body.order == "planner" else None
     with state.replay_slot():
         return replay(
-            scene, body.order, seed=body.seed, champions=registry_champions(session),
-            time_budget=budget,
-            executor=state.planning_pool() if body.order == "planner" else None,
+            scene, body.order, seed=body.seed, champions=champions, time_budget=budget,
+            executor=planning,
         )  # fmt: skip
