@@ -356,6 +356,9 @@ def test_a_replay_names_what_is_wrong_with_its_request(stored):
 
 
 def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page):
+    # measured once the dashboard has loaded the champion: its first replay after a start
+    # reads and loads it (about 0.3 s), later ones find it in memory
+    assert _replay(stored.url, {"scene": json.loads(STACKED.read_text()), "order": "model"})
     page = open_page(f"{stored.url}/?campaign=stacked")
     page.page.wait_for_selector("#replay-scene option[value='0']", state="attached")
     page.page.select_option("#replay-left-order", "given")
@@ -370,7 +373,8 @@ def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page
         f"replay: first frame {stats['firstFrameMs']:.0f} ms, both sides ready "
         f"{stats['readyMs']:.0f} ms after the click (answers {stats['answeredMs']}); "
         f"{played['fps']:.1f} fps "
-        f"({played['renders']} renders in {played['playSeconds']:.2f} s)"
+        f"({played['renders']} renders in {played['playSeconds']:.2f} s, ending at "
+        f"{played['pixelRatio']} canvas pixels per CSS pixel)"
     )
     assert stats["firstFrameMs"] <= stats["readyMs"] <= 1000
     assert played["fps"] >= 30
@@ -384,6 +388,16 @@ def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page
     assert f"damage {given.json()['damage']:.3f}" in summary and "lost: box_top" in summary
     assert "lost: none" in page.page.inner_text("#replay-right .replay-summary")
     _replay_screenshot(page)
+    page.page.select_option("#replay-left-order", "planner")  # the default pair
+    page.page.click("#replay-load")
+    page.page.wait_for_function("window.mentalsimReplay.stats.readyMs !== null", timeout=20_000)
+    planned = page.page.evaluate("window.mentalsimReplay.stats")
+    print(
+        f"replay, planner (budget 1.5 s) vs model: first frame {planned['firstFrameMs']:.0f} ms, "
+        f"both sides ready {planned['readyMs']:.0f} ms (answers {planned['answeredMs']})"
+    )
+    assert planned["firstFrameMs"] <= 1000  # the model's side, drawn while the planner plans
+    assert planned["answeredMs"]["left"] <= 1500 + 1000  # within its budget, then as above
     page.assert_clean()
 
 

@@ -22,6 +22,7 @@ const RAMP = [
   [0.05, new THREE.Color("#ffa726")],
   [0.1, new THREE.Color("#8e24aa")],
 ]; // metres moved -> colour, as the legend's gradient
+const MIN_RATIO = 0.5; // the coarsest canvas resolution, canvas pixels per CSS pixel
 const STILL = 0.002; // metres: less is the settling's jitter, drawn unmoved
 const ACTIVE = new THREE.Color("#1f5f8b");
 const LOST = new THREE.Color("#c62828");
@@ -34,6 +35,7 @@ const stats = {
   renders: 0, // during the last playback
   playSeconds: 0,
   fps: null,
+  pixelRatio: 1, // the canvas resolution the last playback ended at
   plays: 0,
 };
 const replay = { stats, views: {}, frame: 0, frames: 0, fps: 30, playing: false, show: null };
@@ -105,13 +107,15 @@ function timeline(run, geometry) {
   return frames;
 }
 
-// One WebGL canvas behind both views, each drawn into its own rectangle: software WebGL pays
-// for every canvas it composites, so one canvas plays faster than two.
+// One WebGL canvas behind both views' drawing areas, each view drawn into its own rectangle:
+// software WebGL pays for every canvas it composites and for every pixel, so one canvas, only as
+// tall as the views, and fewer pixels when the playback falls below 30 fps (see play()).
 class Stage {
   constructor(container) {
     this.container = container;
+    this.ratio = 1; // canvas pixels per CSS pixel
     this.renderer = new THREE.WebGLRenderer({ antialias: false, alpha: true });
-    this.renderer.setPixelRatio(1);
+    this.renderer.setPixelRatio(this.ratio);
     this.renderer.setScissorTest(true);
     this.renderer.domElement.className = "replay-stage";
     container.prepend(this.renderer.domElement);
@@ -119,11 +123,24 @@ class Stage {
   }
 
   resize() {
-    const { clientWidth: width, clientHeight: height } = this.container;
-    if (!width || !height) return;
-    this.renderer.setSize(width, height);
+    const holder = replay.views.left.holder;
+    const { clientWidth: width } = this.container;
+    if (!width || !holder.offsetHeight) return;
+    this.renderer.domElement.style.top = `${holder.offsetTop}px`;
+    this.renderer.setSize(width, holder.offsetHeight);
     this.measure();
     this.render();
+  }
+
+  setRatio(ratio) {
+    if (ratio === this.ratio) return;
+    this.ratio = ratio;
+    this.renderer.setPixelRatio(ratio);
+    this.resize();
+  }
+
+  coarser() {
+    this.setRatio(Math.max(MIN_RATIO, this.ratio - 0.25));
   }
 
   // Each view's rectangle on the canvas, measured when the layout changes, not every frame:
@@ -169,6 +186,10 @@ class View {
   }
 
   build(geometry, start) {
+    this.scene?.traverse((part) => {
+      part.geometry?.dispose(); // the previous scene's buffers: WebGL does not collect them
+      part.material?.dispose();
+    });
     const scene = new THREE.Scene();
     scene.background = new THREE.Color("#fafbfc");
     scene.add(new THREE.HemisphereLight("#ffffff", "#8a8f96", 2.2));
@@ -335,6 +356,7 @@ function render() {
 function pause() {
   replay.playing = false;
   $("replay-play").innerHTML = "&#9654; play";
+  replay.stage.setRatio(1); // a still view is drawn sharp
 }
 
 function play() {
@@ -342,21 +364,31 @@ function play() {
   replay.playing = true;
   $("replay-play").textContent = "❚❚ pause";
   const from = replay.frame;
-  const began = performance.now();
+  let began = null; // the first frame's time: rAF's clock may run behind performance.now()
   let renders = 0;
+  let recent = null; // the last few renders' rate
   const tick = (now) => {
     if (!replay.playing) return;
+    began ??= now;
+    recent ??= { since: now, renders: 0 };
     const at = from + ((now - began) / 1000) * replay.fps;
     const end = at >= replay.frames - 1;
     setFrame(end ? replay.frames - 1 : at);
     render();
     renders += 1;
+    recent.renders += 1;
+    if (recent.renders === 10) {
+      // below 30 fps: fewer pixels, as a game lowers its resolution
+      if ((10 * 1000) / (now - recent.since) < 30) replay.stage.coarser();
+      recent = { since: now, renders: 0 };
+    }
     if (!end) {
       requestAnimationFrame(tick);
       return;
     }
     const seconds = (now - began) / 1000;
     Object.assign(stats, { renders, playSeconds: seconds, fps: renders / seconds });
+    stats.pixelRatio = replay.stage.ratio;
     stats.plays += 1;
     pause();
   };
@@ -438,7 +470,7 @@ async function load(event) {
       }
       view.show(run);
       view.figure.querySelector(".replay-summary").innerHTML = summary(run);
-      replay.stage.measure(); // the titles and summaries may have moved the views
+      replay.stage.resize(); // the titles and summaries may have moved the views
       return run;
     } catch (error) {
       view.figure.querySelector(".replay-summary").innerHTML =
