@@ -358,7 +358,8 @@ def test_a_replay_names_what_is_wrong_with_its_request(stored):
 def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page):
     # measured once the dashboard has loaded the champion: its first replay after a start
     # reads and loads it (about 0.3 s), later ones find it in memory
-    assert _replay(stored.url, {"scene": json.loads(STACKED.read_text()), "order": "model"})
+    warm = _replay(stored.url, {"scene": json.loads(STACKED.read_text()), "order": "model"})
+    assert warm.status_code == 200
     page = open_page(f"{stored.url}/?campaign=stacked")
     page.page.wait_for_selector("#replay-scene option[value='0']", state="attached")
     page.page.select_option("#replay-left-order", "given")

@@ -464,6 +464,7 @@ async function load(event) {
     try {
       const run = await fetchSide({ ...where, order, seed });
       stats.answeredMs[side] = performance.now() - began;
+      replay.fps = run.replay.fps; // frames per simulated second
       if (!built) {
         built = true; // both sides share the scene and its settled start (the same seed)
         for (const each of Object.values(replay.views)) each.build(run.geometry, run.replay.start);
