@@ -402,6 +402,31 @@ def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page
     page.assert_clean()
 
 
+def test_a_pasted_scene_replays_and_a_bad_one_says_why(stored, open_page):
+    shelf = json.loads((ROOT / "examples" / "supermarket_scene.json").read_text())
+    page = open_page(f"{stored.url}/?campaign=stacked")
+    page.page.select_option("#replay-source", "posted")
+    page.page.fill("#replay-json", json.dumps(shelf))
+    page.page.select_option("#replay-left-order", "highest_first")
+    page.page.select_option("#replay-right-order", "nearest_first")
+    page.page.click("#replay-load")
+    page.page.wait_for_function("window.mentalsimReplay.stats.readyMs !== null", timeout=20_000)
+    drawn = "Object.keys(window.mentalsimReplay.views.right.objects).sort()"
+    assert page.page.evaluate(drawn) == sorted(o["id"] for o in shelf["objects"])
+    assert "damage" in page.page.inner_text("#replay-left .replay-summary")
+    page.page.fill("#replay-json", "{not json")
+    page.page.click("#replay-load")
+    assert "not JSON" in page.page.inner_text("#replay-status")
+    shelf["objects"][0]["type"] = "anvil"
+    page.page.fill("#replay-json", json.dumps(shelf))
+    page.page.click("#replay-load")
+    page.page.wait_for_function("window.mentalsimReplay.stats.readyMs !== null", timeout=20_000)
+    assert "unknown object type 'anvil'" in page.page.inner_text("#replay-left .replay-summary")
+    assert page.errors and all("422" in e for e in page.errors)  # the two refused requests
+    page.errors.clear()
+    page.assert_clean()
+
+
 def test_the_live_curve_gains_a_point_when_each_batch_is_evaluated(campaign, open_page):
     assert campaign.evaluations() == 0
     page = open_page(campaign.dashboard.url)
