@@ -14,11 +14,15 @@ from mentalsim import storage
 from mentalsim.storage import Model, make_engine, make_sessions, migrate
 
 
-def _upgrade(url: str, revision: str) -> None:
+def _config(url: str) -> Config:
     config = Config()
     config.set_main_option("script_location", str(Path(storage.__file__).parent / "migrations"))
     config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
-    command.upgrade(config, revision)
+    return config
+
+
+def _upgrade(url: str, revision: str) -> None:
+    command.upgrade(_config(url), revision)
 
 
 @pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
@@ -63,4 +67,27 @@ def test_a_registry_with_models_and_evaluations_upgrades_to_pins_and_history(kin
             model = session.scalar(select(Model))
             assert (model.version, model.status, model.pinned) == (1, "champion", False)
             assert session.execute(text("SELECT model_version FROM evaluations")).scalar() == 1
+        engine.dispose()
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_workers_upgrade_to_a_host_and_own_cpu_and_back(kind, tmp_path):
+    """0007 adds ``workers.host_id`` and ``workers.own_cpu`` (issue 15): a worker row of the
+    day before survives the upgrade with both unknown, and the downgrade keeps it too."""
+    with fresh_database(kind, tmp_path) as url:
+        config = _config(url)
+        command.downgrade(config, "0006")
+        engine = make_engine(url)
+        with engine.begin() as connection:
+            connection.execute(text(
+                "INSERT INTO workers (name, state, heartbeat_at, started_at, concurrency) "
+                "VALUES ('celery@old', 'working', CURRENT_TIMESTAMP, CURRENT_TIMESTAMP, 1)"
+            ))  # fmt: skip
+        command.upgrade(config, "head")
+        with engine.connect() as connection:
+            row = connection.execute(text("SELECT name, host_id, own_cpu FROM workers")).one()
+        assert tuple(row) == ("celery@old", None, None)
+        command.downgrade(config, "0006")
+        with engine.connect() as connection:
+            assert connection.execute(text("SELECT name FROM workers")).scalar() == "celery@old"
         engine.dispose()

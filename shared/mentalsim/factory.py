@@ -644,6 +644,19 @@ def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:
         ))  # fmt: skip
 
 
+def sibling_cpu(session: Session, name: str, host: str, fresh_after: float) -> float:
+    """CPU % that the other live workers of host ``host`` reported for themselves within
+    ``fresh_after`` seconds: own work for the load gate of worker ``name`` (issue 15)."""
+    since = database_now(session) - timedelta(seconds=fresh_after)
+    total = session.scalar(
+        select(func.sum(Worker.own_cpu)).where(
+            Worker.host_id == host, Worker.name != name, Worker.state != "stopped",
+            Worker.heartbeat_at >= since,
+        )
+    )  # fmt: skip
+    return float(total or 0.0)
+
+
 def status_summary(
     session: Session, *, stale_after: float, window: float = 600.0
 ) -> dict[str, Any]:
@@ -667,6 +680,8 @@ def status_summary(
             "heartbeat_age": age,
             "host_cpu": w.host_cpu,
             "other_cpu": w.other_cpu,
+            "own_cpu": w.own_cpu,
+            "host_id": w.host_id,
             "concurrency": w.concurrency,
         }
         for w in session.scalars(select(Worker).order_by(Worker.name))

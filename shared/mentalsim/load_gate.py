@@ -1,22 +1,46 @@
 """Load-free times (Algorithm 4, "while CPU load low"): when a worker may take new work.
 
-A worker pauses consuming while the host is busy with *other* work (its own processes do not
-count) and, if a daily window is configured, outside that window. Hysteresis keeps it from
-flapping: it pauses once other work used more than the threshold for two samples in a row, and
-resumes once it used less than the threshold minus ``HYSTERESIS`` for two samples in a row.
+A worker pauses consuming while the host is busy with *other* work and, if a daily window is
+configured, outside that window. Hysteresis keeps it from flapping: it pauses once other work
+used more than the threshold for two samples in a row, and resumes once it used less than the
+threshold minus ``HYSTERESIS`` for two samples in a row.
 A task already running is not interrupted; the worker's processes run at low priority
 (``os.nice``), so the kernel prefers everything else even mid-task.
+
+Own work is the worker's process tree and every other live factory worker on the same host
+(:func:`host_id`; issue 15): containers see only their own processes, so each worker stores
+its own CPU and the gate subtracts its siblings' from the host's (:func:`other_work`).
 """
 
 from __future__ import annotations
 
+import os
+import socket
 from dataclasses import dataclass, field
 from datetime import datetime, time
+from pathlib import Path
 
 import psutil
 
 HYSTERESIS = 15.0  # percentage points between the pause and the resume threshold
 CONSECUTIVE = 2  # samples in a row needed to change state
+BOOT_ID = Path("/proc/sys/kernel/random/boot_id")  # one per kernel: every container shares it
+
+
+def host_id() -> str:
+    """The machine this worker runs on: ``MENTALSIM_HOST_ID``, else the kernel's boot id (the
+    same in every container of one host), else the host name."""
+    if configured := os.environ.get("MENTALSIM_HOST_ID", "").strip():
+        return configured[:64]
+    try:
+        return BOOT_ID.read_text().strip()
+    except OSError:
+        return socket.gethostname()[:64]
+
+
+def other_work(host_cpu: float, own_cpu: float, sibling_cpu: float) -> float:
+    """Host CPU % used by neither this worker nor the other factory workers of its host."""
+    return max(0.0, host_cpu - own_cpu - sibling_cpu)
 
 
 def in_window(now: time, window: tuple[time, time] | None) -> bool:
@@ -53,7 +77,7 @@ class LoadGate:
 
 
 class CpuMeter:
-    """Host CPU use in percent, in all and without the processes of one process tree."""
+    """Host CPU use in percent, in all and by the processes of one process tree."""
 
     def __init__(self, root_pid: int):
         self.root = psutil.Process(root_pid)
@@ -75,7 +99,6 @@ class CpuMeter:
         return total / psutil.cpu_count()
 
     def sample(self) -> tuple[float, float]:
-        """(host CPU %, host CPU % used by other processes) since the previous sample."""
+        """(host CPU %, host CPU % of the process tree) since the previous sample."""
         host = psutil.cpu_percent(interval=None)
-        own = self._own()
-        return host, max(0.0, host - own)
+        return host, min(host, self._own())

@@ -192,7 +192,10 @@ class Worker(Base):
     heartbeat_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     host_cpu: Mapped[float | None] = mapped_column(Float)  # percent, all processes
-    other_cpu: Mapped[float | None] = mapped_column(Float)  # percent, without the worker's own
+    other_cpu: Mapped[float | None] = mapped_column(Float)  # percent, without the host's workers
+    own_cpu: Mapped[float | None] = mapped_column(Float)  # percent, this worker's process tree
+    # the machine it runs on (load_gate.host_id): workers of one host count each other as own
+    host_id: Mapped[str | None] = mapped_column(String(64), index=True)
     concurrency: Mapped[int] = mapped_column(Integer, default=1)
 
 

@@ -1,8 +1,10 @@
 """A consumer bootstep in the worker's main process: heartbeat, load-free times, reaper.
 
-Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU, lets the :class:`LoadGate` decide
-whether the worker may take new work (cancelling or re-adding the queue consumer), stores the
-worker's state with its heartbeat, and, holding a Redis lease so that one worker of the pool
+Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU and its own, takes off what the
+other live workers of its host reported as theirs (:func:`mentalsim.factory.sibling_cpu`;
+issue 15), lets the :class:`LoadGate` decide whether the worker may take new work (cancelling
+or re-adding the queue consumer), stores the worker's state, host and own CPU with its
+heartbeat, and, holding a Redis lease so that one worker of the pool
 does it at a time (:func:`mentalsim.queue.lease`), requeues jobs whose heartbeat went stale and
 sends the queued jobs that have no message (enqueued while the broker was down, requeued, or
 lost in a broker restart).
@@ -21,8 +23,8 @@ from celery import bootsteps
 from celery.worker import state as worker_state
 from sqlalchemy import select
 
-from mentalsim.factory import dispatch, reap_stale_jobs, requeue
-from mentalsim.load_gate import CpuMeter, LoadGate
+from mentalsim.factory import dispatch, reap_stale_jobs, requeue, sibling_cpu
+from mentalsim.load_gate import CpuMeter, LoadGate, host_id, other_work
 from mentalsim.queue import QUEUE, lease, send_jobs
 from mentalsim.storage import Job, Worker, database_now, make_engine, make_sessions
 
@@ -52,6 +54,7 @@ class FactoryStep(bootsteps.StartStopStep):
         self.sessions = make_sessions(self.engine)
         self.gate = LoadGate(settings.load_threshold, settings.window)
         self.meter = CpuMeter(os.getpid())
+        self.host = host_id()
         self.state = "working"
         self.stopping.clear()
         self.thread = threading.Thread(target=self._loop, daemon=True, name="mentalsim-step")
@@ -84,7 +87,10 @@ class FactoryStep(bootsteps.StartStopStep):
                 log.exception("worker heartbeat failed; retrying at the next beat")
 
     def _tick(self) -> None:
-        host, other = self.meter.sample()
+        host, own = self.meter.sample()
+        with self.sessions() as session:  # a sibling beating within 3 beats is alive
+            siblings = sibling_cpu(session, self.name, self.host, 3 * self.settings.heartbeat)
+        other = other_work(host, own, siblings)
         state = self.gate.update(other, datetime.now())
         if state != self.state:
             if state == "working":
@@ -93,17 +99,20 @@ class FactoryStep(bootsteps.StartStopStep):
                 self.consumer.cancel_task_queue(self.queue)
             log.info("worker %s: %s -> %s (other CPU %.0f%%)", self.name, self.state, state, other)
             self.state = state
-        self._record(state, host, other)
+        self._record(state, host, other, own)
         self._reap()
 
-    def _record(self, state: str, host: float | None, other: float | None) -> None:
+    def _record(
+        self, state: str, host: float | None, other: float | None, own: float | None = None
+    ) -> None:
         with self.sessions.begin() as session:
             worker = session.get(Worker, self.name)
             if worker is None:
                 worker = Worker(name=self.name, concurrency=self.consumer.pool.num_processes)
                 session.add(worker)
             worker.state, worker.heartbeat_at = state, database_now(session)
-            worker.host_cpu, worker.other_cpu = host, other
+            worker.host_cpu, worker.other_cpu, worker.own_cpu = host, other, own
+            worker.host_id = self.host
 
     def _reap(self) -> None:
         """One worker at a time: requeue stale jobs, then send every job without a message."""
