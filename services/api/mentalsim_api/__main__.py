@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
+from pathlib import Path
 
 import uvicorn
 
@@ -12,12 +14,27 @@ from mentalsim.settings import load_settings
 from mentalsim_api.security import load_or_create_key
 
 
+def prepare_multiprocess(var_dir: Path) -> Path:
+    """Point ``PROMETHEUS_MULTIPROC_DIR`` at an empty directory before prometheus_client is
+    imported here or in a worker (``$MENTALSIM_VAR/metrics``, emptied: counters start at 0
+    with the server), unless it is set (``mentalsim_api.metrics``)."""
+    if configured := os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        return Path(configured)
+    directory = var_dir / "metrics"
+    shutil.rmtree(directory, ignore_errors=True)
+    directory.mkdir(parents=True)
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(directory)
+    return directory
+
+
 def main() -> None:
+    settings = load_settings()
     try:  # before any worker starts: a bad key is one line, and every worker reads one file
-        load_or_create_key(load_settings().var_dir)
+        load_or_create_key(settings.var_dir)
     except MentalsimError as error:
         print(f"mentalsim api: {error}", file=sys.stderr)
         raise SystemExit(2) from None
+    prepare_multiprocess(settings.var_dir)  # /metrics adds up every worker's counters
     host = os.environ.get("MENTALSIM_API_HOST", "127.0.0.1")  # only this machine unless set
     port = int(os.environ.get("MENTALSIM_API_PORT", "8000"))
     uvicorn.run(

@@ -12,11 +12,12 @@ import asyncio
 import redis
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 from sqlalchemy import func, select, text
 
 from mentalsim.storage import Model
 from mentalsim_api.deps import State, StateDep
+from mentalsim_api.metrics import exposition
 from mentalsim_api.schemas import Health, Readiness
 
 router = APIRouter(tags=["health"])
@@ -89,6 +90,7 @@ async def readyz(state: StateDep) -> JSONResponse:
         "description": "Prometheus text exposition format",
     }},
 )  # fmt: skip
-async def metrics() -> Response:
-    """Requests by route and status, latency histograms (Prometheus)."""
-    return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+def metrics(state: StateDep) -> Response:
+    """Requests by route and status and latency histograms of every API worker, and the
+    factory's jobs, queue depth, workers, plans per hour and champions' tau_w (Prometheus)."""
+    return Response(exposition(state), media_type=CONTENT_TYPE_LATEST)
