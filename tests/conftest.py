@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import subprocess
+
 import pytest
 
+from docker_support import build_image
 from factory_support import fresh_database
 from mentalsim.scene import parse_scene
 from mentalsim.storage import make_engine, make_sessions
@@ -41,3 +44,12 @@ def sessions(tmp_path):
         engine = make_engine(url)
         yield make_sessions(engine)
         engine.dispose()
+
+
+@pytest.fixture(scope="session")
+def image(tmp_path_factory):
+    """(docker client, tag) of the image built by scripts/docker-build once per test session;
+    untagged afterwards, its layers kept as the next build's cache (issue 15)."""
+    docker, tag = build_image(tmp_path_factory.mktemp("docker") / "build.log")
+    yield docker, tag
+    subprocess.run([docker, "image", "rm", "--no-prune", tag], capture_output=True)

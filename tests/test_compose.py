@@ -1,10 +1,11 @@
 """docker-compose.yml, run without Docker: every service's command as a local process.
 
-The stack has not yet run in containers (issue 15), so the compose file is read, hosts are
-mapped to 127.0.0.1, and each of our services runs with its own command and environment
-against the machine's real Redis (127.0.0.1:6379) and PostgreSQL (127.0.0.1:5432): those
-stand in for the redis and postgres services. On a machine without them the test starts a
-real Redis and PostgreSQL of its own and maps the service hosts to those instead.
+tests/test_compose_stack.py runs the stack in containers on a real engine; here the compose
+file is read, hosts are mapped to 127.0.0.1, and each of our services runs with its own
+command and environment against the machine's real Redis (127.0.0.1:6379) and PostgreSQL
+(127.0.0.1:5432): those stand in for the redis and postgres services. On a machine without
+them the test starts a real Redis and PostgreSQL of its own and maps the service hosts to
+those instead.
 """
 
 from __future__ import annotations
@@ -12,10 +13,14 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import socket
 import subprocess
 import sys
+import threading
+import time
 import uuid
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit, urlunsplit
 
 import httpx
 import psycopg
@@ -25,6 +30,7 @@ import yaml
 from factory_support import (
     all_finished,
     free_port,
+    fresh_database,
     postgres_admin,
     postgres_url,
     redis_server,
@@ -39,16 +45,15 @@ def _compose() -> dict:
 
 
 def _resolve(value: str, redis_address: str, database: str) -> str:
-    """Compose's ${VAR:-default} substitution, then the service hosts mapped to this test's own
-    servers: its Redis and its PostgreSQL database (never the machine's)."""
+    """Compose's ${VAR:-default} and ${VAR} substitution, then the service hosts mapped to this
+    test's own servers: its Redis and its PostgreSQL database (never the machine's)."""
     value = re.sub(
-        r"\$\{(\w+):-([^}]*)\}", lambda m: os.environ.get(m.group(1), m.group(2)), str(value)
+        r"\$\{(\w+)(?::-([^}]*))?\}",
+        lambda m: os.environ.get(m.group(1), m.group(2) or ""),
+        str(value),
     )
-    value = re.sub(  # ${VAR:?message}: required; the test sets one
-        r"\$\{(\w+):\?[^}]*\}", lambda m: os.environ.get(m.group(1), "compose-test-key"), value
-    )
-    value = value.replace("//redis:6379", f"//{redis_address}")
-    if value.startswith("postgresql://mentalsim:mentalsim@postgres:5432/mentalsim"):
+    value = re.sub(r"//[^@/]*@redis:6379", f"//{redis_address}", value)
+    if re.match(r"postgresql://mentalsim:[^@]*@postgres:5432/mentalsim$", value):
         return postgres_url(database, "mentalsim", "mentalsim")
     return value
 
@@ -64,9 +69,10 @@ def _service(
     name: str, tmp_path: Path, redis_address: str, database: str
 ) -> tuple[list[str], dict[str, str]]:
     service = _compose()["services"][name]
-    env = dict(os.environ, MENTALSIM_VAR=str(tmp_path / "var"), MENTALSIM_HEARTBEAT="0.5")
+    env = dict(os.environ, MENTALSIM_VAR=str(tmp_path / "var"))
     env.update({k: _resolve(v, redis_address, database) for k, v in service["environment"].items()})
-    env["MENTALSIM_LOAD_THRESHOLD"] = "100"  # the test machine is busy with the test itself
+    env["MENTALSIM_HEARTBEAT"] = "0.5"
+    env["MENTALSIM_API_KEY"] = env.get("MENTALSIM_API_KEY") or "compose-test-key-0123456789"  # .env
     command = shlex.split(service["command"])
     assert command[0] == "mentalsim"
     return [sys.executable, "-m", "mentalsim.cli", *command[1:]], env
@@ -83,7 +89,7 @@ def test_compose_file_defines_the_factory_services_with_health_checks_and_grace(
     services = _compose()["services"]
     factory = {"redis", "postgres", "migrate", "worker", "trainer", "api", "dashboard"}
     assert factory <= set(services)
-    assert "--appendonly yes" in services["redis"]["command"]
+    assert services["redis"]["command"] == "mentalsim-redis"  # append-only, requirepass
     for name in ("redis", "postgres", "worker", "api", "dashboard"):
         assert "healthcheck" in services[name]
     grace = services["worker"]["stop_grace_period"]
@@ -161,3 +167,101 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
         worker.wait(timeout=60)
         log.close()
     assert worker.returncode == 0  # a warm shutdown on SIGTERM, as docker compose stop sends
+
+
+def _cli(*args: str, env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mentalsim.cli", *args],
+        env=env, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+def test_the_api_refuses_to_start_without_a_key_when_compose_requires_one(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "MENTALSIM_API_KEY"}
+    env.update(MENTALSIM_API_KEY_REQUIRED="1", MENTALSIM_VAR=str(tmp_path / "var"))
+    result = _cli("api", env=env, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert "MENTALSIM_API_KEY is not set" in result.stderr
+    assert not (tmp_path / "var" / "api-key").exists()  # no key nobody knows
+
+
+def _connector(url: str):
+    """A function that opens a new connection to the PostgreSQL server of ``url``: over TCP,
+    or over its Unix socket (``?host=/dir``, as the pgserver wheel's server listens)."""
+    parts = urlsplit(url)
+    if parts.hostname:
+        return lambda: socket.create_connection((parts.hostname, parts.port or 5432))
+    directory = Path(parse_qs(parts.query)["host"][0])
+    (path,) = [p for p in directory.glob(".s.PGSQL.*") if p.suffix != ".lock"]
+
+    def connect() -> socket.socket:
+        unix = socket.socket(socket.AF_UNIX)
+        unix.connect(str(path))
+        return unix
+
+    return connect
+
+
+def _forward(listener: socket.socket, connect) -> None:
+    """Accept connections on ``listener`` and pipe each to a new ``connect()``, both ways."""
+
+    def pipe(source: socket.socket, sink: socket.socket) -> None:
+        with source, sink:
+            while data := source.recv(65536):
+                sink.sendall(data)
+
+    while True:
+        try:
+            client, _ = listener.accept()
+        except OSError:  # the listener was closed
+            return
+        server = connect()
+        for a, b in ((client, server), (server, client)):
+            threading.Thread(target=pipe, args=(a, b.dup()), daemon=True).start()
+
+
+def test_migrate_wait_retries_until_the_database_answers(tmp_path):
+    """The compose file's ``mentalsim migrate --wait``: a database that answers only after a
+    few seconds (a proxy to the real PostgreSQL that opens late) is migrated, not refused."""
+    with fresh_database("postgresql", tmp_path) as url:
+        real = urlsplit(url)
+        port = free_port()
+        late = urlunsplit((real.scheme, f"{real.username}@127.0.0.1:{port}", real.path, "", ""))
+        migrate = subprocess.Popen(
+            [sys.executable, "-m", "mentalsim.cli", "migrate", "--wait", "60"],
+            env=dict(os.environ, DATABASE_URL=late), stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        time.sleep(3)  # it finds nothing on the port meanwhile
+        assert migrate.poll() is None
+        with socket.create_server(("127.0.0.1", port)) as listener:
+            threading.Thread(target=_forward, args=(listener, _connector(url)), daemon=True).start()
+            out, err = migrate.communicate(timeout=120)
+        assert migrate.returncode == 0, err
+        assert "is at the newest schema" in out
+
+
+def test_migrate_wait_gives_up_with_one_line_naming_the_database(tmp_path):
+    env = dict(os.environ, DATABASE_URL=f"postgresql://u:secret@127.0.0.1:{free_port()}/x")
+    started = time.monotonic()
+    result = _cli("migrate", "--wait", "2", env=env)
+    assert result.returncode == 2 and time.monotonic() - started >= 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert "did not answer within 2 s" in result.stderr and "secret" not in result.stderr
+
+
+def test_compose_env_writes_random_secrets_once(tmp_path):
+    script = ROOT / "scripts" / "compose-env"
+    first, second = tmp_path / "a.env", tmp_path / "b.env"
+    for path in (first, second):
+        subprocess.run([str(script), str(path)], check=True, capture_output=True, timeout=60)
+    one, two = (dict(line.split("=", 1) for line in p.read_text().splitlines()
+                     if line and not line.startswith("#")) for p in (first, second))  # fmt: skip
+    for name in ("MENTALSIM_API_KEY", "POSTGRES_PASSWORD", "REDIS_PASSWORD"):
+        assert one[name] != two[name] and re.fullmatch(r"[0-9a-f]{32,}", one[name])
+    assert one["TZ"]
+    assert first.stat().st_mode & 0o777 == 0o600
+    before = first.read_text()
+    subprocess.run([str(script), str(first)], check=True, capture_output=True, timeout=60)
+    assert first.read_text() == before  # an existing .env is left alone

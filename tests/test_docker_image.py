@@ -4,57 +4,14 @@ The machine has no container registry: the base comes from debootstrap
 (scripts/docker-base), the Python dependencies from a wheelhouse made on the host
 (scripts/wheelhouse), and the build runs with no network. Both are reused when present, so
 only the first run on a machine pays for them (docs/benchmarks.md#docker-image). Every
-container runs with ``--network none``. Without an engine the tests skip, except on CI
+container runs with ``--network none``. The image is conftest.py's ``image`` fixture, built
+once per session (docker_support.py): without an engine the tests skip, except on CI
 (``CI=true``) with ``docker`` on PATH, where they fail.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
-from pathlib import Path
-
-import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-IMAGE = "mentalsim:test"
-BUILD_TIMEOUT = 1800  # cold: base ~3 min, wheelhouse ~0.5 min, image ~2.5 min on 2 cores
-
-
-def _docker() -> str:
-    """The docker client, once its engine answers; else a skip, or on CI a failure."""
-    docker = shutil.which("docker")
-    if docker:
-        info = subprocess.run([docker, "info"], capture_output=True, text=True, timeout=60)
-        if info.returncode == 0:
-            return docker
-        reason = f"no Docker engine answers `docker info`: {info.stderr.strip()[-300:]}"
-    else:
-        reason = "docker is not on PATH"
-    if docker and os.environ.get("CI", "").lower() == "true":
-        pytest.fail(f"CI=true and docker is on PATH, but {reason}")
-    pytest.skip(reason)
-
-
-@pytest.fixture(scope="module")
-def image(tmp_path_factory):
-    """The image built by scripts/docker-build, tagged mentalsim:test (untagged afterwards)."""
-    docker = _docker()
-    log = tmp_path_factory.mktemp("docker") / "build.log"
-    with log.open("w") as out:
-        build = subprocess.run(
-            [str(ROOT / "scripts" / "docker-build")],
-            env={**os.environ, "IMAGE": IMAGE},
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            timeout=BUILD_TIMEOUT,
-        )
-    text = log.read_text()
-    assert build.returncode == 0, f"scripts/docker-build failed:\n{text[-4000:]}"
-    yield docker, IMAGE
-    # keep the layers: they are the next build's cache
-    subprocess.run([docker, "image", "rm", "--no-prune", IMAGE], capture_output=True)
 
 
 def _run(image, *command: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -101,4 +58,4 @@ def test_image_runs_as_mentalsim_with_writable_var_and_cache(image):
     assert int(uid) != 0
     assert user == "mentalsim"
     assert var_dir == "/home/mentalsim/var"
-    assert cache == "/home/mentalsim/var/visibility"
+    assert cache == "/home/mentalsim/cache/visibility"  # the compose file's cache volume

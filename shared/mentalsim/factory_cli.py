@@ -7,6 +7,7 @@ import json
 import os
 import socket
 import sys
+import time
 
 from mentalsim.errors import MentalsimError
 
@@ -58,7 +59,10 @@ def _enqueue_demo() -> None:
 
 def _cmd_api(args) -> int:
     from mentalsim.embedded import api_command
+    from mentalsim.settings import missing_api_key
 
+    if problem := missing_api_key():  # one line here, not a traceback per uvicorn worker
+        raise MentalsimError(problem)
     command = api_command()
     os.execv(command[0], command)  # becomes the uvicorn server
     return 0  # pragma: no cover
@@ -85,11 +89,25 @@ def _cmd_worker(args) -> int:
 
 
 def _cmd_migrate(args) -> int:
+    from sqlalchemy.exc import OperationalError
+
     from mentalsim.settings import load_settings, redacted
     from mentalsim.storage import migrate
 
     settings = load_settings()
-    migrate(settings.database_url)
+    deadline = time.monotonic() + args.wait
+    while True:  # --wait: a database still starting (a container's) is retried (issue 15)
+        try:
+            migrate(settings.database_url)
+            break
+        except OperationalError as error:
+            if time.monotonic() >= deadline:
+                reason = str(error.orig or error).strip().splitlines()[0]
+                raise MentalsimError(
+                    f"database {redacted(settings.database_url)} did not answer within "
+                    f"{args.wait:g} s (--wait): {reason}"
+                ) from None
+            time.sleep(1)
     print(f"database {redacted(settings.database_url)} is at the newest schema")
     return 0
 
@@ -309,4 +327,8 @@ def add_commands(commands, *, positive, scale) -> None:
     soak.set_defaults(func=_cmd_soak)
 
     migrate = commands.add_parser("migrate", help="bring the database to the newest schema")
+    migrate.add_argument(
+        "--wait", type=scale, default=0, metavar="SECONDS",
+        help="retry this long while the database does not answer (default 0: no retry)",
+    )  # fmt: skip
     migrate.set_defaults(func=_cmd_migrate)

@@ -16,6 +16,9 @@ pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
 | ``MENTALSIM_WINDOW`` | (always) | daily window such as ``22:00-06:00``; outside it workers pause |
 | ``MENTALSIM_API_ALLOWED_HOSTS`` | ``127.0.0.1,localhost`` | Host names the API answers; else 400 |
 | ``MENTALSIM_API_MAX_PLANS`` | 1 per core | requests an API worker plans at once; more: 429 |
+| ``MENTALSIM_API_KEY_REQUIRED`` | (no) | ``1``: the API refuses to start without a key |
+| ``MENTALSIM_HOST_ID`` | kernel's boot id | the machine a worker counts as its host (load gate) |
+| ``MENTALSIM_ALIVE_FILE`` | (none) | a file the trainer touches every loop (its healthcheck) |
 """
 
 from __future__ import annotations
@@ -55,6 +58,19 @@ def parse_window(text: str | None) -> tuple[time, time] | None:
     except ValueError:
         raise SettingsError(f"MENTALSIM_WINDOW must look like 22:00-06:00, got {text!r}") from None
     return start, end
+
+
+def missing_api_key(environ: Mapping[str, str] = os.environ) -> str | None:
+    """Why the API must not start, or None: ``MENTALSIM_API_KEY_REQUIRED=1`` (as in
+    docker-compose.yml) forbids generating a key nobody knows (issue 15)."""
+    if environ.get("MENTALSIM_API_KEY_REQUIRED", "").strip() != "1":
+        return None
+    if environ.get("MENTALSIM_API_KEY", "").strip():
+        return None
+    return (
+        "MENTALSIM_API_KEY is not set and MENTALSIM_API_KEY_REQUIRED=1: set it (in .env for "
+        "Docker Compose; scripts/compose-env writes one with a random key)"
+    )
 
 
 def redacted(url: str) -> str:

@@ -1,5 +1,6 @@
 """The API key of the routes that change state: from ``MENTALSIM_API_KEY``, or generated on first
-start into ``$MENTALSIM_VAR/api-key`` (mode 0600), never printed. A key shorter than
+start into ``$MENTALSIM_VAR/api-key`` (mode 0600), never printed; with
+``MENTALSIM_API_KEY_REQUIRED=1`` never generated (issue 15). A key shorter than
 :data:`MIN_KEY_LENGTH` characters refuses to start, so an empty or truncated key file can
 never let an empty ``X-API-Key`` header in."""
 
@@ -12,6 +13,7 @@ import sys
 from pathlib import Path
 
 from mentalsim.errors import MentalsimError
+from mentalsim.settings import missing_api_key
 
 KEY_FILE = "api-key"
 MIN_KEY_LENGTH = 16
@@ -27,8 +29,11 @@ def load_or_create_key(var_dir: Path) -> str:
     Raises
     ------
     ApiKeyError
-        Naming the variable or file whose key is shorter than :data:`MIN_KEY_LENGTH`.
+        Naming the variable or file whose key is shorter than :data:`MIN_KEY_LENGTH`, or
+        the key is required and not set.
     """
+    if problem := missing_api_key():
+        raise ApiKeyError(problem)
     key = os.environ.get("MENTALSIM_API_KEY", "").strip()
     if key:
         return _usable(key, "MENTALSIM_API_KEY")

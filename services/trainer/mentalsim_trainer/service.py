@@ -3,7 +3,9 @@
 SIGTERM or SIGINT stop it after the current step; a SIGKILL mid-training loses only that
 training run (its ``trainings`` row stays ``running``) and the next start redoes it.
 ``MENTALSIM_TRAIN_PAUSE`` (seconds, default 0) waits between fitting and storing a model: a
-test hook that widens the window in which a kill hits a training run.
+test hook that widens the window in which a kill hits a training run. ``MENTALSIM_ALIVE_FILE``
+names a file it touches after every step, failed or not: the compose healthcheck asks that it
+be fresh (issue 15).
 """
 
 from __future__ import annotations
@@ -13,11 +15,12 @@ import os
 import signal
 import threading
 from functools import partial
+from pathlib import Path
 
 from mentalsim.campaigns import tick
 from mentalsim.errors import MentalsimError
 from mentalsim.queue import producer, send_jobs
-from mentalsim.settings import load_settings
+from mentalsim.settings import load_settings, redacted
 from mentalsim.storage import make_engine, make_sessions, migrate
 
 log = logging.getLogger("mentalsim.trainer")
@@ -28,6 +31,7 @@ def main() -> int:
     logging.getLogger("alembic").setLevel(logging.WARNING)
     settings = load_settings()
     pause = float(os.environ.get("MENTALSIM_TRAIN_PAUSE") or 0)
+    alive = os.environ.get("MENTALSIM_ALIVE_FILE")
     migrate(settings.database_url)
     engine = make_engine(settings.database_url)
     sessions = make_sessions(engine)
@@ -35,7 +39,7 @@ def main() -> int:
     stop = threading.Event()
     for number in (signal.SIGTERM, signal.SIGINT):
         signal.signal(number, lambda *_: stop.set())
-    log.info("trainer %d: database %s, every %.1f s", os.getpid(), settings.database_url,
+    log.info("trainer %d: database %s, every %.1f s", os.getpid(), redacted(settings.database_url),
              settings.heartbeat)  # fmt: skip
 
     def training(campaign, batch):
@@ -49,6 +53,8 @@ def main() -> int:
             log.error("trainer: %s", error)
         except Exception:  # a database hiccup must not end the loop
             log.exception("trainer step failed; retrying")
+        if alive:
+            Path(alive).touch()
         stop.wait(settings.heartbeat)
     log.info("trainer %d: stopped", os.getpid())
     engine.dispose()

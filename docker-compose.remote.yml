@@ -1,0 +1,12 @@
+# Opt-in: publish PostgreSQL and Redis (both password-protected, from .env) so that workers on
+# other machines join the factory (docs/factory.md#remote-workers). Use with the main file:
+#   docker compose -f docker-compose.yml -f docker-compose.remote.yml up -d
+# MENTALSIM_PUBLISH_ADDRESS picks the host address (default: all of them); firewall the ports
+# to the worker machines.
+services:
+  postgres:
+    ports:
+      - "${MENTALSIM_PUBLISH_ADDRESS:-0.0.0.0}:5432:5432"
+  redis:
+    ports:
+      - "${MENTALSIM_PUBLISH_ADDRESS:-0.0.0.0}:6379:6379"
