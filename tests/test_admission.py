@@ -121,3 +121,22 @@ def test_a_burst_gets_429_while_healthz_answers(api):
             assert "MENTALSIM_API_MAX_PLANS" in response.json()["detail"]
     assert max(health) < 1.0 and max(ready) < 1.0, (health, ready)
     assert model.status_code in (200, 404), model.text  # answered or no model: never 429
+
+
+def test_the_fleet_benchmark_measures_an_open_loop_and_a_burst_that_gets_429_not_5xx():
+    """``mentalsim bench api --fleet`` at a small size: every Poisson arrival is answered, the
+    saturation search stops at the first rate whose p99 exceeds 250 ms or errs, and a burst
+    beyond the planning slots of 2 uvicorn workers gets 429s while /healthz answers."""
+    from mentalsim.api_benchmark import run_fleet
+
+    report = run_fleet(
+        rate=10, seconds=2, rates=(10, 30), step_seconds=1, burst=8, probe_seconds=2,
+        requests=10,
+    )  # fmt: skip
+    assert report["one_client"]["errors"] == 0 and report["one_client"]["requests"] == 10
+    assert report["open_loop"]["errors"] == 0 and report["open_loop"]["requests"] > 5
+    steps = report["saturation"]["steps"]
+    assert steps[-1]["rate"] == 30 or steps[-1]["p99_ms"] > 250 or steps[-1]["errors"]
+    burst = report["burst"]
+    assert burst["answered"].get("429", 0) >= 1 and burst["server_errors"] == 0
+    assert burst["healthz"]["failed"] == 0 and burst["healthz"]["requests"] > 10

@@ -8,16 +8,28 @@ set of generated scenes in turn, with ``mode=model`` (the pure prediction) or ``
 (the prediction verified by one nominal simulation, planned instead where it fails: Section 5,
 anytime deployment); for ``auto`` the latencies of kept and of rejected predictions are given
 apart.
+
+``--fleet`` measures issue 16's fleet instead, on 2 uvicorn workers: one client in a loop;
+Poisson arrivals at a fixed rate (the open loop: latency counts from each request's scheduled
+arrival, so a slow answer delays no later request's clock); the highest rate whose p99 stays
+under 250 ms with no error (saturation: rising rates, 15 s each, up to the first that fails);
+and a burst of 64 concurrent ``mode=plan`` requests with ``budget=600`` on a 12-object scene
+while a probe asks ``/healthz`` every 20 ms.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import json
 import os
+import signal
 import socket
 import subprocess
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
+from importlib.resources import files
 from pathlib import Path
 
 import httpx
@@ -116,11 +128,11 @@ def _measure(url: str, bodies, clients: int, requests: int, mode: str = "model")
     return out
 
 
-def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model") -> dict:
-    bodies = [
-        group[0].to_dict()
-        for group in generate_scenes(BUILTIN_SCENARIOS["logistics"], _SCENES, seed=7, variants=1)
-    ]
+@contextlib.contextmanager
+def _served(workers: int, **env_extra: str):
+    """The API as its own uvicorn process on a private database with the benchmark's champion:
+    its URL, once it answers and has been warmed up by 20 requests."""
+    bodies = _bodies()
     with tempfile.TemporaryDirectory(prefix="mentalsim-api-bench-") as tmp:
         database = f"sqlite:///{Path(tmp) / 'api.db'}"
         train_champion(database)
@@ -128,13 +140,14 @@ def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model")
         env = dict(
             os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(Path(tmp) / "var"),
             MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS=str(workers),
-            MENTALSIM_API_KEY="bench-key-0123456789",
+            MENTALSIM_API_KEY="bench-key-0123456789", **env_extra,
         )  # fmt: skip
         from mentalsim.embedded import api_command
 
         server = subprocess.Popen(
-            api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-        )
+            api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True,  # its workers and planning processes: one group to end
+        )  # fmt: skip
         url = f"http://127.0.0.1:{port}"
         try:
             deadline = time.monotonic() + 60
@@ -147,13 +160,136 @@ def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model")
                 if time.monotonic() > deadline or server.poll() is not None:
                     raise RuntimeError("the API did not start")
                 time.sleep(0.2)
-            _measure(url, bodies, 1, 20)  # warm-up: calibrations, model, pybullet clients
-            single = _measure(url, bodies, 1, requests, mode)
-            concurrent = _measure(url, bodies, 16, requests, mode)
+            _measure(url, bodies, 2 * workers, 20 * workers)  # calibrations, model, clients
+            yield url
         finally:
             server.terminate()
-            server.wait(timeout=30)
+            try:
+                server.wait(timeout=5)
+            except subprocess.TimeoutExpired:  # a burst's plans run on after their clients left
+                os.killpg(server.pid, signal.SIGKILL)
+                server.wait(timeout=30)
+
+
+def _bodies() -> list[dict]:
+    return [
+        group[0].to_dict()
+        for group in generate_scenes(BUILTIN_SCENARIOS["logistics"], _SCENES, seed=7, variants=1)
+    ]
+
+
+def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model") -> dict:
+    bodies = _bodies()
+    with _served(workers) as url:
+        single = _measure(url, bodies, 1, requests, mode)
+        concurrent = _measure(url, bodies, 16, requests, mode)
     return {
         "mode": mode, "uvicorn_workers": workers,
         "one_client": single, "sixteen_clients": concurrent,
+    }  # fmt: skip
+
+
+async def _open_loop(url: str, bodies, rate: float, seconds: float, rng) -> dict:
+    """Poisson arrivals at ``rate`` per second for ``seconds``, ``mode=model``: latency from
+    each request's scheduled arrival to its answer."""
+    gaps = rng.exponential(1.0 / rate, size=int(rate * seconds * 2) + 16)
+    arrivals = np.cumsum(gaps)
+    arrivals = arrivals[arrivals < seconds]
+    loop = asyncio.get_running_loop()
+    limits = httpx.Limits(max_connections=1024, max_keepalive_connections=256)
+    async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client:
+        start = loop.time() + 0.1
+
+        async def one(k: int, at: float) -> tuple[float, int]:
+            await asyncio.sleep(max(0.0, start + at - loop.time()))
+            try:
+                response = await client.post(
+                    "/v1/sequence?mode=model", json=bodies[k % len(bodies)]
+                )
+                status = response.status_code
+            except httpx.HTTPError:
+                status = 0
+            return loop.time() - (start + at), status
+
+        results = await asyncio.gather(*(one(k, at) for k, at in enumerate(arrivals)))
+    statuses = [s for _, s in results]
+    return {
+        "rate": rate, "seconds": seconds, **_percentiles([t for t, _ in results]),
+        "errors": sum(s != 200 for s in statuses),
+        "statuses": {str(s): statuses.count(s) for s in sorted(set(statuses))},
+    }  # fmt: skip
+
+
+async def _burst(url: str, scene: dict, requests: int, probe_seconds: float) -> dict:
+    """``requests`` concurrent ``mode=plan`` posts with ``budget=600`` while ``/healthz`` is
+    asked every 20 ms; the admitted ones plan on after the probe (the benchmark then stops
+    the server)."""
+    limits = httpx.Limits(max_connections=requests + 8)
+    async with httpx.AsyncClient(base_url=url, timeout=probe_seconds + 30, limits=limits) as client:
+        loop = asyncio.get_running_loop()
+
+        async def plan() -> int:
+            try:
+                response = await client.post("/v1/sequence?mode=plan&budget=600", json=scene)
+            except httpx.HTTPError:
+                return 0
+            return response.status_code
+
+        posts = [asyncio.ensure_future(plan()) for _ in range(requests)]
+        health, end = [], loop.time() + probe_seconds
+        while loop.time() < end:
+            start = loop.time()
+            ok = (await client.get("/healthz")).status_code == 200
+            health.append((loop.time() - start, ok))
+            await asyncio.sleep(0.02)
+        done = [p.result() for p in posts if p.done()]
+        for post in posts:
+            post.cancel()
+    return {
+        "requests": requests,
+        "answered": {str(s): done.count(s) for s in sorted(set(done))},
+        "still_planning": requests - len(done),
+        "server_errors": sum(s >= 500 or s == 0 for s in done),
+        "healthz": {**_percentiles([t for t, _ in health]),
+                    "max_ms": 1000 * max(t for t, _ in health),
+                    "failed": sum(not ok for _, ok in health)},
+    }  # fmt: skip
+
+
+def run_fleet(
+    *,
+    rate: float = 60.0,
+    seconds: float = 60.0,
+    rates=(20, 30, 40, 50, 60, 80, 100, 120, 150, 180),
+    step_seconds: float = 15.0,
+    burst: int = 64,
+    probe_seconds: float = 10.0,
+    requests: int = 400,
+    seed: int = 0,
+) -> dict:
+    """Issue 16's fleet benchmark on 2 uvicorn workers (see the module docstring).
+
+    Targets: the open loop at 60 requests/s p99 <= 100 ms with no error; saturation >= 120
+    requests/s at p99 <= 250 ms; one client p50 <= 12 ms, p99 <= 40 ms; in the burst
+    ``/healthz`` under 100 ms, the excess 429 and no 5xx.
+    """
+    rng = np.random.default_rng(seed)
+    bodies = _bodies()
+    scene = json.loads(
+        files("mentalsim").joinpath("data/bench/logistics_12_scene.json").read_text()
+    )
+    with _served(2) as url:
+        one = _measure(url, bodies, 1, requests)
+        open_loop = asyncio.run(_open_loop(url, bodies, rate, seconds, rng))
+        steps = []
+        for step in rates:
+            steps.append(asyncio.run(_open_loop(url, bodies, float(step), step_seconds, rng)))
+            if steps[-1]["p99_ms"] > 250 or steps[-1]["errors"]:
+                break
+        held = [s["rate"] for s in steps if s["p99_ms"] <= 250 and not s["errors"]]
+        bursting = asyncio.run(_burst(url, scene, burst, probe_seconds))
+    return {
+        "uvicorn_workers": 2, "one_client": one, "open_loop": open_loop,
+        "saturation": {"rate": max(held, default=None), "steps": steps},
+        "burst": bursting,
     }  # fmt: skip

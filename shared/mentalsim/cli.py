@@ -300,9 +300,12 @@ def _cmd_bench_factory(args) -> int:
 
 
 def _cmd_bench_api(args) -> int:
-    from mentalsim.api_benchmark import run_benchmark
+    from mentalsim.api_benchmark import run_benchmark, run_fleet
 
-    report = run_benchmark(requests=args.requests, workers=args.workers, mode=args.mode)
+    if args.fleet:
+        report = run_fleet(rate=args.rate, seconds=args.seconds, requests=args.requests)
+    else:
+        report = run_benchmark(requests=args.requests, workers=args.workers, mode=args.mode)
     return _print_report(report, args.json)
 
 
@@ -511,6 +514,13 @@ def _build_parser() -> argparse.ArgumentParser:
         "--mode", choices=("model", "auto"), default="model",
         help="model: the prediction alone; auto: verified by a nominal simulation",
     )  # fmt: skip
+    api.add_argument(
+        "--fleet", action="store_true",
+        help="issue 16's fleet on 2 uvicorn workers: one client, Poisson arrivals (open loop), "
+        "saturation, a burst of 64 plans with /healthz probed",
+    )  # fmt: skip
+    api.add_argument("--rate", type=_scale, default=60.0, help="--fleet: open-loop requests/s")
+    api.add_argument("--seconds", type=_scale, default=60.0, help="--fleet: open-loop duration")
     api.add_argument("--json", action="store_true")
     api.set_defaults(func=_cmd_bench_api)
     factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")
