@@ -8,8 +8,10 @@ import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from types import SimpleNamespace
 
 import httpx
+import psutil
 import pytest
 
 from factory_support import free_port, wait_for
@@ -53,7 +55,7 @@ def api(tmp_path_factory):
             json=_scene(ROOT / "examples" / "logistics_scene.json"),
         )  # fmt: skip
         assert warm.status_code == 200, warm.text
-        yield url
+        yield SimpleNamespace(url=url, pid=server.pid)
     finally:
         server.terminate()
         server.wait(timeout=30)
@@ -66,7 +68,7 @@ def test_the_whole_request_budget_is_honoured_on_a_12_object_scene(api):
     scene = _scene(DATA / "logistics_12_scene.json")
     start = time.perf_counter()
     response = httpx.post(
-        f"{api}/v1/sequence", params={"mode": "plan", "budget": 1}, json=scene, timeout=30
+        f"{api.url}/v1/sequence", params={"mode": "plan", "budget": 1}, json=scene, timeout=30
     )
     wall = time.perf_counter() - start
     assert response.status_code == 200, response.text
@@ -80,6 +82,40 @@ def test_the_whole_request_budget_is_honoured_on_a_12_object_scene(api):
             assert cluster["plan_complete"] is False  # no search found an order in time
 
 
+def test_planning_stops_when_the_client_disconnects(api):
+    """Clients that give up on ``budget=600`` plans of a 12-object scene free their planning
+    slots within a second (new plans are admitted, not refused), and the planning processes go
+    idle rather than plan on for nobody."""
+    scene = _scene(DATA / "logistics_12_scene.json")
+    server = psutil.Process(api.pid)
+
+    def planning_cpu() -> float:  # the CPU seconds of the API's planning processes so far
+        return sum(sum(p.cpu_times()[:2]) for p in server.children(recursive=True))
+
+    def give_up(_):
+        with pytest.raises(httpx.ReadTimeout):
+            httpx.post(
+                f"{api.url}/v1/sequence", params={"mode": "plan", "budget": 600}, json=scene,
+                timeout=httpx.Timeout(30, read=2.0),
+            )  # fmt: skip
+
+    with ThreadPoolExecutor(MAX_PLANS) as pool:
+        list(pool.map(give_up, range(MAX_PLANS)))
+    time.sleep(1.0)
+    before = planning_cpu()
+    time.sleep(1.0)
+    assert planning_cpu() - before < 0.3  # idle: nothing plans for the clients that left
+
+    def plan(_):
+        return httpx.post(
+            f"{api.url}/v1/sequence", params={"mode": "plan", "budget": 0.5}, timeout=30,
+            json=_scene(ROOT / "examples" / "logistics_scene.json"),
+        ).status_code  # fmt: skip
+
+    with ThreadPoolExecutor(MAX_PLANS) as pool:
+        assert list(pool.map(plan, range(MAX_PLANS))) == [200] * MAX_PLANS  # the slots are free
+
+
 def test_a_burst_gets_429_while_healthz_answers(api):
     """More concurrent ``mode=plan`` requests than MENTALSIM_API_MAX_PLANS: the excess gets 429
     at once with Retry-After and a detail naming the setting, none gets 5xx; /healthz and
@@ -90,7 +126,7 @@ def test_a_burst_gets_429_while_healthz_answers(api):
     def plan(_):
         start = time.perf_counter()
         response = httpx.post(
-            f"{api}/v1/sequence", params={"mode": "plan", "budget": 4}, json=scene, timeout=30
+            f"{api.url}/v1/sequence", params={"mode": "plan", "budget": 4}, json=scene, timeout=30
         )
         return response, time.perf_counter() - start
 
@@ -100,14 +136,14 @@ def test_a_burst_gets_429_while_healthz_answers(api):
         health, ready, model = [], [], None
         while len(health) < 10:
             start = time.perf_counter()
-            assert httpx.get(f"{api}/healthz", timeout=5).status_code == 200
+            assert httpx.get(f"{api.url}/healthz", timeout=5).status_code == 200
             health.append(time.perf_counter() - start)
             start = time.perf_counter()
-            assert httpx.get(f"{api}/readyz", timeout=5).status_code == 503  # no broker
+            assert httpx.get(f"{api.url}/readyz", timeout=5).status_code == 503  # no broker
             ready.append(time.perf_counter() - start)
             if model is None:
                 model = httpx.post(
-                    f"{api}/v1/sequence", params={"mode": "model"}, timeout=5,
+                    f"{api.url}/v1/sequence", params={"mode": "model"}, timeout=5,
                     json=_scene(ROOT / "examples" / "logistics_scene.json"),
                 )  # fmt: skip
             time.sleep(0.1)

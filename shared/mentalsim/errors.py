@@ -28,3 +28,7 @@ class ConflictError(MentalsimError):
 class UnavailableError(MentalsimError):
     """A service this needs (the database, the model registry) does not answer now; retrying
     later may succeed (the services: 503 with ``Retry-After``)."""
+
+
+class StoppedError(MentalsimError):
+    """The caller stopped the work before its answer (a server's client disconnected)."""

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -131,11 +132,14 @@ class _Subtree:
 
 
 class _Search:
-    def __init__(self, physics, scene, active, *, draw, weights, exhaustive, relaxed, deadline):
+    def __init__(
+        self, physics, scene, active, *, draw, weights, exhaustive, relaxed, deadline, stop
+    ):
         self.physics, self.scene, self.draw = physics, scene, draw
         self.rng = draw.search_rng()
         self.weights, self.exhaustive, self.relaxed = weights, exhaustive, relaxed
         self.deadline = deadline  # perf_counter time at which the search stops
+        self.stop = stop  # or sooner, once this returns true
         self.interrupted = False
         self.extra = [i for i in scene.ids if i not in active]
         self.index = {object_id: k for k, object_id in enumerate(active)}
@@ -209,7 +213,7 @@ class _Search:
         if self.draw.noise.shuffle:
             self.rng.shuffle(order)
         for active in order:
-            if time.perf_counter() > self.deadline:
+            if time.perf_counter() > self.deadline or self.stop is not None and self.stop():
                 self.interrupted = True  # anytime: out of time, keep the best sequence found
                 self.bound(prefix, acc + 1 + min_rest)
                 break
@@ -277,6 +281,7 @@ def plan(
     active: list[str] | None = None,
     time_budget: float = math.inf,
     draw: NoiseDraw | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> PlanResult:
     """Plan the cheapest removal sequence of a scene by mental simulation (Algorithm 3).
 
@@ -303,6 +308,9 @@ def plan(
         Seconds after which the search stops (``PlanResult.complete`` is then false) and
         returns the best complete sequence found so far, or none (``sequence`` is ``None``)
         if it found none yet; the relaxed search too only runs within the budget.
+    stop : callable, optional
+        Checked with the budget at each node: once it returns true the search stops as at the
+        end of the budget (a server's request whose client went away).
     """
     if draw is None:
         draw = NoiseDraw.from_rng(np.random.default_rng(0) if rng is None else rng, noise)
@@ -321,6 +329,7 @@ def plan(
                 exhaustive=exhaustive,
                 relaxed=relaxed,
                 deadline=start + time_budget,
+                stop=stop,
             )
             result = search.expand(root, tuple(active), 0.0, (), (), ())
             if math.isfinite(search.best[0]) or search.interrupted:

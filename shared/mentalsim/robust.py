@@ -27,7 +27,9 @@ uses those repetitions to answer:
 
 The budget is a deadline: a plan queued behind other work in a shared pool only gets what is
 left of it when it starts, and at the deadline the race stops waiting for plans and runs still
-in progress (they stop at it too, or take one run's time).
+in progress (they stop at it too, or take one run's time). A :class:`Stop` ends it sooner: a
+server sets it when its client disconnects, and plans in its pool's processes see it through
+shared flags (:func:`install_stop_flags`) at their next node.
 
 A draw whose world does not settle inside the workspace is a failed repetition (or run), not
 a failed request. Repetition ``k`` draws from ``SeedSequence([seed, 1, k])``, fresh draw ``j``
@@ -38,6 +40,7 @@ runs the budget allowed, not on the number of processes.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -64,6 +67,56 @@ _BASELINE_CANDIDATES = ("nearest_first", "highest_first")
 MAX_REPETITIONS = 20  # noisy plans proposing candidates, however long the budget
 MAX_RUNS = 30  # runs per candidate, however long the budget
 ENOUGH_RUNS = 8  # runs of the last candidate standing after which the race ends
+_STOP_POLL = 0.1  # seconds between the race's looks at its Stop
+_FLAGS = None  # in a pool's process: the server's shared stop flags (install_stop_flags)
+
+
+def install_stop_flags(flags) -> None:
+    """Pool initializer: share a server's stop flags (a ``multiprocessing`` int64 ``Array``)
+    with this process, so that its plans stop when a :class:`Stop` bound to one is set."""
+    global _FLAGS
+    _FLAGS = flags
+
+
+class Stop:
+    """A request's stop signal (issue 16: planning stops when its client disconnects).
+
+    :meth:`set` ends the race of :func:`plan_robust` within ``_STOP_POLL`` s. Bound to flag
+    ``slot`` of a pool's shared flags (:meth:`bind`, while the request holds that planning
+    slot), it also stops the request's plans running in the pool's processes at their next node:
+    each reads the flag and stops once it no longer holds the request's ``generation``.
+    """
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self._flags = None
+        self.token: tuple[int, int] | None = None  # (slot, generation), sent with each plan
+
+    def bind(self, flags, slot: int, generation: int) -> None:
+        self._flags, self.token = flags, (slot, generation)
+        flags[slot] = 0 if self._event.is_set() else generation
+
+    def unbind(self) -> None:
+        """Release the flag: plans of this request still running stop."""
+        if self.token is not None:
+            self._flags[self.token[0]] = 0
+        self._flags = self.token = None
+
+    def set(self) -> None:
+        self._event.set()
+        if self.token is not None:
+            self._flags[self.token[0]] = 0
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+
+def _stopper(token):
+    """In a pool's process: whether the plan sent with ``token`` is to stop, or ``None``."""
+    if token is None or _FLAGS is None:
+        return None
+    flags, (slot, generation) = _FLAGS, token
+    return lambda: flags[slot] != generation
 
 
 @dataclass
@@ -143,12 +196,13 @@ class RobustPlan:
 
 
 def _plan_task(job) -> PlanResult | None:
-    scene, draw, active, weights, deadline = job
+    scene, draw, active, weights, deadline, token = job
     budget = max(deadline - time.time(), 0.0)  # wall clock: the deadline crosses processes
+    options = dict(draw=draw, weights=weights, time_budget=budget, stop=_stopper(token))
     try:
         if active is None:
-            return plan_scene(scene, draw=draw, weights=weights, time_budget=budget)
-        return plan(scene, draw=draw, weights=weights, active=active, time_budget=budget)
+            return plan_scene(scene, **options)
+        return plan(scene, active=active, **options)
     except SceneError:
         if draw.noise == NOISELESS:
             raise  # the scene as given does not settle: the caller's error
@@ -191,6 +245,7 @@ def plan_robust(
     active: list[str] | None = None,
     processes: int | None = None,
     executor: Executor | None = None,
+    stop: Stop | None = None,
 ) -> RobustPlan:
     """The removal order of ``scene`` with the least expected damage under ``noise``.
 
@@ -211,6 +266,9 @@ def plan_robust(
         Processes to plan and carry out in (default: one per core); ignored with ``executor``.
     executor : concurrent.futures.Executor, optional
         A pool to run in, kept by the caller (for example a server's).
+    stop : Stop, optional
+        Ends the race when set, as the end of the budget does (the answer is then what was
+        found so far).
     """
     start = time.perf_counter()
     deadline = start + (1.0 - _BUDGET_MARGIN) * time_budget  # room for the last runs' spread
@@ -228,7 +286,7 @@ def plan_robust(
     try:
         race = _Race(
             scene, entropy, noise, weights, active, executor, slots, start, deadline,
-            start + time_budget,
+            start + time_budget, stop,
         )  # fmt: skip
         return race.run()
     finally:
@@ -240,11 +298,12 @@ class _Race:
     """The scheduler of :func:`plan_robust`: fills free slots with plans, then with runs."""
 
     def __init__(
-        self, scene, entropy, noise, weights, active, executor, slots, start, deadline, end
+        self, scene, entropy, noise, weights, active, executor, slots, start, deadline, end, stop
     ):
         self.scene, self.entropy, self.noise, self.weights = scene, entropy, noise, weights
         self.active, self.executor, self.slots = active, executor, slots
-        self.start, self.deadline, self.end = start, deadline, end
+        self.start, self.deadline, self.end, self.stop = start, deadline, end, stop
+        self.token = None if stop is None else stop.token
         self.abandoned = False  # the race stopped waiting for tasks at the end of the budget
         self.plan_until = start + PLANNING_SHARE * (deadline - start)
         self.nominal: PlanResult | None = None
@@ -274,7 +333,8 @@ class _Race:
         else:
             draw = self.draw(_REPETITION_STREAM, k)
             self.next_repetition = k + 1
-        self._submit("plan", _plan_task, (self.scene, draw, self.active, self.weights, deadline), k)
+        job = (self.scene, draw, self.active, self.weights, deadline, self.token)
+        self._submit("plan", _plan_task, job, k)
 
     def _estimate(self, seconds: list[float], default: float) -> float:
         """A cautious duration: the 90th percentile of those measured so far."""
@@ -396,11 +456,13 @@ class _Race:
             self._fill()
             if not self.pending:
                 break
-            left = self.end - time.perf_counter()
-            done, _ = wait(list(self.pending), timeout=max(left, 0.0), return_when=FIRST_COMPLETED)
+            left = max(self.end - time.perf_counter(), 0.0)
+            timeout = left if self.stop is None else min(left, _STOP_POLL)
+            done, _ = wait(list(self.pending), timeout=timeout, return_when=FIRST_COMPLETED)
             for future in done:
                 self._record(future, *self.pending.pop(future))
-            if not done and left <= 0:  # out of time: abandon what is queued or still running
+            stopped = self.stop is not None and self.stop.is_set()
+            if stopped or not done and left <= 0:  # abandon what is queued or still running
                 for future in self.pending:
                     future.cancel()
                 self.abandoned = bool(self.pending)

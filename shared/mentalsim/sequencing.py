@@ -29,13 +29,13 @@ import numpy as np
 
 from mentalsim.clustering import MAX_CLUSTER, clusters
 from mentalsim.damage import Execution, execute
-from mentalsim.errors import MentalsimError, UnavailableError
+from mentalsim.errors import MentalsimError, StoppedError, UnavailableError
 from mentalsim.features import encoding_of, scene_features
 from mentalsim.metrics import ranks_to_order
 from mentalsim.noise import NOISELESS, NoiseDraw
 from mentalsim.planner import SIGNIFICANT_COST
 from mentalsim.ranking import RPCRanker
-from mentalsim.robust import DEFAULT_BUDGET, plan_robust
+from mentalsim.robust import DEFAULT_BUDGET, Stop, plan_robust
 from mentalsim.scene import Scene
 from mentalsim.training import object_set_key
 
@@ -132,13 +132,17 @@ def _verify(
     return run, None
 
 
-def _plan(scene, sub, key, *, seed, time_budget, executor, reserve) -> tuple[ClusterDecision, dict]:
+def _plan(
+    scene, sub, key, *, seed, time_budget, executor, reserve, stop
+) -> tuple[ClusterDecision, dict]:
     """The robust plan of cluster ``sub`` in ``scene``, and where it leaves the other objects;
     ``reserve()`` first takes the request's planning slot."""
     reserve()
     result = plan_robust(
-        scene, seed=seed, active=sub.ids, time_budget=time_budget, executor=executor
+        scene, seed=seed, active=sub.ids, time_budget=time_budget, executor=executor, stop=stop
     )
+    if stop is not None and stop.is_set():
+        raise StoppedError("planning stopped before its answer: the caller went away")
     if result.sequence is None:
         raise MentalsimError(f"no removal sequence exists for objects {sub.ids}")
     finite = result.runs > 0
@@ -154,7 +158,7 @@ def _plan(scene, sub, key, *, seed, time_budget, executor, reserve) -> tuple[Clu
 
 
 def _predicted(
-    scene, sub, key, champion, *, verify, seed, time_budget, executor, visibility, reserve
+    scene, sub, key, champion, *, verify, seed, time_budget, executor, visibility, reserve, stop
 ):
     """Cluster ``sub``'s order predicted by ``champion``; with ``verify``, carried out once in
     ``scene`` and planned instead if it fails. Returns the decision, where it leaves the other
@@ -176,8 +180,9 @@ def _predicted(
         )
         left = max(time_budget - (time.perf_counter() - start), 0.0)
         decision, final = _plan(
-            scene, sub, key, seed=seed, time_budget=left, executor=executor, reserve=reserve
-        )
+            scene, sub, key, seed=seed, time_budget=left, executor=executor, reserve=reserve,
+            stop=stop,
+        )  # fmt: skip
         decision.model_sequence = sequence
     decision.verified = problem is None
     decision.simulated_cost = run.cost
@@ -195,6 +200,7 @@ def decide(
     visibility=None,
     executor=None,
     admit: Callable[[float], AbstractContextManager] | None = None,
+    stop: Stop | None = None,
 ) -> Decision:
     """The removal sequence of ``scene`` and how it was decided.
 
@@ -220,6 +226,9 @@ def decide(
     admit : callable, optional
         Seconds left of the budget -> a context manager, entered before the first cluster is
         planned and held until the end; it may raise to refuse the planning (the API's 429).
+    stop : mentalsim.robust.Stop, optional
+        Set by the caller to abandon the request: the robust plans stop within
+        0.1 s and :class:`StoppedError` is raised.
     """
     if mode not in MODES:
         raise MentalsimError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -258,13 +267,13 @@ def decide(
                     missing.append(key)
                 decision, final = _plan(
                     current, sub, key, seed=seed, time_budget=share, executor=executor,
-                    reserve=reserve,
+                    reserve=reserve, stop=stop,
                 )  # fmt: skip
             else:
                 decision, final, reason = _predicted(
                     current, sub, key, champion, seed=seed, time_budget=share,
                     verify=mode == "auto" and share >= VERIFY_BUDGET,
-                    executor=executor, visibility=visibility, reserve=reserve,
+                    executor=executor, visibility=visibility, reserve=reserve, stop=stop,
                 )  # fmt: skip
                 if reason is not None:
                     rejected.append(reason)

@@ -18,7 +18,7 @@ import numpy as np
 
 from mentalsim.damage import BASELINES, Execution, execute
 from mentalsim.errors import MentalsimError
-from mentalsim.robust import DEFAULT_BUDGET
+from mentalsim.robust import DEFAULT_BUDGET, Stop
 from mentalsim.scene import Scene
 from mentalsim.sequencing import decide
 
@@ -70,6 +70,7 @@ def resolve(
     time_budget: float = DEFAULT_BUDGET,
     admit: Callable[[float], AbstractContextManager] | None = None,
     executor=None,
+    stop: Stop | None = None,
 ) -> tuple[list[str], str]:
     """The order to carry out and its strategy: ``order`` itself, or the one a strategy picks.
 
@@ -91,7 +92,7 @@ def resolve(
         mode = "plan" if order == "planner" else "model"
         decision = decide(
             scene, mode=mode, champions=champions or (lambda key: None), time_budget=time_budget,
-            seed=seed, admit=admit, executor=executor,
+            seed=seed, admit=admit, executor=executor, stop=stop,
         )  # fmt: skip
         return decision.sequence, order
     unknown = [i for i in order if i not in scene.ids]
@@ -118,17 +119,19 @@ def simulate(
     time_budget: float = DEFAULT_BUDGET,
     admit: Callable[[float], AbstractContextManager] | None = None,
     executor=None,
+    stop: Stop | None = None,
 ) -> WhatIf:
     """Carry out ``order`` (see :func:`resolve`) once under the noise draw of ``seed``.
 
     ``time_budget`` bounds the planning of ``"planner"`` (and a model's verification); carrying
     the order out is one execution, not cut short. ``champions`` serves ``"model"``
-    (:func:`mentalsim.sequencing.decide`); ``admit`` takes a planning slot.
+    (:func:`mentalsim.sequencing.decide`); ``admit`` takes a planning slot; ``stop`` abandons
+    the planning (:class:`mentalsim.robust.Stop`).
     """
     start = time.perf_counter()
     resolved, strategy = resolve(
         scene, order, seed=seed, champions=champions, time_budget=time_budget, admit=admit,
-        executor=executor,
+        executor=executor, stop=stop,
     )  # fmt: skip
     run = execute(
         scene, resolved, rng=np.random.default_rng(seed),

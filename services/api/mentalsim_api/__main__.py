@@ -13,6 +13,9 @@ from mentalsim.errors import MentalsimError
 from mentalsim.settings import load_settings
 from mentalsim_api.security import load_or_create_key
 
+#: seconds a SIGTERM leaves requests in progress before it stops them (and their planning)
+SHUTDOWN_GRACE = 5
+
 
 def prepare_multiprocess(var_dir: Path) -> Path:
     """Point ``PROMETHEUS_MULTIPROC_DIR`` at an empty directory before prometheus_client is
@@ -44,6 +47,7 @@ def main() -> None:
         port=port,
         workers=int(os.environ.get("MENTALSIM_API_WORKERS", "1")),
         log_level="info",
+        timeout_graceful_shutdown=SHUTDOWN_GRACE,
     )
 
 

@@ -14,6 +14,7 @@ from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.repetitions import default_processes
+from mentalsim.robust import install_stop_flags
 from mentalsim.settings import Settings
 from mentalsim.storage import migrate
 from mentalsim.visibility import VisibilityCalibration, load_calibration, scenario_key, type_key
@@ -39,7 +40,9 @@ class State:
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
-        self.admission = Admission(self.settings.api_max_plans or default_processes())
+        limit = self.settings.api_max_plans or default_processes()
+        # a stop flag per planning slot, in shared memory the planning processes inherit
+        self.admission = Admission(limit, get_context("forkserver").Array("q", limit, lock=False))
 
     def ensure_migrated(self) -> None:
         """Migrate the database if that failed at start (it was down); raises while it is."""
@@ -51,13 +54,16 @@ class State:
         """The processes robust plans run in, one per core (started by :meth:`start_planning`).
 
         They are forked from a clean server process that has the planner imported, not from
-        this threaded one (``forkserver``).
+        this threaded one (``forkserver``), and share the admission's stop flags.
         """
         with self._lock:
             if self._planning is None:
                 context = get_context("forkserver")
                 context.set_forkserver_preload(["mentalsim.robust"])
-                self._planning = ProcessPoolExecutor(default_processes(), mp_context=context)
+                self._planning = ProcessPoolExecutor(
+                    default_processes(), mp_context=context,
+                    initializer=install_stop_flags, initargs=(self.admission.flags,),
+                )  # fmt: skip
             return self._planning
 
     def start_planning(self) -> None:

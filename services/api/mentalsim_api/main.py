@@ -61,6 +61,34 @@ class BodyLimit:
         await self.app(scope, counted, send)
 
 
+class Measure:
+    """Count each request by route and status and observe its latency (``/metrics``). Plain
+    ASGI, not ``BaseHTTPMiddleware``: that one hides a client's disconnect from the routes
+    that stop planning on it (``admission.until_disconnect``)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start, status = time.perf_counter(), 500
+
+        async def sent(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, sent)
+        finally:
+            route = scope.get("route")  # set in this scope by the router
+            name = route.path if route is not None else "unmatched"
+            REQUESTS.labels(name, str(status)).inc()
+            LATENCY.labels(name).observe(time.perf_counter() - start)
+
+
 def _message(error: dict) -> str:
     """Pydantic's message, without the "Value error, " of a validator's own ValueError."""
     if error["type"] == "value_error" and "error" in error.get("ctx", {}):
@@ -168,19 +196,8 @@ def create_app() -> FastAPI:
     async def _domain(request: Request, error: MentalsimError):
         return JSONResponse({"detail": str(error)}, status_code=422)
 
-    # inside _measure (added later, so outside): BaseHTTPMiddleware reads the body in a task
-    # group, whose ExceptionGroup the body parser would turn from a 413 into a 400 (S7)
     app.add_middleware(BodyLimit)
-
-    @app.middleware("http")
-    async def _measure(request: Request, call_next):
-        start = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        name = route.path if route is not None else "unmatched"
-        REQUESTS.labels(name, str(response.status_code)).inc()
-        LATENCY.labels(name).observe(time.perf_counter() - start)
-        return response
+    app.add_middleware(Measure)
 
     # S6: a page that DNS-rebinds its own name to this machine sends that name as Host: 400
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(settings.api_allowed_hosts))

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Query, Request
 
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.sequencing import VERIFY_BUDGET, decide
 from mentalsim.training import object_set_key
+from mentalsim_api.admission import until_disconnect
 from mentalsim_api.deps import StateDep
 from mentalsim_api.openapi import errors, scene_examples
 from mentalsim_api.schemas import SceneIn, SequencePublic
@@ -24,7 +26,8 @@ ERRORS = errors(400, 413, 429, own={
 
 
 @router.post("/v1/sequence", responses=ERRORS)
-def post_sequence(
+async def post_sequence(
+    request: Request,
     scene_in: Annotated[SceneIn, Body(openapi_examples=scene_examples())],
     state: StateDep,
     mode: Literal["auto", "plan", "model"] = "auto",
@@ -44,16 +47,21 @@ def post_sequence(
     with the least expected damage under perception noise, with that damage and its lost
     objects. ``mode=auto`` simulates the predicted order once and plans instead if it loses an
     object or costs more than 2.0 a node (``verified``, ``fallback``); ``mode=model`` only
-    predicts. A request that plans takes one of ``MENTALSIM_API_MAX_PLANS`` slots, or gets 429."""
+    predicts. A request that plans takes one of ``MENTALSIM_API_MAX_PLANS`` slots, or gets 429;
+    its planning stops when its client disconnects."""
     start = time.perf_counter()  # the budget counts from here: parsing a scene takes time too
     if mode == "plan":
         state.admission.refuse_if_full()  # before parsing: a burst's excess costs nothing
+    return await until_disconnect(request, partial(_answer, scene_in, state, mode, budget, start))
+
+
+def _answer(scene_in: SceneIn, state, mode, budget, start, stop) -> SequencePublic:
     scene = parse_scene(scene_in.to_scene_json())
     decision = decide(
         scene, mode=mode, champions=state.champions,
         time_budget=max(budget - (time.perf_counter() - start), 0.0),
         visibility=state.visibility, executor=state.planning_pool(),
-        admit=state.admission.slot,
+        admit=partial(state.admission.slot, stop=stop), stop=stop,
     )  # fmt: skip
     versions = [c.model_version for c in decision.clusters if c.model_version is not None]
     planned = all(c.expected_damage is not None for c in decision.clusters)

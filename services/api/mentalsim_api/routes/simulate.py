@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Query, Request
 
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.whatif import simulate
+from mentalsim_api.admission import until_disconnect
 from mentalsim_api.deps import StateDep
 from mentalsim_api.openapi import errors, scene_examples
 from mentalsim_api.schemas import SimulateIn, SimulationPublic
@@ -27,7 +29,8 @@ EXAMPLES = {
 
 
 @router.post("/v1/simulate", responses=ERRORS)
-def post_simulate(
+async def post_simulate(
+    request: Request,
     body: Annotated[SimulateIn, Body(openapi_examples=EXAMPLES)],
     state: StateDep,
     budget: Annotated[
@@ -39,15 +42,20 @@ def post_simulate(
     (``damage.execute``): each step's node cost, the objects lost and those that could not be
     removed, and with ``trajectories`` every step's sampled poses for a replay. The order is
     given, or picked by the planner, the champion model or a baseline. It takes one of the
-    ``MENTALSIM_API_MAX_PLANS`` planning slots, or gets 429."""
+    ``MENTALSIM_API_MAX_PLANS`` planning slots, or gets 429; its planning stops when its
+    client disconnects."""
     start = time.perf_counter()
     state.admission.refuse_if_full()
+    return await until_disconnect(request, partial(_answer, body, state, budget, start))
+
+
+def _answer(body: SimulateIn, state, budget, start, stop) -> SimulationPublic:
     scene = parse_scene(body.scene.to_scene_json())
     order = body.order if isinstance(body.order, str) else list(body.order)
-    with state.admission.slot(budget):
+    with state.admission.slot(budget, stop=stop):
         answer = simulate(
             scene, order, seed=body.seed, trajectories=body.trajectories,
             champions=state.champions, executor=state.planning_pool(),
-            time_budget=max(budget - (time.perf_counter() - start), 0.0),
+            time_budget=max(budget - (time.perf_counter() - start), 0.0), stop=stop,
         )  # fmt: skip
     return SimulationPublic(**answer.to_dict(trajectories=body.trajectories))
