@@ -44,6 +44,7 @@ from mentalsim.storage import (
     ScenePost,
     Variant,
     Worker,
+    WorkerState,
     database_now,
     db_utcnow,
 )
@@ -655,6 +656,40 @@ def sibling_cpu(session: Session, name: str, host: str, fresh_after: float) -> f
         )
     )  # fmt: skip
     return float(total or 0.0)
+
+
+def record_worker(
+    session: Session,
+    name: str,
+    state: str,
+    *,
+    host_cpu: float | None = None,
+    other_cpu: float | None = None,
+    own_cpu: float | None = None,
+    host: str | None = None,
+    concurrency: int = 1,
+) -> bool:
+    """Store worker ``name``'s heartbeat: its state, CPU and host, by the database's clock.
+
+    A state that differs from the one stored last (or a worker seen for the first time) is
+    also appended to its history (:class:`mentalsim.storage.WorkerState`); a heartbeat that
+    changes nothing adds no row. Returns whether a change was recorded. The worker's consumer
+    step calls it at every beat and when it stops (``services/worker``).
+    """
+    now = database_now(session)
+    worker = session.get(Worker, name)
+    if worker is None:
+        worker = Worker(name=name, concurrency=concurrency, started_at=now)
+        session.add(worker)
+        changed = True
+    else:
+        changed = worker.state != state
+    worker.state, worker.heartbeat_at = state, now
+    worker.host_cpu, worker.other_cpu, worker.own_cpu = host_cpu, other_cpu, own_cpu
+    worker.host_id = host
+    if changed:
+        session.add(WorkerState(worker=name, state=state, at=now))
+    return changed
 
 
 def status_summary(

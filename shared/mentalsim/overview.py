@@ -7,7 +7,11 @@
   offer;
 - :func:`registry`: the models with the name of the campaign that trained them;
 - :func:`factory_overview`: jobs, throughput, workers and host CPU
-  (:func:`mentalsim.factory.status_summary`) plus the broker's queue depth.
+  (:func:`mentalsim.factory.status_summary`) plus the broker's queue depth, with workers
+  stopped or lost for longer than :data:`FOLD_STOPPED_AFTER` marked ``folded``;
+- :func:`night_history`: the recent history in 10-minute buckets (plans and jobs finished,
+  workers in each state from :class:`mentalsim.storage.WorkerState`), the latest state
+  changes, and the failed jobs with their reasons and scenes (issue 17, item 3).
 
 Everything here only reads: data flows from the database to the dashboard, never back.
 """
@@ -15,6 +19,7 @@ Everything here only reads: data flows from the database to the dashboard, never
 from __future__ import annotations
 
 from collections.abc import Sequence
+from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -24,10 +29,31 @@ from sqlalchemy.orm import Session
 from mentalsim.campaigns import find_campaign, learning_curve
 from mentalsim.factory import status_summary
 from mentalsim.queue import QUEUE
-from mentalsim.storage import Campaign, Evaluation, Job, Sample, Scene, Variant
+from mentalsim.storage import (
+    Campaign,
+    Evaluation,
+    Job,
+    Sample,
+    Scene,
+    Variant,
+    Worker,
+    WorkerState,
+    database_now,
+)
 from mentalsim.training import list_models
 
 _BROKER_TIMEOUT = 1.0  # seconds: a dashboard refresh must not hang on a dead broker
+#: Seconds after its last heartbeat that a stopped or lost worker is folded away in the
+#: dashboard's worker list (one hour: last night's restarts no longer crowd the list).
+FOLD_STOPPED_AFTER = 3600.0
+#: The history's bucket, in seconds, and how far back it goes by default, in hours.
+HISTORY_BUCKET = 600
+HISTORY_HOURS = 24
+#: The states drawn in the workers' history: a worker is in one of them between two changes;
+#: ``lost`` is derived (no heartbeat for ``stale_after`` seconds), never stored.
+HISTORY_STATES = ("working", "paused_load", "outside_window", "starting", "lost")
+#: The most state changes and failed jobs the history lists (newest first).
+HISTORY_ROWS = 200
 
 
 def best_fit_line(xs: Sequence[float], ys: Sequence[float | None]) -> dict[str, float] | None:
@@ -168,6 +194,10 @@ def factory_overview(
     """:func:`mentalsim.factory.status_summary` plus ``queue_depth`` and the jobs of each
     campaign by state."""
     summary = status_summary(session, stale_after=stale_after, window=window)
+    for worker in summary["workers"]:
+        worker["folded"] = (
+            worker["state"] in ("stopped", "lost") and worker["heartbeat_age"] > FOLD_STOPPED_AFTER
+        )
     per_campaign: dict[str, dict[str, int]] = {}
     for name, state, n in session.execute(
         select(Campaign.name, Job.status, func.count())
@@ -180,4 +210,139 @@ def factory_overview(
         "window_seconds": window,
         "queue_depth": queue_depth(redis_url),
         "campaigns": per_campaign,
+        "fold_after_seconds": FOLD_STOPPED_AFTER,
+    }
+
+
+def _bucket_of(moment: datetime, start: datetime, bucket: int) -> int:
+    return int((moment - start).total_seconds() // bucket)
+
+
+def night_history(
+    session: Session,
+    *,
+    stale_after: float,
+    hours: float = HISTORY_HOURS,
+    bucket: int = HISTORY_BUCKET,
+    now: datetime | None = None,
+) -> dict[str, Any]:
+    """What the factory did over the last ``hours``, in buckets of ``bucket`` seconds.
+
+    Buckets are aligned to multiples of ``bucket`` since the epoch (UTC, the database's
+    clock), the last one holding ``now``. Per bucket:
+
+    - ``throughput``: ``plans`` (samples stored by the jobs that finished in it), ``done`` and
+      ``failed`` (jobs finished in it);
+    - ``workers``: per state of :data:`HISTORY_STATES`, the mean number of workers in that state
+      over the bucket (time-weighted: a worker paused for 5 of 10 minutes counts 0.5). A worker
+      is in the state of its last change (:class:`mentalsim.storage.WorkerState`) until its
+      next; after its last heartbeat plus ``stale_after`` it counts as ``lost`` unless stopped.
+
+    Also ``changes``: the latest :data:`HISTORY_ROWS` state changes in the range, newest first;
+    ``failed``: the latest failed jobs (any time) with their reason, campaign and scene index
+    (the replay's ``campaign`` and ``scene_index``), and ``failed_total``. Times are ISO 8601 UTC.
+    """
+    now = now or database_now(session)
+    epoch = datetime(1970, 1, 1)
+    last = epoch + timedelta(seconds=(now - epoch).total_seconds() // bucket * bucket)
+    count = max(1, int(hours * 3600 // bucket))
+    start = last - timedelta(seconds=(count - 1) * bucket)
+    starts = [start + timedelta(seconds=i * bucket) for i in range(count)]
+    plans, done, failed = [0] * count, [0] * count, [0] * count
+    for status, finished, samples in session.execute(
+        select(Job.status, Job.finished_at, func.count(Sample.id))
+        .outerjoin(Sample, Sample.job_id == Job.id)
+        .where(Job.status.in_(("done", "failed")), Job.finished_at >= start)
+        .group_by(Job.id, Job.status, Job.finished_at)
+    ):
+        i = _bucket_of(finished, start, bucket)
+        if not 0 <= i < count:
+            continue
+        (done if status == "done" else failed)[i] += 1
+        plans[i] += samples if status == "done" else 0
+    workers = {state: [0.0] * count for state in HISTORY_STATES}
+    end = last + timedelta(seconds=bucket)
+
+    def spend(state: str, since: datetime, until: datetime) -> None:
+        if state not in workers:
+            return  # stopped: not drawn
+        since, until = max(since, start), min(until, now, end)
+        while since < until:
+            i = _bucket_of(since, start, bucket)
+            edge = min(until, starts[i] + timedelta(seconds=bucket))
+            workers[state][i] += (edge - since).total_seconds() / bucket
+            since = edge
+
+    heartbeats = dict(session.execute(select(Worker.name, Worker.heartbeat_at)).all())
+    for name in sorted(heartbeats):
+        before = session.scalar(  # the state it was in when the range began
+            select(WorkerState.state)
+            .where(WorkerState.worker == name, WorkerState.at < start)
+            .order_by(WorkerState.at.desc(), WorkerState.id.desc())
+            .limit(1)
+        )
+        marks = [(start, before)] if before is not None else []
+        marks += session.execute(
+            select(WorkerState.at, WorkerState.state)
+            .where(WorkerState.worker == name, WorkerState.at >= start)
+            .order_by(WorkerState.at, WorkerState.id)
+        ).all()
+        for (at, state), nxt in zip(marks, [*marks[1:], (None, None)], strict=True):
+            if nxt[0] is not None:
+                spend(state, at, nxt[0])
+                continue
+            silent = heartbeats[name] + timedelta(seconds=stale_after)
+            if state != "stopped" and silent < now:
+                spend(state, at, silent)
+                spend("lost", max(at, silent), now)
+            else:
+                spend(state, at, now)
+    changes = [
+        {"worker": w, "state": state, "at": at.isoformat() + "Z"}
+        for w, state, at in session.execute(
+            select(WorkerState.worker, WorkerState.state, WorkerState.at)
+            .where(WorkerState.at >= start)
+            .order_by(WorkerState.at.desc(), WorkerState.id.desc())
+            .limit(HISTORY_ROWS)
+        )
+    ]
+    failed_jobs = [
+        {
+            "job": job_id,
+            "campaign": campaign,
+            "scene": index,
+            "variant": variant,
+            "attempts": attempts,
+            "error": error,
+            "finished_at": None if finished is None else finished.isoformat() + "Z",
+        }
+        for job_id, campaign, index, variant, attempts, error, finished in session.execute(
+            select(
+                Job.id,
+                Campaign.name,
+                Scene.index,
+                Variant.variant,
+                Job.attempts,
+                Job.error,
+                Job.finished_at,
+            )  # fmt: skip
+            .join(Campaign, Campaign.id == Job.campaign_id)
+            .join(Variant, Variant.id == Job.variant_id)
+            .join(Scene, Scene.id == Variant.scene_id)
+            .where(Job.status == "failed")
+            .order_by(Job.finished_at.desc(), Job.id.desc())
+            .limit(HISTORY_ROWS)
+        )
+    ]
+    return {
+        "now": now.isoformat() + "Z",
+        "bucket_seconds": bucket,
+        "buckets": [s.isoformat() + "Z" for s in starts],
+        "throughput": {"plans": plans, "done": done, "failed": failed},
+        "workers": workers,
+        "changes": changes,
+        "failed": failed_jobs,
+        "failed_total": session.scalar(
+            select(func.count()).select_from(Job).where(Job.status == "failed")
+        ),
     }

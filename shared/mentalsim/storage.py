@@ -199,6 +199,19 @@ class Worker(Base):
     concurrency: Mapped[int] = mapped_column(Integer, default=1)
 
 
+class WorkerState(Base):
+    """One state change of a worker (the workers' history, issue 17): what it became and when,
+    by the database's clock. Written by the worker only when its state changes
+    (:func:`mentalsim.factory.record_worker`), never per heartbeat."""
+
+    __tablename__ = "worker_states"
+    __table_args__ = (Index("ix_worker_states_worker_at", "worker", "at"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    worker: Mapped[str] = mapped_column(String(200))
+    state: Mapped[str] = mapped_column(String(20))  # one of WORKER_STATES
+    at: Mapped[datetime] = mapped_column(DateTime, index=True)
+
+
 MODEL_STATES = ("champion", "rejected", "retired")
 
 

@@ -4,7 +4,8 @@ Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU and its own, takes
 other live workers of its host reported as theirs (:func:`mentalsim.factory.sibling_cpu`;
 issue 15), lets the :class:`LoadGate` decide whether the worker may take new work (cancelling
 or re-adding the queue consumer), stores the worker's state, host and own CPU with its
-heartbeat, and, holding a Redis lease so that one worker of the pool
+heartbeat (:func:`mentalsim.factory.record_worker`: a changed state also goes into the
+workers' history), and, holding a Redis lease so that one worker of the pool
 does it at a time (:func:`mentalsim.queue.lease`), requeues jobs whose heartbeat went stale and
 sends the queued jobs that have no message (enqueued while the broker was down, requeued, or
 lost in a broker restart).
@@ -23,10 +24,10 @@ from celery import bootsteps
 from celery.worker import state as worker_state
 from sqlalchemy import select
 
-from mentalsim.factory import dispatch, reap_stale_jobs, requeue, sibling_cpu
+from mentalsim.factory import dispatch, reap_stale_jobs, record_worker, requeue, sibling_cpu
 from mentalsim.load_gate import CpuMeter, LoadGate, host_id, other_work
 from mentalsim.queue import QUEUE, lease, send_jobs
-from mentalsim.storage import Job, Worker, database_now, make_engine, make_sessions
+from mentalsim.storage import Job, make_engine, make_sessions
 
 log = logging.getLogger("mentalsim.worker")
 _REAPER_LOCK = "mentalsim:reaper"
@@ -105,14 +106,11 @@ class FactoryStep(bootsteps.StartStopStep):
     def _record(
         self, state: str, host: float | None, other: float | None, own: float | None = None
     ) -> None:
-        with self.sessions.begin() as session:
-            worker = session.get(Worker, self.name)
-            if worker is None:
-                worker = Worker(name=self.name, concurrency=self.consumer.pool.num_processes)
-                session.add(worker)
-            worker.state, worker.heartbeat_at = state, database_now(session)
-            worker.host_cpu, worker.other_cpu, worker.own_cpu = host, other, own
-            worker.host_id = self.host
+        with self.sessions.begin() as session:  # a changed state goes into its history too
+            record_worker(
+                session, self.name, state, host_cpu=host, other_cpu=other, own_cpu=own,
+                host=self.host, concurrency=self.consumer.pool.num_processes,
+            )  # fmt: skip
 
     def _reap(self) -> None:
         """One worker at a time: requeue stale jobs, then send every job without a message."""

@@ -1,12 +1,13 @@
-"""The factory (jobs, throughput, queue depth, workers, host CPU) and the model registry."""
+"""The factory (jobs, throughput, queue depth, workers, host CPU), its history and the model
+registry."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 
-from mentalsim.overview import factory_overview, registry
+from mentalsim.overview import HISTORY_HOURS, factory_overview, night_history, registry
 from mentalsim_dashboard.deps import SessionDep, StateDep
 
 router = APIRouter(prefix="/api", tags=["factory"])
@@ -18,6 +19,17 @@ def get_factory(session: SessionDep, state: StateDep) -> dict[str, Any]:
     return factory_overview(
         session, state.settings.redis_url, stale_after=state.settings.stale_after
     )
+
+
+@router.get("/history")
+def get_history(
+    session: SessionDep,
+    state: StateDep,
+    hours: Annotated[float, Query(gt=0, le=24 * 7, description="how far back")] = HISTORY_HOURS,
+) -> dict[str, Any]:
+    """The night's history in 10-minute buckets: plans and jobs finished, workers per state,
+    the latest state changes and the failed jobs with their reasons and scenes."""
+    return night_history(session, stale_after=state.settings.stale_after, hours=hours)
 
 
 @router.get("/models")
