@@ -6,6 +6,11 @@ plans per variant, so the trainer evaluates two batches (two points of the learn
 The page is opened before any work starts, so the live test sees the curve grow from nothing.
 Set ``MENTALSIM_SCREENSHOTS=docs`` to write the README's screenshots to ``docs/``.
 
+The night's history (issue 17, item 3) needs no worker either: a campaign of 25 scenes whose
+jobs ran through :func:`mentalsim.factory.execute_job` (one fails on its unknown object type),
+and workers' state changes recorded by :func:`mentalsim.factory.record_worker`, the function
+the worker's heartbeat calls.
+
 The 3-D replay's tests need no campaign run: one stored scene (the stacked
 ``examples/logistics_scene.json``) in a database with the shipped champions.
 """
@@ -481,8 +486,9 @@ def test_the_charts_draw_the_campaign_data(finished, open_page):
         "#order-legend li", "items => items.map(i => i.textContent.split(' ')[0])"
     )
     assert " → ".join(legend) == first  # the numbers follow the most frequent sequence
-    # Table 2: a column per planned scene, the total and the paper's total
-    assert page.number("document.querySelectorAll('#table2-table th').length") == 1 + SCENES + 2
+    # Table 2: a row per planned scene (one page), the total and the paper's total below
+    assert page.number("document.querySelectorAll('#table2-table tbody tr.scene').length") == SCENES
+    assert page.number("document.querySelectorAll('#table2-table tfoot tr').length") == 2
     # factory and models: what the database holds
     done = finished.count(Job, Job.status == "done")
     assert page.page.inner_text("#jobs-done") == str(done) == str(SCENES * VARIANTS)
@@ -578,3 +584,268 @@ def _replay_screenshot(page: Page) -> None:
         folder = ROOT / target / "images"
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "replay.png").write_bytes(views)
+
+
+# ---- the night's history (issue 17, item 3) ----------------------------------------------
+
+NIGHT_SCENES = 25  # more than a page of Table 2 (20)
+PIANO = {"scenario": "logistics", "objects": [{"id": "x", "type": "piano", "position": [3, 0, 1]}]}
+
+
+def _synthetic_plans(scene_json: dict, params: dict, entropy: tuple[int, ...]):
+    """A job's work without physics: two repetitions whose Table 2 figures depend on the scene
+    index (first-ranked cost per node 1 + (7 i mod 25) / 10), so that sorting reorders them."""
+    index = entropy[1]
+    first = 1.0 + (7 * index % NIGHT_SCENES) / 10
+    rows = []
+    for repetition in range(2):
+        rows.append({
+            "repetition": repetition, "sequence": ["box_bottom"], "cost": first,
+            "node_costs": [first, first], "second_cost": None,
+            "second_node_costs": [first + 1.0 + index / 100],
+            "pruned": {"known_subtree": index % 3, "cost_exceeded": 1}, "total_nodes": 10,
+            "simulated_nodes": 8, "significant_nodes": index % 5, "relaxed": False,
+            "lost": None, "seconds": 0.01,
+        })  # fmt: skip
+    return rows, None
+
+
+@pytest.fixture(scope="module")
+def night(tmp_path_factory):
+    """A dashboard on the night of campaign 'night': 25 scenes planned over the last 8 h (their
+    jobs' finishing times spread out afterwards), scene 25 failed, and two workers' histories."""
+    from datetime import timedelta
+
+    from sqlalchemy import update
+
+    from mentalsim.factory import (
+        CampaignSpec,
+        enqueue_scenes,
+        execute_job,
+        get_or_create_campaign,
+        record_worker,
+    )
+    from mentalsim.scene import load_scene
+    from mentalsim.storage import WorkerState, database_now, migrate
+
+    tmp = tmp_path_factory.mktemp("night")
+    url = f"sqlite:///{tmp / 'night.db'}"
+    migrate(url, shipped_champions=False)
+    scene = load_scene(STACKED)
+    types = [o.type.name for o in scene.objects]
+    spec = CampaignSpec("night", "logistics", types, variants=1, repetitions=2)
+    engine = make_engine(url)
+    sessions = make_sessions(engine)
+    with sessions.begin() as session:
+        campaign = get_or_create_campaign(session, spec)
+        ids = enqueue_scenes(session, campaign, [[scene]] * NIGHT_SCENES)
+        bad = Scene(campaign_id=campaign.id, index=NIGHT_SCENES)  # fails validation
+        session.add(bad)
+        session.flush()
+        variant = Variant(scene_id=bad.id, variant=0, scene_json=PIANO)
+        session.add(variant)
+        session.flush()
+        job = Job(variant_id=variant.id, campaign_id=campaign.id)
+        session.add(job)
+        session.flush()
+        failing = job.id
+    run = dict(worker="celery@night:1", max_attempts=3, heartbeat=60.0, stale_after=600.0)
+    for job_id in ids:
+        assert execute_job(sessions, job_id, work=_synthetic_plans, **run) == "done"
+    assert execute_job(sessions, failing, **run) == "failed"  # the real planning: a bad scene
+    night_states = ["starting", "working", "paused_load", "working", "outside_window",
+                    "working", "stopped"]  # fmt: skip
+    for state in night_states:
+        with sessions.begin() as session:
+            record_worker(session, "celery@night", state, host_cpu=40.0, other_cpu=20.0)
+            record_worker(session, "celery@night", state)  # a heartbeat: no change
+    with sessions.begin() as session:
+        record_worker(session, "celery@evening", "working")
+        record_worker(session, "celery@evening", "stopped")
+        now = database_now(session)
+        # the night went by: spread the finishing times and the state changes over 8 hours
+        for offset, job_id in enumerate([*ids, failing]):
+            at = now - timedelta(minutes=8 * 60 - 18 * offset)
+            session.execute(update(Job).where(Job.id == job_id).values(finished_at=at))
+        hours = {"celery@night": [8.0, 7.9, 5.5, 4.9, 2.0, 1.0, 0.5], "celery@evening": [9, 3]}
+        for name, ago in hours.items():
+            rows = session.scalars(
+                select(WorkerState).where(WorkerState.worker == name).order_by(WorkerState.id)
+            ).all()
+            assert [r.state for r in rows][-1] == "stopped" and len(rows) == len(ago)
+            for row, h in zip(rows, ago, strict=True):
+                row.at = now - timedelta(hours=h)
+        session.execute(
+            update(Worker)
+            .where(Worker.name == "celery@evening")
+            .values(heartbeat_at=now - timedelta(hours=3))  # stopped long ago: folded
+        )
+    env = factory_env(url, f"redis://127.0.0.1:{free_port()}/0", tmp / "var")
+    dashboard = Dashboard(env, tmp / "dashboard.log")
+    dashboard.sessions = sessions
+    dashboard.failing = failing
+    yield dashboard
+    dashboard.stop()
+    engine.dispose()
+
+
+def test_the_worker_state_history_gets_a_row_only_on_a_change(tmp_path):
+    from mentalsim.factory import record_worker
+    from mentalsim.storage import WorkerState
+
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        beats = ["working", "working", "working", "paused_load", "paused_load", "working",
+                 "stopped", "stopped", "working"]  # fmt: skip
+        changed, heartbeats = [], []
+        for state in beats:
+            with sessions.begin() as session:
+                changed.append(record_worker(session, "celery@a", state, other_cpu=50.0))
+                heartbeats.append(session.get(Worker, "celery@a").heartbeat_at)
+        with sessions.begin() as session:  # another worker has its own history
+            assert record_worker(session, "celery@b", "working")
+        with sessions() as session:
+            rows = session.execute(
+                select(WorkerState.worker, WorkerState.state, WorkerState.at).order_by(
+                    WorkerState.id
+                )
+            ).all()
+            worker = session.get(Worker, "celery@a")
+        engine.dispose()
+    assert changed == [True, False, False, True, False, True, True, False, True]
+    mine = [(state, at) for name, state, at in rows if name == "celery@a"]
+    assert [s for s, _ in mine] == ["working", "paused_load", "working", "stopped", "working"]
+    firsts = [heartbeats[i] for i, c in enumerate(changed) if c]
+    assert [at for _, at in mine] == firsts  # each change at the beat that made it
+    assert heartbeats == sorted(heartbeats) and worker.heartbeat_at == heartbeats[-1]
+    assert (worker.state, worker.other_cpu) == ("working", 50.0)  # every beat updates the row
+    assert [name for name, _, _ in rows].count("celery@b") == 1
+
+
+def _history(page: Page) -> dict:
+    page.page.wait_for_selector("#failed-table")
+    return page.page.evaluate("window.mentalsimDashboard.history")
+
+
+def test_the_history_panel_shows_a_failed_jobs_reason_and_its_link_opens_the_scene(
+    night, open_page
+):
+    page = open_page(night.url)
+    history = _history(page)
+    row = page.page.locator(f"#failed-table tr[data-job='{night.failing}']")
+    assert "SceneError" in row.inner_text() and "unknown object type 'piano'" in row.inner_text()
+    # the throughput chart: every job and plan of the night, in its 10-minute bucket
+    throughput = "window.mentalsimDashboard.charts.throughput.data.datasets"
+    drawn = page.page.evaluate(f"{throughput}.map(d => d.data.reduce((a, b) => a + b, 0))")
+    assert drawn == [2 * NIGHT_SCENES, NIGHT_SCENES, 1]  # plans, done, failed
+    assert sum(1 for n in history["throughput"]["done"] if n) == NIGHT_SCENES  # 18 min apart
+    assert len(history["buckets"]) == 24 * 6
+    # the workers' chart: celery@night paused for load from 5.5 h to 4.9 h ago (0.6 h; a
+    # worker of another test paused now adds seconds at most: lost 4 s after its heartbeat)
+    paused = sum(history["workers"]["paused_load"]) * 600 / 3600
+    assert paused == pytest.approx(0.6, abs=0.01)
+    _history_screenshot(page)
+    with page.page.expect_navigation():
+        row.locator("a.scene-link").click()
+    assert f"scene={NIGHT_SCENES}" in page.page.url and "campaign=night" in page.page.url
+    page.page.wait_for_function(
+        f"document.getElementById('replay-scene').value === '{NIGHT_SCENES}'", timeout=20_000
+    )
+    assert page.page.input_value("#campaign") == "night"
+    page.page.wait_for_selector("#preferences-empty.error")  # it cannot be drawn, and why
+    assert "unknown object type 'piano'" in page.page.inner_text("#preferences-empty")
+    assert page.errors and all("422" in e for e in page.errors)  # that scene's pattern
+    page.errors.clear()
+    page.assert_clean()
+
+
+def test_a_pause_for_load_shows_in_the_worker_state_history(night, open_page):
+    from mentalsim.factory import record_worker
+
+    with night.sessions.begin() as session:  # what the worker's heartbeat does
+        assert record_worker(session, "celery@busy", "working", host_cpu=20.0, other_cpu=5.0)
+    with night.sessions.begin() as session:  # the host got busy with other work
+        assert record_worker(session, "celery@busy", "paused_load", host_cpu=95.0, other_cpu=90.0)
+    page = open_page(night.url)
+    _history(page)
+    change = page.page.locator("#changes-table tr", has_text="celery@busy").first
+    assert "paused for load" in change.inner_text()
+    assert change.locator("td.state-paused_load").count() == 1
+    last = page.number(
+        "window.mentalsimDashboard.charts.workerStates.data.datasets"
+        ".find(d => d.key === 'paused_load').data.length - 1"
+    )
+    value = page.page.evaluate(
+        "window.mentalsimDashboard.charts.workerStates.data.datasets"
+        f".find(d => d.key === 'paused_load').data[{last}]"
+    )
+    assert value > 0  # the bucket of now has a worker paused for load
+    page.assert_clean()
+
+
+def test_table2_rows_are_paged_and_sorted_by_a_clicked_column(night, open_page):
+    table = httpx.get(f"{night.url}/api/campaigns/night/table2", timeout=10).json()
+    assert len(table["scenes"]) == NIGHT_SCENES  # the failed scene has no plan
+    page = open_page(f"{night.url}/?campaign=night")
+    page.page.wait_for_selector("#table2-table")
+    rows = "#table2-table tbody tr.scene"
+
+    def scenes() -> list[int]:
+        return [int(s) for s in page.page.eval_on_selector_all(
+            rows, "rows => rows.map(r => r.dataset.scene)")]  # fmt: skip
+
+    assert scenes() == list(range(20))
+    assert page.number("document.querySelectorAll('#table2-table thead th').length") == 11
+    footer = page.page.eval_on_selector_all(
+        "#table2-table tfoot tr td:first-child", "cells => cells.map(c => c.textContent)"
+    )
+    assert footer == [f"total ({NIGHT_SCENES} scenes)", "paper total"]
+    page.page.click("#table2-next")
+    assert scenes() == list(range(20, NIGHT_SCENES))
+    assert "page 2 of 2" in page.page.inner_text("#table2-page")
+    assert page.page.is_disabled("#table2-next")
+    first = sorted(table["scenes"], key=lambda s: (s["first_cost_per_node"]["mean"], s["scene"]))
+    header = "#table2-table th[data-sort='first']"
+    page.page.click(header)  # ascending, back to page 1
+    assert scenes() == [s["scene"] for s in first[:20]] and scenes()[0] == 0
+    page.page.click(header)  # descending
+    assert scenes()[0] == first[-1]["scene"] == 7  # 7 * 7 mod 25 = 24, the largest
+    page.page.click("#table2-table th[data-sort='significant']")
+    significant = page.page.eval_on_selector_all(
+        f"{rows} td:last-child", "cells => cells.map(c => parseFloat(c.textContent))"
+    )
+    assert significant == sorted(significant) and significant[0] == 0.0
+    page.assert_clean()
+
+
+def test_workers_stopped_long_ago_are_folded_behind_a_toggle(night, open_page):
+    page = open_page(night.url)
+    page.polled()
+    listed = "Array.from(document.querySelectorAll('#workers-table tr td:first-child'))" \
+        ".map(c => c.textContent)"  # fmt: skip
+    names = page.page.evaluate(listed)
+    assert "celery@night" in names and "celery@evening" not in names  # stopped 3 h ago
+    toggle = page.page.locator("#workers-fold")
+    assert toggle.inner_text() == "show 1 stopped worker"
+    toggle.click()
+    assert "celery@evening" in page.page.evaluate(listed)
+    assert page.page.locator("#workers-table tr.folded").count() == 1
+    page.polled(page.number("window.mentalsimDashboard.polls") + 1)  # stays open when polled
+    assert "celery@evening" in page.page.evaluate(listed)
+    page.page.click("#workers-fold")
+    assert "celery@evening" not in page.page.evaluate(listed)
+    assert page.page.inner_text("#workers-fold") == "show 1 stopped worker"
+    page.assert_clean()
+
+
+def _history_screenshot(page: Page) -> None:
+    """The history panel of the night; into ``docs/images/history.png`` with
+    MENTALSIM_SCREENSHOTS."""
+    panel = page.page.locator("#history-panel").screenshot()
+    assert panel[:8] == b"\x89PNG\r\n\x1a\n"
+    target = os.environ.get("MENTALSIM_SCREENSHOTS")
+    if target:
+        folder = ROOT / target / "images"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "history.png").write_bytes(panel)

@@ -1,4 +1,4 @@
-// The mentalsim dashboard: polls the JSON under /api and draws five panels. Plain JS, no build
+// The mentalsim dashboard: polls the JSON under /api and draws six panels. Plain JS, no build
 // step; Chart.js (static/vendor) draws the learning curve and the histogram, our own SVG the
 // heat map and the scene. window.mentalsimDashboard exposes the state for the browser tests.
 "use strict";
@@ -25,10 +25,24 @@
     lost: "lost (no heartbeat)",
   };
   const HISTOGRAM_ROWS = 10;
+  const TABLE2_PAGE = 20; // scenes per page of Table 2
+  const STATE_COLOURS = {
+    working: GOOD,
+    paused_load: "#ef6c00",
+    outside_window: "#7e57c2",
+    starting: "#9aa7b3",
+    lost: BAD,
+  };
 
+  const query = new URLSearchParams(location.search);
   const state = {
-    campaign: new URLSearchParams(location.search).get("campaign"),
-    scene: null,
+    campaign: query.get("campaign"),
+    // a scene given in the address (a failed job's link): the preference and replay panels'
+    scene: query.get("scene") == null || query.get("scene") === "" ? null : Number(query.get("scene")),
+    table2: { data: null, sort: "scene", desc: false, page: 0 },
+    showStopped: false,
+    history: null,
+    historyAt: 0,
     refresh: 3,
     charts: {},
     slowKey: null,
@@ -103,6 +117,7 @@
   $("campaign").addEventListener("change", (event) => {
     state.campaign = event.target.value;
     state.scene = null;
+    state.table2 = { data: null, sort: state.table2.sort, desc: state.table2.desc, page: 0 };
     state.dirty = true;
     history.replaceState(null, "", "?campaign=" + encodeURIComponent(state.campaign));
     refreshCampaign().catch(reportError);
@@ -452,7 +467,16 @@
       showEmpty("preferences-empty", "No scene yet.");
       return;
     }
-    const pattern = await getJSON(api(`/scenes/${state.scene}/patterns`));
+    let pattern;
+    try {
+      pattern = await getJSON(api(`/scenes/${state.scene}/patterns`));
+    } catch (error) {
+      if (error.status !== 422) throw error;
+      // a stored scene that is not valid (a failed job's: an unknown object type) says why
+      $("preferences").hidden = true;
+      showEmpty("preferences-empty", `Scene ${state.scene} cannot be drawn: ${error.message}`, true);
+      return;
+    }
     if (!pattern.weights) {
       $("preferences").hidden = true;
       showEmpty(
@@ -470,31 +494,81 @@
 
   // ---- Table 2 ---------------------------------------------------------------------------
 
+  // Scenes as rows, TABLE2_PAGE per page, sorted by the clicked column; the campaign's total
+  // and the paper's total below every page.
+  const cost = (c) => (c.mean == null ? "–" : `${fixed(c.mean)} ± ${fixed(c.std)}`);
+  const TABLE2_COLUMNS = [
+    ["scene", "scene", (c) => c.scene, (c) => (c.scene == null ? "" : c.scene)],
+    ["repetitions", "repetitions", (c) => c.repetitions, (c) => (c.repetitions == null ? "" : c.repetitions)],
+    ["first", "cost per node, first-ranked", (c) => c.first_cost_per_node.mean, (c) => cost(c.first_cost_per_node)],
+    ["second", "cost per node, second-ranked", (c) => c.second_cost_per_node.mean, (c) => cost(c.second_cost_per_node)],
+    ["pruned", "pruned, total", (c) => c.pruned.total, (c) => percent(c.pruned.total)],
+    ...PRUNE.map(([key, text]) => [key, text, (c) => c.pruned[key], (c) => percent(c.pruned[key])]),
+    ["significant", "significant movement", (c) => c.significant, (c) => percent(c.significant)],
+  ];
+
+  function sortedScenes(t) {
+    const column = TABLE2_COLUMNS.find(([key]) => key === t.sort) || TABLE2_COLUMNS[0];
+    const value = column[2];
+    const sign = t.desc ? -1 : 1;
+    return [...t.data.scenes].sort((a, b) => {
+      const [x, y] = [value(a), value(b)];
+      if (x == null || y == null) return x == null ? (y == null ? a.scene - b.scene : 1) : -1;
+      return sign * (x - y) || a.scene - b.scene; // missing values last, ties by scene
+    });
+  }
+
   function drawTable2(table) {
+    const t = state.table2;
+    if (table) t.data = table;
+    table = t.data;
     if (!table.scenes.length) {
       $("table2").innerHTML = '<p class="empty">No plan stored yet for this campaign.</p>';
       return;
     }
-    const columns = [
-      ...table.scenes.map((s) => [`scene ${s.scene}`, s]),
-      ["total", table.total],
-      ["paper total", table.paper_total],
-    ];
-    const cost = (c) => (c.mean == null ? "–" : `${fixed(c.mean)} ± ${fixed(c.std)}`);
-    const rows = [
-      ["repetitions", (c) => (c.repetitions == null ? "" : c.repetitions)],
-      ["cost per node, first-ranked sequence", (c) => cost(c.first_cost_per_node)],
-      ["cost per node, second-ranked sequence", (c) => cost(c.second_cost_per_node)],
-      ["pruned nodes, total", (c) => percent(c.pruned.total)],
-      ...PRUNE.map(([key, text]) => [`&nbsp;&nbsp;${text}`, (c) => percent(c.pruned[key])]),
-      ["nodes with significant movement", (c) => percent(c.significant)],
-    ];
-    const head = "<tr><th></th>" + columns.map(([name]) => `<th>${esc(name)}</th>`).join("") + "</tr>";
-    const body = rows
-      .map(([name, cell]) => `<tr><td>${name}</td>` + columns.map(([, c]) => `<td>${esc(cell(c))}</td>`).join("") + "</tr>")
-      .join("");
-    $("table2").innerHTML = `<div style="overflow-x:auto"><table id="table2-table">${head}${body}</table></div>`;
+    const pages = Math.ceil(table.scenes.length / TABLE2_PAGE);
+    t.page = Math.max(0, Math.min(t.page, pages - 1));
+    const rows = sortedScenes(t).slice(t.page * TABLE2_PAGE, (t.page + 1) * TABLE2_PAGE);
+    const head =
+      "<thead><tr>" +
+      TABLE2_COLUMNS.map(([key, name]) => {
+        const sorted = key === t.sort ? (t.desc ? " sorted-desc" : " sorted-asc") : "";
+        return `<th class="sortable${sorted}" data-sort="${key}" title="sort by ${esc(name)}">${esc(name)}</th>`;
+      }).join("") +
+      "</tr></thead>";
+    const line = (c, cls, first) =>
+      `<tr class="${cls}"${cls === "scene" ? ` data-scene="${c.scene}"` : ""}>` +
+      TABLE2_COLUMNS.map(([, , , text], i) => `<td>${esc(i === 0 ? first(c) : text(c))}</td>`).join("") +
+      "</tr>";
+    const body = "<tbody>" + rows.map((c) => line(c, "scene", (r) => r.scene)).join("") + "</tbody>";
+    const foot =
+      "<tfoot>" +
+      line(table.total, "total", () => `total (${table.scenes.length} scenes)`) +
+      line(table.paper_total, "paper-total", () => "paper total") +
+      "</tfoot>";
+    const pager =
+      `<div class="pager"><button type="button" id="table2-prev"${t.page ? "" : " disabled"}>◀ previous</button>` +
+      `<span id="table2-page">page ${t.page + 1} of ${pages}, scenes ` +
+      `${t.page * TABLE2_PAGE + 1}–${t.page * TABLE2_PAGE + rows.length} of ${table.scenes.length}</span>` +
+      `<button type="button" id="table2-next"${t.page + 1 < pages ? "" : " disabled"}>next ▶</button>` +
+      '<span class="muted">click a column to sort</span></div>';
+    $("table2").innerHTML =
+      pager + `<div class="scroll"><table id="table2-table">${head}${body}${foot}</table></div>`;
   }
+
+  $("table2").addEventListener("click", (event) => {
+    const t = state.table2;
+    if (!t.data) return;
+    const th = event.target.closest("th[data-sort]");
+    if (th) {
+      t.desc = t.sort === th.dataset.sort ? !t.desc : false;
+      t.sort = th.dataset.sort;
+      t.page = 0;
+    } else if (event.target.id === "table2-prev") t.page -= 1;
+    else if (event.target.id === "table2-next") t.page += 1;
+    else return;
+    drawTable2();
+  });
 
   // ---- factory ---------------------------------------------------------------------------
 
@@ -512,15 +586,24 @@
     const number = (label, value, id) =>
       `<div class="number"><b id="${id}">${esc(value)}</b>${esc(label)}</div>`;
     const depth = f.queue_depth == null ? "broker down" : f.queue_depth;
+    // workers stopped or lost for longer than fold_after_seconds: behind a toggle
+    const folded = f.workers.filter((w) => w.folded).length;
+    const listed = f.workers.filter((w) => state.showStopped || !w.folded);
+    const hours = (f.fold_after_seconds || 3600) / 3600;
+    const toggle = folded
+      ? `<p><button type="button" class="link" id="workers-fold">${state.showStopped ? "hide" : "show"} ` +
+        `${folded} stopped worker${folded === 1 ? "" : "s"}</button> ` +
+        `<span class="muted">(stopped or lost more than ${hours} h ago)</span></p>`
+      : "";
     const workers = f.workers.length
       ? "<div class=\"scroll\"><table id=\"workers-table\"><tr><th>worker</th><th>state</th><th>heartbeat</th>" +
         "<th>host CPU</th><th>others</th></tr>" +
-        f.workers
+        listed
           .map((w) => {
             const cpu = w.host_cpu == null ? 0 : Math.min(100, w.host_cpu);
             const silent = w.state !== "stopped" && w.heartbeat_age > 60 ? " (silent)" : "";
             return (
-              `<tr><td class="text">${esc(w.name)}</td>` +
+              `<tr${w.folded ? ' class="folded"' : ""}><td class="text">${esc(w.name)}</td>` +
               `<td class="text state-${esc(w.state)}">${esc(WORKER_STATES[w.state] || w.state)}${silent}</td>` +
               `<td>${w.heartbeat_age.toFixed(0)} s ago</td>` +
               `<td><span class="cpu"><span style="width:${cpu}%"></span></span> ${fixed(w.host_cpu, 0)} %</td>` +
@@ -528,7 +611,8 @@
             );
           })
           .join("") +
-        "</table></div>"
+        "</table></div>" +
+        toggle
       : '<p class="empty">No worker has reported yet: start one with <code>mentalsim worker</code>.</p>';
     $("factory").innerHTML =
       '<div class="numbers">' +
@@ -542,6 +626,112 @@
       `<div class="jobs-bar" title="jobs by state">${bar}</div>` +
       `<p class="muted">${f.samples} plans stored</p>` +
       workers;
+  }
+
+  $("factory").addEventListener("click", (event) => {
+    if (event.target.id !== "workers-fold") return;
+    state.showStopped = !state.showStopped;
+    if (state.factory) drawFactory(state.factory);
+  });
+
+  // ---- the night's history ---------------------------------------------------------------
+
+  function clock(iso) {
+    return new Date(iso).toLocaleTimeString([], { hour: "2-digit", minute: "2-digit" });
+  }
+
+  function historyChart(id, key, datasets, stacked, yTitle) {
+    if (state.charts[key]) return state.charts[key];
+    state.charts[key] = new Chart($(id), {
+      type: "bar",
+      data: { labels: [], datasets },
+      options: {
+        animation: false,
+        maintainAspectRatio: false,
+        interaction: { mode: "index", intersect: false },
+        scales: {
+          x: { stacked, ticks: { maxTicksLimit: 12, autoSkip: true } },
+          y: { stacked, beginAtZero: true, title: { display: true, text: yTitle } },
+          ...(stacked ? {} : { jobs: { position: "right", beginAtZero: true, grid: { drawOnChartArea: false },
+                                       title: { display: true, text: "jobs" }, ticks: { precision: 0 } } }),
+        },
+        plugins: {
+          legend: { labels: { boxWidth: 12 } },
+          tooltip: {
+            callbacks: {
+              label: (ctx) => `${ctx.dataset.label}: ${stacked ? fixed(ctx.parsed.y, 2) : ctx.parsed.y}`,
+            },
+          },
+        },
+      },
+    });
+    return state.charts[key];
+  }
+
+  function drawHistory(h) {
+    state.history = h;
+    const labels = h.buckets.map(clock);
+    const through = historyChart("throughput-chart", "throughput", [
+      { key: "plans", label: "plans stored", data: [], backgroundColor: ACCENT },
+      { key: "done", label: "jobs done", type: "line", yAxisID: "jobs", data: [], borderColor: GOOD,
+        backgroundColor: GOOD, pointRadius: 0, borderWidth: 1.5 },
+      { key: "failed", label: "jobs failed", type: "line", yAxisID: "jobs", data: [], borderColor: BAD,
+        backgroundColor: BAD, pointRadius: 0, borderWidth: 1.5 },
+    ], false, "plans");
+    through.data.labels = labels;
+    for (const d of through.data.datasets) d.data = h.throughput[d.key];
+    through.update("none");
+    const states = historyChart(
+      "worker-states-chart", "workerStates",
+      Object.keys(h.workers).map((key) => ({
+        key, label: WORKER_STATES[key] || key, data: [], backgroundColor: STATE_COLOURS[key] || "#999",
+        barPercentage: 1, categoryPercentage: 1,
+      })),
+      true, "workers"
+    );
+    states.data.labels = labels;
+    for (const d of states.data.datasets) d.data = h.workers[d.key];
+    states.update("none");
+    const plans = h.throughput.plans.reduce((a, b) => a + b, 0);
+    const hours = Math.round((h.buckets.length * h.bucket_seconds) / 360) / 10;
+    $("history-caption").textContent =
+      `last ${hours} h: ${plans} plans stored, ${h.throughput.done.reduce((a, b) => a + b, 0)} jobs done, ` +
+      `${h.throughput.failed.reduce((a, b) => a + b, 0)} failed; ${h.failed_total} failed jobs in all`;
+    $("failed-jobs").innerHTML = h.failed.length
+      ? '<table id="failed-table"><tr><th>job</th><th class="text">finished</th><th class="text">scene</th>' +
+        '<th>attempts</th><th class="text">reason</th></tr>' +
+        h.failed
+          .map((j) => {
+            const href = `?campaign=${encodeURIComponent(j.campaign)}&scene=${j.scene}#replay-panel`;
+            return (
+              `<tr data-job="${j.job}"><td>${j.job}</td><td class="text">${j.finished_at ? esc(new Date(j.finished_at).toLocaleString()) : "–"}</td>` +
+              `<td class="text"><a class="scene-link" href="${esc(href)}">${esc(j.campaign)}, scene ${j.scene}` +
+              `${j.variant ? ` (variant ${j.variant})` : ""}</a></td><td>${j.attempts}</td>` +
+              `<td class="reason">${esc(j.error || "no reason stored")}</td></tr>`
+            );
+          })
+          .join("") +
+        "</table>"
+      : '<p class="empty">No failed job.</p>';
+    $("state-changes").innerHTML = h.changes.length
+      ? '<table id="changes-table"><tr><th class="text">at</th><th class="text">worker</th><th class="text">became</th></tr>' +
+        h.changes
+          .map(
+            (c) =>
+              `<tr><td class="text">${esc(new Date(c.at).toLocaleString())}</td><td class="text">${esc(c.worker)}</td>` +
+              `<td class="text state-${esc(c.state)}">${esc(WORKER_STATES[c.state] || c.state)}</td></tr>`
+          )
+          .join("") +
+        "</table>"
+      : '<p class="empty">No worker state change in this time.</p>';
+  }
+
+  async function refreshHistory() {
+    // a day of jobs and state changes: at most every 10 s
+    const every = Math.max(10000, 2000 * state.refresh);
+    if (state.history && Date.now() - state.historyAt < every) return;
+    state.historyAt = Date.now();
+    drawHistory(await getJSON("/api/history"));
   }
 
   // ---- models ----------------------------------------------------------------------------
@@ -626,7 +816,9 @@
         getJSON("/api/models"),
       ]);
       fillCampaigns(campaigns);
+      state.factory = factory;
       drawFactory(factory);
+      await refreshHistory();
       drawModels(models);
       if (state.campaign == null) showNoCampaign();
       else await refreshCampaign().catch(reportError);

@@ -497,6 +497,7 @@ async function load(event) {
 }
 
 let scenesOf = null;
+let addressUsed = false; // the address's ?scene= picked the first stored scene
 
 async function fillScenes() {
   const campaign = window.mentalsimDashboard && window.mentalsimDashboard.campaign;
@@ -507,6 +508,12 @@ async function fillScenes() {
   $("replay-scene").innerHTML = scenes
     .map((s) => `<option value="${s.scene}">${s.scene} (${esc(s.split)})</option>`)
     .join("");
+  // a scene named in the address (a failed job's link in the history panel), on first fill
+  const wanted = new URLSearchParams(location.search).get("scene");
+  if (!addressUsed && wanted !== null && scenes.some((s) => String(s.scene) === wanted)) {
+    $("replay-scene").value = wanted;
+  }
+  addressUsed = true;
 }
 
 function sourceChanged() {
