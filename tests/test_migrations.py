@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 from alembic import command
 from alembic.config import Config
+from sqlalchemy import inspect as sa_inspect
 from sqlalchemy import select, text
 
 from factory_support import fresh_database
@@ -32,8 +33,8 @@ def test_a_registry_with_models_and_evaluations_upgrades_to_pins_and_history(kin
     with fresh_database(kind, tmp_path) as fresh:  # an empty database of its own
         engine = make_engine(fresh)
         with engine.begin() as connection:  # back to the schema of the day before
-            names = ["model_events", "scene_posts", "evaluations", "trainings", "models",
-                     "samples", "features", "jobs", "workers", "variants", "scenes",
+            names = ["worker_states", "model_events", "scene_posts", "evaluations", "trainings",
+                     "models", "samples", "features", "jobs", "workers", "variants", "scenes",
                      "campaigns", "alembic_version"]  # fmt: skip
             cascade = " CASCADE" if kind == "postgresql" else ""
             for name in names:
@@ -90,4 +91,39 @@ def test_workers_upgrade_to_a_host_and_own_cpu_and_back(kind, tmp_path):
         command.downgrade(config, "0006")
         with engine.connect() as connection:
             assert connection.execute(text("SELECT name FROM workers")).scalar() == "celery@old"
+        engine.dispose()
+
+
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_workers_upgrade_to_a_state_history_and_back(kind, tmp_path):
+    """0008 adds ``worker_states`` (issue 17): a worker of the day before keeps its row and
+    starts its history at its next change; the downgrade drops the history, not the worker."""
+    from mentalsim.factory import record_worker
+    from mentalsim.storage import WorkerState
+
+    with fresh_database(kind, tmp_path) as url:
+        config = _config(url)
+        command.downgrade(config, "0007")
+        engine = make_engine(url)
+        with engine.begin() as connection:
+            tables = set(sa_inspect(connection).get_table_names())
+            assert "worker_states" not in tables and "workers" in tables
+            connection.execute(text(
+                "INSERT INTO workers (name, state, heartbeat_at, started_at, concurrency) "
+                "VALUES ('celery@old', 'working', CURRENT_TIMESTAMP, CURRENT_TIMESTAMP, 1)"
+            ))  # fmt: skip
+        command.upgrade(config, "head")
+        sessions = make_sessions(engine)
+        with sessions.begin() as session:
+            assert not record_worker(session, "celery@old", "working")  # no change: no row
+        with sessions.begin() as session:
+            assert record_worker(session, "celery@old", "paused_load")
+        with sessions() as session:
+            rows = session.execute(select(WorkerState.worker, WorkerState.state)).all()
+        assert [tuple(r) for r in rows] == [("celery@old", "paused_load")]
+        command.downgrade(config, "0007")
+        with engine.connect() as connection:
+            assert "worker_states" not in sa_inspect(connection).get_table_names()
+            row = connection.execute(text("SELECT name, state FROM workers")).one()
+        assert tuple(row) == ("celery@old", "paused_load")
         engine.dispose()

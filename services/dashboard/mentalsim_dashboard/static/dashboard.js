@@ -673,10 +673,8 @@
     const labels = h.buckets.map(clock);
     const through = historyChart("throughput-chart", "throughput", [
       { key: "plans", label: "plans stored", data: [], backgroundColor: ACCENT },
-      { key: "done", label: "jobs done", type: "line", yAxisID: "jobs", data: [], borderColor: GOOD,
-        backgroundColor: GOOD, pointRadius: 0, borderWidth: 1.5 },
-      { key: "failed", label: "jobs failed", type: "line", yAxisID: "jobs", data: [], borderColor: BAD,
-        backgroundColor: BAD, pointRadius: 0, borderWidth: 1.5 },
+      { key: "done", label: "jobs done", yAxisID: "jobs", data: [], backgroundColor: GOOD },
+      { key: "failed", label: "jobs failed", yAxisID: "jobs", data: [], backgroundColor: BAD },
     ], false, "plans");
     through.data.labels = labels;
     for (const d of through.data.datasets) d.data = h.throughput[d.key];
@@ -696,7 +694,8 @@
     const hours = Math.round((h.buckets.length * h.bucket_seconds) / 360) / 10;
     $("history-caption").textContent =
       `last ${hours} h: ${plans} plans stored, ${h.throughput.done.reduce((a, b) => a + b, 0)} jobs done, ` +
-      `${h.throughput.failed.reduce((a, b) => a + b, 0)} failed; ${h.failed_total} failed jobs in all`;
+      `${h.throughput.failed.reduce((a, b) => a + b, 0)} failed; ${h.failed_total} failed ` +
+      `job${h.failed_total === 1 ? "" : "s"} in all`;
     $("failed-jobs").innerHTML = h.failed.length
       ? '<table id="failed-table"><tr><th>job</th><th class="text">finished</th><th class="text">scene</th>' +
         '<th>attempts</th><th class="text">reason</th></tr>' +
