@@ -222,7 +222,19 @@ def test_a_worker_pauses_while_the_host_is_busy_with_other_work_and_resumes_afte
             for b in burners:
                 b.kill()
             worker.stop()
-            engine.dispose()
+        # its history (issue 17): a row per change of state, none per heartbeat
+        from mentalsim.storage import Worker, WorkerState
+
+        with sessions() as session:
+            history = session.scalars(select(WorkerState).order_by(WorkerState.id)).all()
+            stopped = session.scalars(select(Worker)).one()
+        engine.dispose()
+        states = [h.state for h in history]
+        assert states[0] == "working" and states[-1] == "stopped" == stopped.state
+        assert all(a != b for a, b in zip(states, states[1:], strict=False))  # changes only
+        assert "working,paused_load,working" in ",".join(states)
+        assert [h.at for h in history] == sorted(h.at for h in history)
+        assert history[-1].at == stopped.heartbeat_at  # the stop is the last beat
 
 
 def test_load_gate_pauses_and_resumes_with_hysteresis():

@@ -141,7 +141,7 @@ class Job(Base):
     queued_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     sent_at: Mapped[datetime | None] = mapped_column(DateTime)  # message handed to the broker
     started_at: Mapped[datetime | None] = mapped_column(DateTime)
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime, index=True)  # the history
     seconds: Mapped[float | None] = mapped_column(Float)  # planning time of the last attempt
     error: Mapped[str | None] = mapped_column(Text)
 

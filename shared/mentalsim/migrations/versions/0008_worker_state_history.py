@@ -1,5 +1,6 @@
 """each state change of a worker is kept (worker, state, at), so the dashboard can show the
-night's history of working, paused for load and outside the window (issue 17, item 3)
+night's history of working, paused for load and outside the window (issue 17, item 3); jobs
+get an index on finished_at, which the history's throughput per 10 minutes reads
 
 Revision ID: 0008
 Revises: 0007
@@ -25,9 +26,11 @@ def upgrade() -> None:
     )
     op.create_index("ix_worker_states_worker_at", "worker_states", ["worker", "at"])
     op.create_index("ix_worker_states_at", "worker_states", ["at"])
+    op.create_index("ix_jobs_finished_at", "jobs", ["finished_at"])
 
 
 def downgrade() -> None:
+    op.drop_index("ix_jobs_finished_at", "jobs")
     op.drop_index("ix_worker_states_at", "worker_states")
     op.drop_index("ix_worker_states_worker_at", "worker_states")
     op.drop_table("worker_states")
