@@ -98,7 +98,8 @@ def stored_plans(session: Session, campaign_id: int) -> dict[int, list[dict[str,
 
 
 def campaign_table2(session: Session, campaign_name: str) -> dict[str, Any]:
-    """Table 2 of a campaign from its stored samples: one column per scene and the total.
+    """Table 2 of a campaign from its stored samples: one entry per scene (the paper's columns,
+    the dashboard's rows) and the total.
 
     Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign.
     """

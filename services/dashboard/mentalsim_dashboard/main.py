@@ -58,7 +58,8 @@ def create_app() -> FastAPI:
     app = FastAPI(
         lifespan=lifespan,
         title="mentalsim dashboard",
-        summary="Learning curve, preference patterns, Table 2, factory and models, read only",
+        summary="Learning curve, preference patterns, Table 2, factory, its history and models, "
+        "read only",
         version=__version__,
         default_response_class=FiniteJSONResponse,
     )
