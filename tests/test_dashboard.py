@@ -742,8 +742,8 @@ def test_the_history_panel_shows_a_failed_jobs_reason_and_its_link_opens_the_sce
     assert sum(1 for n in history["throughput"]["done"] if n) == NIGHT_SCENES  # 18 min apart
     assert len(history["buckets"]) == 24 * 6
     # the workers' chart: celery@night paused for load from 5.5 h to 4.9 h ago (0.6 h; a
-    # worker of another test paused now adds seconds at most: lost 4 s after its heartbeat)
-    paused = sum(history["workers"]["paused_load"]) * 600 / 3600
+    # worker of another test paused now adds seconds at most before it counts as lost)
+    paused = sum(history["workers"]["paused_load"][:-1]) * 600 / 3600  # the last: so far
     assert paused == pytest.approx(0.6, abs=0.01)
     _history_screenshot(page)
     with page.page.expect_navigation():
@@ -849,3 +849,36 @@ def _history_screenshot(page: Page) -> None:
         folder = ROOT / target / "images"
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "history.png").write_bytes(panel)
+
+
+def test_the_history_counts_workers_per_state_in_time_weighted_buckets(tmp_path):
+    from datetime import datetime
+
+    from sqlalchemy import update
+
+    from mentalsim.factory import record_worker
+    from mentalsim.overview import night_history
+    from mentalsim.storage import WorkerState
+
+    at = lambda hh, mm: datetime(2026, 12, 23, hh, mm)  # noqa: E731
+    with fresh_database("sqlite", tmp_path) as url:
+        engine = make_engine(url)
+        sessions = make_sessions(engine)
+        for state in ("working", "paused_load", "working"):
+            with sessions.begin() as session:
+                record_worker(session, "celery@a", state)
+        with sessions.begin() as session:  # when it happened: before the range, 11:25, 11:30
+            rows = session.scalars(select(WorkerState).order_by(WorkerState.id)).all()
+            for row, moment in zip(rows, (at(11, 0), at(11, 25), at(11, 30)), strict=True):
+                row.at = moment
+            session.execute(update(Worker).values(heartbeat_at=at(11, 50)))  # then silent
+        with sessions() as session:
+            history = night_history(session, stale_after=60, hours=1, now=at(12, 5))
+        engine.dispose()
+    assert history["buckets"][0] == "2026-12-23T11:10:00Z" and len(history["buckets"]) == 6
+    workers = {k: [round(v, 9) for v in values] for k, values in history["workers"].items()}
+    assert workers["working"] == [1.0, 0.5, 1.0, 1.0, 0.1, 0.0]
+    assert workers["paused_load"] == [0.0, 0.5, 0.0, 0.0, 0.0, 0.0]
+    assert workers["lost"] == [0.0, 0.0, 0.0, 0.0, 0.9, 1.0]  # from 11:51; 12:00-12:05 so far
+    assert [c["state"] for c in history["changes"]] == ["working", "paused_load"]  # in range
+    assert history["throughput"]["done"] == [0] * 6 and history["failed"] == []

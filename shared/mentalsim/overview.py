@@ -234,7 +234,8 @@ def night_history(
     - ``throughput``: ``plans`` (samples stored by the jobs that finished in it), ``done`` and
       ``failed`` (jobs finished in it);
     - ``workers``: per state of :data:`HISTORY_STATES`, the mean number of workers in that state
-      over the bucket (time-weighted: a worker paused for 5 of 10 minutes counts 0.5). A worker
+      over the bucket (time-weighted: a worker paused for 5 of 10 minutes counts 0.5; the
+      bucket holding ``now``: over its time so far). A worker
       is in the state of its last change (:class:`mentalsim.storage.WorkerState`) until its
       next; after its last heartbeat plus ``stale_after`` it counts as ``lost`` unless stopped.
 
@@ -262,6 +263,7 @@ def night_history(
         plans[i] += samples if status == "done" else 0
     workers = {state: [0.0] * count for state in HISTORY_STATES}
     end = last + timedelta(seconds=bucket)
+    elapsed = max((now - last).total_seconds(), 1e-6)  # of the bucket holding now, so far
 
     def spend(state: str, since: datetime, until: datetime) -> None:
         if state not in workers:
@@ -270,7 +272,9 @@ def night_history(
         while since < until:
             i = _bucket_of(since, start, bucket)
             edge = min(until, starts[i] + timedelta(seconds=bucket))
-            workers[state][i] += (edge - since).total_seconds() / bucket
+            workers[state][i] += (edge - since).total_seconds() / (
+                elapsed if i == count - 1 else bucket
+            )
             since = edge
 
     heartbeats = dict(session.execute(select(Worker.name, Worker.heartbeat_at)).all())
