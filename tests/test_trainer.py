@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import select, update
 from sqlalchemy.exc import OperationalError
 
-from factory_support import factory_env, free_port, fresh_database, up_env, wait_for
+from factory_support import factory_env, free_port, fresh_database, wait_for
 from mentalsim.campaigns import learning_curve
 from mentalsim.cli import main
 from mentalsim.factory import execute_job
@@ -553,39 +553,6 @@ def test_a_trainer_killed_mid_training_resumes_and_the_champion_stays_loadable(t
 def _evaluation(sessions, batch):
     with sessions() as session:
         return session.scalar(select(Evaluation).where(Evaluation.batch == batch))
-
-
-def test_up_runs_a_trained_campaign_and_its_tau_w_curve_is_in_the_database(tmp_path):
-    env = up_env(tmp_path)
-    create = subprocess.run(
-        [*CLI, "campaign", "create", "small", "--scenario", "logistics",
-         "--types", "dhl_box,barrel,detergent_bottle", "--initial", "3", "--batch", "3",
-         "--max-scenes", "6", "--variants", "2", "--repetitions", "3"],
-        env=env, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert create.returncode == 0, create.stderr[-2000:]
-    assert "3 initial scenes" in create.stdout
-    up = subprocess.run(
-        [*CLI, "up", "--workers", "2", "--until-done"],
-        env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert up.returncode == 0, up.stderr[-2000:]
-    assert "done 12/12" in up.stdout  # both batches planned: 6 scenes x 2 variants
-    show = subprocess.run(
-        [*CLI, "campaign", "show", "small", "--json"], env=env, capture_output=True, text=True
-    )
-    import json
-
-    curve = json.loads(show.stdout)["evaluations"]
-    assert [e["batch"] for e in curve] == [0, 1]
-    assert curve[0]["promoted"] and curve[0]["training_scenes"] == 2
-    assert curve[1]["training_scenes"] == 4
-    assert all(np.isfinite(e["tau_w_median"]) for e in curve)
-    models = subprocess.run(
-        [*CLI, "model", "list"], env=env, capture_output=True, text=True, check=True
-    ).stdout
-    assert "champion  barrel,detergent_bottle,dhl_box" in models
-    assert (tmp_path / "var" / "logs" / "trainer.log").exists()
 
 
 def test_compose_runs_one_trainer_after_the_migration():

@@ -79,6 +79,8 @@ def test_work_queued_while_the_factory_is_down_is_done_when_it_starts(tmp_path):
 
 
 def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_path):
+    """`mentalsim up --demo --until-done`: workers plan, the trainer retrains after each batch
+    and its tau_w curve (growing training sets) is in the database; the trainer logs."""
     env = up_env(tmp_path)
     run = subprocess.run(
         [*CLI, "up", "--demo", "--until-done"], env=env, capture_output=True, text=True, timeout=900
@@ -90,8 +92,11 @@ def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_pa
         [*CLI, "campaign", "show", "demo", "--json"], env=env, capture_output=True, text=True,
         timeout=120, check=True,
     )  # fmt: skip
-    curve = json.loads(show.stdout)
-    assert [e["batch"] for e in curve["evaluations"]] == [0, 1, 2]  # one point per batch
+    curve = json.loads(show.stdout)["evaluations"]
+    assert [e["batch"] for e in curve] == [0, 1, 2]  # one point per batch, in the database
+    assert [e["training_scenes"] for e in curve] == sorted({e["training_scenes"] for e in curve})
+    assert all(e["tau_w_median"] is not None and 0 <= e["tau_w_median"] <= 1 for e in curve)
+    assert (tmp_path / "var" / "logs" / "trainer.log").exists()
 
 
 def test_a_killed_up_leaves_no_process_of_its_factory_running(tmp_path):
