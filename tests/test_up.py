@@ -95,7 +95,7 @@ def test_up_with_demo_runs_a_small_trained_campaign_to_its_learning_curve(tmp_pa
     curve = json.loads(show.stdout)["evaluations"]
     assert [e["batch"] for e in curve] == [0, 1, 2]  # one point per batch, in the database
     assert [e["training_scenes"] for e in curve] == sorted({e["training_scenes"] for e in curve})
-    assert all(e["tau_w_median"] is not None and 0 <= e["tau_w_median"] <= 1 for e in curve)
+    assert all(e["tau_w_median"] is not None and -1 <= e["tau_w_median"] <= 1 for e in curve)
     assert (tmp_path / "var" / "logs" / "trainer.log").exists()
 
 

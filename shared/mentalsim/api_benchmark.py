@@ -166,7 +166,7 @@ def _served(workers: int, **env_extra: str):
             server.terminate()
             try:
                 server.wait(timeout=5)
-            except subprocess.TimeoutExpired:  # a burst's plans run on after their clients left
+            except subprocess.TimeoutExpired:  # a server that does not stop: end its group
                 os.killpg(server.pid, signal.SIGKILL)
                 server.wait(timeout=30)
 
