@@ -577,13 +577,17 @@ def _replay_screenshot(page: Page) -> None:
     page.page.set_viewport_size({"width": 1256, "height": 900})  # a 1200 px wide figure
     lost = "window.mentalsimReplay.views.left.frames.findIndex(f => f.lost.length)"
     page.page.evaluate(f"window.mentalsimReplay.show({lost})")
-    views = page.page.locator(".replay-views").screenshot()
-    assert views[:8] == b"\x89PNG\r\n\x1a\n"
+    _save_screenshot(page.page.locator(".replay-views").screenshot(), "replay.png")
+
+
+def _save_screenshot(png: bytes, name: str) -> None:
+    """A PNG of the page, into ``$MENTALSIM_SCREENSHOTS/images/NAME`` when that is set."""
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
     target = os.environ.get("MENTALSIM_SCREENSHOTS")
     if target:
         folder = ROOT / target / "images"
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "replay.png").write_bytes(views)
+        (folder / name).write_bytes(png)
 
 
 # ---- the night's history (issue 17, item 3) ----------------------------------------------
@@ -842,13 +846,7 @@ def test_workers_stopped_long_ago_are_folded_behind_a_toggle(night, open_page):
 def _history_screenshot(page: Page) -> None:
     """The history panel of the night; into ``docs/images/history.png`` with
     MENTALSIM_SCREENSHOTS."""
-    panel = page.page.locator("#history-panel").screenshot()
-    assert panel[:8] == b"\x89PNG\r\n\x1a\n"
-    target = os.environ.get("MENTALSIM_SCREENSHOTS")
-    if target:
-        folder = ROOT / target / "images"
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / "history.png").write_bytes(panel)
+    _save_screenshot(page.page.locator("#history-panel").screenshot(), "history.png")
 
 
 def test_the_history_counts_workers_per_state_in_time_weighted_buckets(tmp_path):
