@@ -32,7 +32,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -40,8 +40,8 @@ from scipy.spatial.transform import Rotation
 from mentalsim.catalogue import Shape
 from mentalsim.errors import CalibrationError, FeatureError
 from mentalsim.scenarios import Scenario
-from mentalsim.scene import Scene, SceneObject
-from mentalsim.simulation import Physics
+from mentalsim.scene import Scene, SceneObject, rotation_matrix
+from mentalsim.simulation import Physics, reused_physics
 from mentalsim.spatial_relations import PREPOSITIONS, spatial_relations
 from mentalsim.visibility import (
     VisibilityCalibration,
@@ -108,6 +108,20 @@ DEFAULT_ENCODING = "paper"
 """The encoding new campaigns, ``mentalsim features`` and :func:`scene_features` use."""
 
 CONTACT_DISTANCE = 0.001  # metres: contact points further apart than this are not touching
+
+
+class Tolerance(NamedTuple):
+    """``|a - b| <= atol + rtol * |b|``, as :func:`numpy.allclose`."""
+
+    rtol: float
+    atol: float
+
+
+FEATURE_TOLERANCE = Tolerance(rtol=1e-3, atol=1e-9)
+"""How far :func:`scene_features` may be from the features computed before issue 16 (a new
+``Physics``, the whole image): ``|new - old| <= atol + rtol * |old|`` for every value. The
+physics is bitwise the same; rho_vis moves because the image is rendered in the window of the
+objects (depth buffers equal to float32 rounding), the rest by float64 rounding only."""
 
 
 def slot_names(n: int) -> list[str]:
@@ -192,6 +206,10 @@ def scene_features(
 ) -> SceneFeatures:
     """The features of a scene's initial settled state.
 
+    The scene is settled in this thread's world of its scenario and object types
+    (:func:`mentalsim.simulation.reused_physics`, issue 16), which simulates bitwise as a new
+    ``Physics``; the values are those of issue 4's path within :data:`FEATURE_TOLERANCE`.
+
     Parameters
     ----------
     scene : Scene
@@ -211,7 +229,7 @@ def scene_features(
     if visibility is None:
         types = [o.type for o in scene.objects]
         visibility = load_calibration(scene.scenario, types, cache_dir=cache_dir, progress=progress)
-    with Physics(scene) as physics:
+    with reused_physics(scene) as physics:
         physics.settle(scene.ids)
         return physics_features(physics, visibility, encoding=encoding)
 
@@ -267,7 +285,7 @@ def _paper_object(o: SceneObject, scenario: Scenario, rho: float, free: float) -
         back - position,
         np.asarray(scenario.gripper_start) - position,
         [rho],
-        _aabb_size(o.type.shape, rotation.as_matrix()),
+        _aabb_size(o.type.shape, rotation_matrix(o.orientation)),
         o.type.shape.extents,
         [free],
     ]
@@ -277,7 +295,7 @@ def _linear_object(o: SceneObject, scenario: Scenario, rho: float, free: float) 
     """The 17 values of one object in the ``"linear"`` encoding."""
     lo, hi = np.asarray(scenario.workspace_lo), np.asarray(scenario.workspace_hi)
     position = np.asarray(o.position)
-    rotation = Rotation.from_quat(o.orientation).as_matrix()
+    rotation = rotation_matrix(o.orientation)
     aabb = _aabb_size(o.type.shape, rotation)
     near, far = position - aabb / 2, position + aabb / 2  # the world bounding box's corners
     points = o.type.shape.model_points()

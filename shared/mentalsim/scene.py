@@ -79,6 +79,19 @@ class Scene:
         }
 
 
+def rotation_matrix(orientation) -> np.ndarray:
+    """The rotation matrix of a quaternion (x, y, z, w), normalised first, shape (3, 3): scipy's
+    ``Rotation.from_quat(q).as_matrix()`` without its per-call overhead."""
+    x, y, z, w = np.asarray(orientation, float) / np.linalg.norm(orientation)
+    return np.array(
+        [
+            [x * x - y * y - z * z + w * w, 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), -x * x + y * y - z * z + w * w, 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), -x * x - y * y + z * z + w * w],
+        ]
+    )
+
+
 def transform_points(points: np.ndarray, position, orientation) -> np.ndarray:
     """Points of an object frame moved to a world pose, shape (k, 3)."""
     from scipy.spatial.transform import Rotation

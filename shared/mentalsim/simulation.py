@@ -17,7 +17,9 @@ first time, whatever ran in between (``../shared/notes/pybullet-facts.md``). A c
 ``Physics`` empties its client (``resetSimulation``) and keeps it for the next one in the same
 process: connecting costs about 11 ms, and an emptied client simulates exactly as a new one.
 The spare clients and the stdout redirect around a connect are locked: the API creates
-``Physics`` in many threads at once.
+``Physics`` in many threads at once. The scene features keep built worlds per thread
+(:func:`reused_physics`): a world loaded with a scene of the same object types
+(:meth:`Physics.load`) keeps its statics and simulates bitwise as a new one.
 """
 
 from __future__ import annotations
@@ -29,12 +31,14 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mentalsim.catalogue import Shape
 from mentalsim.errors import SceneError
 from mentalsim.grasping import APPROACH_OFFSET, Grasp
 from mentalsim.scene import Scene, SceneObject
@@ -100,6 +104,8 @@ _PARKING_SPACING = 2.0  # metres between parked objects
 _SPARE_CLIENTS: list[BulletClient] = []  # connecting costs ~11 ms, emptying one ~0.1 ms
 _MAX_SPARE_CLIENTS = 2
 _SPARE_LOCK = threading.Lock()  # the API's threads share the spares (E4)
+_WORLDS = threading.local()  # each thread's built worlds by scenario and object types
+_WORLDS_PER_THREAD = 2
 
 
 def _before_fork() -> None:  # no thread is inside a redirect or the pool while it forks
@@ -110,6 +116,7 @@ def _before_fork() -> None:  # no thread is inside a redirect or the pool while 
 def _after_fork(child: bool) -> None:
     if child:
         _SPARE_CLIENTS.clear()  # a child starts its own clients
+        _WORLDS.__dict__.clear()  # and worlds (the other threads' went with the threads)
     _SPARE_LOCK.release()
     _OUTPUT_LOCK.release()
 
@@ -205,7 +212,6 @@ class Physics:
     def __init__(
         self, scene: Scene, *, friction: dict[str, float] | None = None, validate: bool = True
     ):
-        self.scene = scene
         self.scenario = scene.scenario
         self.timer = PhysicsTimer()
         self._client = _take_client()
@@ -221,16 +227,6 @@ class Physics:
         client.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         self._statics = [self._static_box(b.centre, b.half_extents) for b in self.scenario.statics]
         self._statics.append(self._static_box((-40.0, 0.0, _PARKING_Z - 0.05), (35.0, 35.0, 0.05)))
-        self.bodies: dict[str, int] = {}
-        self._points: dict[str, np.ndarray] = {}
-        for obj in scene.objects:
-            self.bodies[obj.id] = self._object_body(obj, (friction or {}).get(obj.id))
-            self._points[obj.id] = obj.type.shape.model_points()
-        self._parking = {
-            obj.id: np.array([-10.0 - _PARKING_SPACING * i, 0.0, _PARKING_Z])
-            for i, obj in enumerate(scene.objects)
-        }
-        self._gripper = self._gripper_body()
         sweep = GRIPPER_HALF[0] + (APPROACH_OFFSET - _GRASP_GAP) / 2
         self._probes = {  # collision shapes of the gripper at the pre-grasp pose, and its approach
             "pregrasp": client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=GRIPPER_HALF),
@@ -238,6 +234,63 @@ class Physics:
                 pybullet.GEOM_BOX, halfExtents=(sweep, *GRIPPER_HALF[1:])
             ),
         }
+        self._gripper_shape = client.createCollisionShape(
+            pybullet.GEOM_BOX,
+            halfExtents=GRIPPER_HALF,
+            collisionFramePosition=[-GRIPPER_HALF[0], 0, 0],  # body origin = tool tip
+        )
+        self._add_bodies(scene, friction)
+        if validate:
+            self._check_interpenetration()
+
+    def load(self, scene: Scene, *, validate: bool = True) -> None:
+        """Make this world ``scene``'s, exactly as ``Physics(scene)`` would build it (issue 16).
+
+        ``scene`` has this world's scenario and object types, in the same order. The statics
+        and collision shapes stay; the objects and the gripper are made anew, the last made
+        removed first, so that the world's bodies keep the order of a new build and simulate
+        bitwise as in a new ``Physics``.
+        """
+        if scene.scenario != self.scenario or [o.type for o in scene.objects] != [
+            o.type for o in self.scene.objects
+        ]:
+            raise SceneError("a world is loaded only with a scene of its scenario and types")
+        self._client.removeConstraint(self._gripper_constraint)
+        for body in [self._gripper, *reversed(self.bodies.values())]:
+            self._client.removeBody(body)
+        self._add_bodies(scene, None, self._shapes)
+        self.timer = PhysicsTimer()
+        if validate:
+            self._check_interpenetration()
+
+    # -- construction -------------------------------------------------------------------------
+
+    def _static_box(self, centre, half_extents) -> int:
+        shape = self._client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half_extents)
+        body = self._client.createMultiBody(0, shape, -1, centre)
+        self._client.changeDynamics(body, -1, lateralFriction=self.scenario.static_friction)
+        return body
+
+    def _add_bodies(self, scene: Scene, friction, shapes: list[int] | None = None) -> None:
+        """The scene's objects, of new collision shapes or ``shapes`` (one per object), and the
+        gripper held at its start by its constraint, colliding with no static."""
+        client = self._client
+        self.scene = scene
+        if shapes is None:
+            shapes = [self._collision_shape(obj.type.shape) for obj in scene.objects]
+        self._shapes = shapes
+        self.bodies: dict[str, int] = {}
+        self._points: dict[str, np.ndarray] = {}
+        for obj, shape in zip(scene.objects, shapes, strict=True):
+            self.bodies[obj.id] = self._object_body(obj, shape, (friction or {}).get(obj.id))
+            self._points[obj.id] = obj.type.shape.model_points()
+        self._parking = {
+            obj.id: np.array([-10.0 - _PARKING_SPACING * i, 0.0, _PARKING_Z])
+            for i, obj in enumerate(scene.objects)
+        }
+        self._gripper = client.createMultiBody(
+            _GRIPPER_MASS, self._gripper_shape, -1, self.scenario.gripper_start
+        )
         self._gripper_constraint = client.createConstraint(
             self._gripper,
             -1,
@@ -251,31 +304,23 @@ class Physics:
         client.changeConstraint(self._gripper_constraint, maxForce=_GRIPPER_FORCE)
         for body in self._statics:
             client.setCollisionFilterPair(self._gripper, body, -1, -1, 0)
-        if validate:
-            self._check_interpenetration()
 
-    # -- construction -------------------------------------------------------------------------
-
-    def _static_box(self, centre, half_extents) -> int:
-        shape = self._client.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half_extents)
-        body = self._client.createMultiBody(0, shape, -1, centre)
-        self._client.changeDynamics(body, -1, lateralFriction=self.scenario.static_friction)
-        return body
-
-    def _object_body(self, obj: SceneObject, friction: float | None) -> int:
-        client, shape = self._client, obj.type.shape
+    def _collision_shape(self, shape: Shape) -> int:
+        client = self._client
         if shape.kind == "box":
-            collision = client.createCollisionShape(
+            return client.createCollisionShape(
                 pybullet.GEOM_BOX, halfExtents=[s / 2 for s in shape.size]
             )
-        elif shape.kind == "cylinder":
-            collision = client.createCollisionShape(
+        if shape.kind == "cylinder":
+            return client.createCollisionShape(
                 pybullet.GEOM_CYLINDER, radius=shape.radius, height=shape.height
             )
-        else:
-            collision = client.createCollisionShape(
-                pybullet.GEOM_MESH, vertices=[list(v) for v in shape.vertices]
-            )
+        return client.createCollisionShape(
+            pybullet.GEOM_MESH, vertices=[list(v) for v in shape.vertices]
+        )
+
+    def _object_body(self, obj: SceneObject, collision: int, friction: float | None) -> int:
+        client = self._client
         body = client.createMultiBody(obj.type.mass, collision, -1, obj.position, obj.orientation)
         client.changeDynamics(
             body,
@@ -285,15 +330,6 @@ class Physics:
             angularDamping=obj.type.damping,
         )
         return body
-
-    def _gripper_body(self) -> int:
-        client = self._client
-        collision = client.createCollisionShape(
-            pybullet.GEOM_BOX,
-            halfExtents=GRIPPER_HALF,
-            collisionFramePosition=[-GRIPPER_HALF[0], 0, 0],  # body origin = tool tip
-        )
-        return client.createMultiBody(_GRIPPER_MASS, collision, -1, self.scenario.gripper_start)
 
     def _check_interpenetration(self) -> None:
         client = self._client
@@ -429,6 +465,10 @@ class Physics:
             jointChildFrameOrientation=orientation,
             maxForce=_GRIPPER_FORCE,
         )
+
+    def aabb(self, object_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corner (metres) of an object's bounding box at its current pose."""
+        return self._aabb(self.bodies[object_id])
 
     def _aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self._client.getAABB(body)
@@ -696,3 +736,27 @@ class Physics:
         depth = np.reshape(image[3], (height, width))
         labels = index[np.reshape(image[4], (height, width))]
         return depth, labels
+
+
+@contextlib.contextmanager
+def reused_physics(scene: Scene) -> Iterator[Physics]:
+    """``Physics(scene)`` from this thread's worlds (issue 16): the world last used with the
+    scene's scenario and object types, loaded with the scene (:meth:`Physics.load`), or a new
+    one. The thread keeps it for its next scene (``_WORLDS_PER_THREAD`` worlds, the least
+    recently used closed first); a world whose use raised is closed."""
+    worlds = _WORLDS.__dict__.setdefault("worlds", {})
+    key = (scene.scenario, tuple(o.type for o in scene.objects))
+    physics = worlds.pop(key, None)
+    try:
+        if physics is None:
+            physics = Physics(scene)
+        else:
+            physics.load(scene)
+        yield physics
+    except BaseException:
+        if physics is not None:
+            physics.close()
+        raise
+    worlds[key] = physics
+    while len(worlds) > _WORLDS_PER_THREAD:
+        worlds.pop(next(iter(worlds))).close()

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from mentalsim.catalogue import Shape
-from mentalsim.scene import SceneObject, transform_points
+from mentalsim.scene import SceneObject, rotation_matrix
 
 PREPOSITIONS = ("in_front_of", "behind", "above", "below", "left_of", "right_of")
 """The six prepositions, in the order of :func:`spatial_relations` and the features."""
@@ -132,6 +132,7 @@ def spatial_relations(trajector: SceneObject, landmark: SceneObject) -> np.ndarr
     the diagonal of its bounding box. Returns an ndarray of shape (6,) with values in [0, 1].
     """
     shape = landmark.type.shape
-    points = transform_points(landmark_points(shape), landmark.position, landmark.orientation)
+    rotation = rotation_matrix(landmark.orientation)
+    points = _grid(shape) @ rotation.T + np.asarray(landmark.position)
     size = float(np.linalg.norm(shape.extents))
     return acceptabilities(np.asarray(trajector.position), points, size)

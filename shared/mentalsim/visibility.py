@@ -36,7 +36,7 @@ import re
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -44,7 +44,6 @@ from typing import Any
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.transform import Rotation
-from scipy.special import logsumexp
 from tqdm import tqdm
 
 from mentalsim.catalogue import BUILTIN_TYPES, ObjectType
@@ -113,20 +112,57 @@ def visible_points(physics: Physics, camera: Camera) -> list[np.ndarray]:
     the top-left corner (measured: the points then lie on the bodies' surfaces to 0.1 mm).
     """
     view, projection, unproject = _matrices(camera)
-    depth, labels = physics.render(view, projection, camera.width, camera.height)
+    top, left, height, width = _window(physics, camera)
+    window = _cropped(projection, camera, top, left, height, width)
+    depth, labels = physics.render(view, window, width, height)
     rows, cols = np.nonzero(labels >= 0)
+    depth, labels = depth[rows, cols], labels[rows, cols]
+    rows, cols = rows + top, cols + left
     ndc = np.column_stack(
         [
             2 * cols / camera.width - 1,
             1 - 2 * (rows + 1) / camera.height,
-            2 * depth[rows, cols] - 1,
+            2 * depth - 1,
             np.ones(len(rows)),
         ]
     )
     homogeneous = ndc @ unproject.T
     points = homogeneous[:, :3] / homogeneous[:, 3:]
-    owner = labels[rows, cols]
-    return [points[owner == i] for i in range(len(physics.scene.objects))]
+    return [points[labels == i] for i in range(len(physics.scene.objects))]
+
+
+_WINDOW_MARGIN = 2  # pixels around the objects' projected bounding boxes
+_CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+def _window(physics: Physics, camera: Camera) -> tuple[int, int, int, int]:
+    """(top, left, height, width) of the part of the image where objects can be seen: their
+    bounding boxes' corners in pixels with a margin (the whole image if one lies behind the
+    camera)."""
+    view, projection, _ = _matrices(camera)
+    boxes = np.array([physics.aabb(o.id) for o in physics.scene.objects])  # (n, 2, 3)
+    corners = boxes[:, _CORNERS, np.arange(3)].reshape(-1, 3)  # (8n, 3)
+    clip = np.column_stack([corners, np.ones(len(corners))]) @ (projection @ view).T
+    if np.any(clip[:, 3] <= camera.near):
+        return 0, 0, camera.height, camera.width
+    ndc = clip[:, :2] / clip[:, 3:]
+    cols = (ndc[:, 0] + 1) * camera.width / 2  # the sampling of :func:`visible_points`
+    rows = (1 - ndc[:, 1]) * camera.height / 2 - 1
+    left = int(np.clip(np.floor(cols.min()) - _WINDOW_MARGIN, 0, camera.width - 1))
+    right = int(np.clip(np.ceil(cols.max()) + _WINDOW_MARGIN, left, camera.width - 1))
+    top = int(np.clip(np.floor(rows.min()) - _WINDOW_MARGIN, 0, camera.height - 1))
+    bottom = int(np.clip(np.ceil(rows.max()) + _WINDOW_MARGIN, top, camera.height - 1))
+    return top, left, bottom - top + 1, right - left + 1
+
+
+def _cropped(projection, camera: Camera, top: int, left: int, height: int, width: int):
+    """The projection whose ``height`` x ``width`` image is the part of the camera's image
+    from pixel (top, left): the same pixels, sampled at the same points."""
+    ax, ay = camera.width / width, camera.height / height
+    crop = np.eye(4)
+    crop[0, 0], crop[0, 3] = ax, ax - 2 * left / width - 1
+    crop[1, 1], crop[1, 3] = ay, 1 - ay + 2 * top / height
+    return crop @ projection
 
 
 def _hull_volume(points: np.ndarray) -> float:
@@ -193,27 +229,32 @@ class GaussianMixtureDensity:
     def n_components(self) -> int:
         return len(self.weights)
 
+    @cached_property
+    def _terms(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each component's precision Cholesky factor as a (d, d) matrix, shape (k, d, d), and
+        its log weight plus log normalising constant, shape (k,): computed once per mixture."""
+        k, d = self.means.shape
+        chol = self.precisions_cholesky
+        if self.covariance_type == "full":
+            factors = chol
+        elif self.covariance_type == "tied":
+            factors = np.broadcast_to(chol, (k, d, d))
+        elif self.covariance_type == "diag":
+            factors = chol[:, :, None] * np.eye(d)
+        else:  # spherical
+            factors = chol[:, None, None] * np.eye(d)
+        log_det = np.log(np.diagonal(factors, axis1=1, axis2=2)).sum(axis=1)
+        return factors, np.log(self.weights) + log_det - 0.5 * d * np.log(2 * np.pi)
+
     def log_density(self, x) -> np.ndarray:
         """Log probability density at ``x`` of shape (m, d) (or (m,) when d = 1), shape (m,)."""
         x = np.asarray(x, float)
         x = x.reshape(-1, self.means.shape[1]) if x.ndim < 2 else x
-        d = x.shape[1]
-        offsets = x[:, None, :] - self.means[None, :, :]  # (m, k, d)
-        chol = self.precisions_cholesky
-        if self.covariance_type == "full":
-            y = np.einsum("mkd,kde->mke", offsets, chol)
-            log_det = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
-        elif self.covariance_type == "tied":
-            y = offsets @ chol
-            log_det = np.full(self.n_components, np.log(np.diag(chol)).sum())
-        elif self.covariance_type == "diag":
-            y = offsets * chol[None, :, :]
-            log_det = np.log(chol).sum(axis=1)
-        else:  # spherical
-            y = offsets * chol[None, :, None]
-            log_det = d * np.log(chol)
-        log_gauss = -0.5 * (d * np.log(2 * np.pi) + np.einsum("mkd,mkd->mk", y, y)) + log_det
-        return logsumexp(log_gauss + np.log(self.weights), axis=1)
+        factors, constants = self._terms
+        y = np.einsum("mkd,kde->mke", x[:, None, :] - self.means[None, :, :], factors)
+        log_gauss = constants - 0.5 * np.einsum("mkd,mkd->mk", y, y)  # (m, k)
+        top = log_gauss.max(axis=1)  # logsumexp over the components, without scipy's overhead
+        return top + np.log(np.exp(log_gauss - top[:, None]).sum(axis=1))
 
     def density(self, x) -> np.ndarray:
         """Probability density at ``x`` (see :meth:`log_density`), shape (m,)."""
@@ -300,6 +341,7 @@ def fit_mixture(samples, rng: np.random.Generator) -> GaussianMixtureDensity:
 # -- calibration ----------------------------------------------------------------------------
 
 
+@lru_cache(maxsize=64)
 def scenario_key(scenario: Scenario) -> str:
     """Hash of everything of a scenario that r_vis depends on: camera, statics, workspace,
     spawn region and floor friction (not the robot's gripper or reach)."""
@@ -313,6 +355,7 @@ def scenario_key(scenario: Scenario) -> str:
     return _digest(data)
 
 
+@lru_cache(maxsize=256)
 def type_key(object_type: ObjectType) -> str:
     """Hash of an object type's geometry and dynamics (not its name or description)."""
     shape = object_type.shape

@@ -1,0 +1,130 @@
+"""The fast feature path (issue 16): per-thread worlds give the features of a fresh Physics."""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import make_scene
+from mentalsim import simulation, visibility
+from mentalsim.errors import SceneError
+from mentalsim.features import FEATURE_TOLERANCE, physics_features, scene_features
+from mentalsim.generation import generate_scenes
+from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.scene import load_scene
+from mentalsim.simulation import Physics
+from mentalsim.visibility import load_calibration
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "logistics_scene.json"
+
+
+def _fresh(scene, encoding="paper"):
+    """The features as computed before issue 16: a new Physics, settled."""
+    calibration = load_calibration(scene.scenario, [o.type for o in scene.objects])
+    with Physics(scene) as physics:
+        physics.settle(scene.ids)
+        return physics_features(physics, calibration, encoding=encoding).values
+
+
+def _close(a, b):
+    return np.allclose(a, b, rtol=FEATURE_TOLERANCE.rtol, atol=FEATURE_TOLERANCE.atol)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    """Generated scenes of both scenarios, the unsettled README example, and a scene of other
+    objects between them, in an order that switches worlds."""
+    logistics, supermarket = (
+        [g[0] for g in generate_scenes(BUILTIN_SCENARIOS[name], 3, seed=5, variants=1)]
+        for name in ("logistics", "supermarket")
+    )
+    other = make_scene(
+        "logistics", ("a", "dhl_box", [2.8, -0.4, 0.309]), ("b", "barrel", [3.2, 0.3, 0.281])
+    )
+    return [
+        logistics[0], supermarket[0], logistics[1], other, load_scene(EXAMPLE), supermarket[1],
+        logistics[2], other, supermarket[2], load_scene(EXAMPLE),
+    ]  # fmt: skip
+
+
+def test_fast_feature_path_matches_a_fresh_physics_within_tolerance(scenes):
+    for scene in scenes:
+        for encoding in ("paper", "linear"):
+            fast = scene_features(scene, encoding=encoding).values
+            assert _close(fast, _fresh(scene, encoding)), scene.ids
+
+
+def test_a_scene_gives_the_same_features_whatever_its_thread_computed_before(scenes):
+    first = {id(s): scene_features(s).values for s in scenes}
+    for scene in reversed(scenes):
+        assert np.array_equal(scene_features(scene).values, first[id(scene)])
+
+
+def test_each_thread_keeps_its_own_worlds_and_reuses_them(scenes):
+    key = (scenes[0].scenario, tuple(o.type for o in scenes[0].objects))
+
+    def world():
+        scene_features(scenes[0])
+        return simulation._WORLDS.worlds[key]
+
+    mine = world()
+    assert world() is mine
+    with ThreadPoolExecutor(1) as other:
+        assert other.submit(world).result() is not mine
+    assert len(simulation._WORLDS.worlds) <= simulation._WORLDS_PER_THREAD
+
+
+def test_32_threads_computing_features_at_once_get_the_values_of_one_thread(scenes):
+    """Every thread builds its worlds and loads them again while the others do the same."""
+    some = scenes[:4]
+    expected = [scene_features(s).values for s in some]
+    start = threading.Barrier(32)
+
+    def compute(k):
+        start.wait()
+        return [scene_features(s).values for s in some[k % 2 :: 2]]
+
+    with ThreadPoolExecutor(32) as pool:
+        results = list(pool.map(compute, range(32)))
+    for k, values in enumerate(results):
+        for scene_values, want in zip(values, expected[k % 2 :: 2], strict=True):
+            assert np.array_equal(scene_values, want)
+
+
+def test_a_world_is_loaded_only_with_a_scene_of_its_object_types(scenes):
+    with Physics(scenes[0]) as physics, pytest.raises(SceneError, match="its scenario and types"):
+        physics.load(scenes[3])
+
+
+def _child_features(scene, queue):
+    inherited = len(simulation._WORLDS.__dict__.get("worlds", {}))
+    queue.put((inherited, scene_features(scene).values))
+
+
+def test_a_forked_child_builds_its_own_worlds_and_gets_the_same_features(scenes):
+    expected = scene_features(scenes[0]).values  # this thread's world exists before the fork
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_child_features, args=(scenes[0], queue))
+    child.start()
+    inherited, values = queue.get(timeout=60)
+    child.join(60)
+    assert child.exitcode == 0
+    assert inherited == 0
+    assert np.array_equal(values, expected)
+
+
+def test_the_image_window_holds_every_pixel_where_an_object_is_seen(scenes):
+    for scene in scenes[:6]:
+        camera = scene.scenario.camera
+        view, projection, _ = visibility._matrices(camera)
+        with Physics(scene) as physics:
+            physics.settle(scene.ids)
+            _, labels = physics.render(view, projection, camera.width, camera.height)
+            clouds = visibility.visible_points(physics, camera)
+        assert [len(c) for c in clouds] == [int((labels == k).sum()) for k in range(len(clouds))]
