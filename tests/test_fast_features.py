@@ -23,12 +23,13 @@ from mentalsim.visibility import load_calibration
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "logistics_scene.json"
 
 
-def _fresh(scene, encoding="paper"):
-    """The features as computed before issue 16: a new Physics, settled."""
+def _fresh(scene, encoding, monkeypatch):
+    """The features as before issue 16: a new Physics, settled, and the whole image."""
     calibration = load_calibration(scene.scenario, [o.type for o in scene.objects])
-    with Physics(scene) as physics:
+    with monkeypatch.context() as patch, Physics(scene) as physics:
+        patch.setattr(visibility, "_window", lambda _, c: (0, 0, c.height, c.width))
         physics.settle(scene.ids)
-        return physics_features(physics, calibration, encoding=encoding).values
+        return physics_features(physics, calibration, encoding=encoding)
 
 
 def _close(a, b):
@@ -37,8 +38,8 @@ def _close(a, b):
 
 @pytest.fixture(scope="module")
 def scenes():
-    """Generated scenes of both scenarios, the unsettled README example, and a scene of other
-    objects between them, in an order that switches worlds."""
+    """Generated scenes of both scenarios, the README example (its top box sinks 1.6 mm), and
+    scenes of other objects, at rest and falling, in an order that switches worlds."""
     logistics, supermarket = (
         [g[0] for g in generate_scenes(BUILTIN_SCENARIOS[name], 3, seed=5, variants=1)]
         for name in ("logistics", "supermarket")
@@ -46,17 +47,23 @@ def scenes():
     other = make_scene(
         "logistics", ("a", "dhl_box", [2.8, -0.4, 0.309]), ("b", "barrel", [3.2, 0.3, 0.281])
     )
+    dropped = make_scene(  # falls 5 and 3 cm: settling takes tens of steps
+        "logistics", ("a", "dhl_box", [2.7, 0.2, 0.359]), ("b", "barrel", [3.3, -0.3, 0.311])
+    )
     return [
         logistics[0], supermarket[0], logistics[1], other, load_scene(EXAMPLE), supermarket[1],
-        logistics[2], other, supermarket[2], load_scene(EXAMPLE),
+        dropped, logistics[2], other, supermarket[2], load_scene(EXAMPLE), dropped,
     ]  # fmt: skip
 
 
-def test_fast_feature_path_matches_a_fresh_physics_within_tolerance(scenes):
+def test_fast_feature_path_matches_a_fresh_physics_within_tolerance(scenes, monkeypatch):
     for scene in scenes:
         for encoding in ("paper", "linear"):
-            fast = scene_features(scene, encoding=encoding).values
-            assert _close(fast, _fresh(scene, encoding)), scene.ids
+            fast = scene_features(scene, encoding=encoding)
+            fresh = _fresh(scene, encoding, monkeypatch)
+            assert _close(fast.values, fresh.values), scene.ids
+            simulated = [not name.endswith("rho_vis") for name in fresh.names]
+            assert np.allclose(fast.values[simulated], fresh.values[simulated], rtol=0, atol=1e-12)
 
 
 def test_a_scene_gives_the_same_features_whatever_its_thread_computed_before(scenes):
