@@ -135,3 +135,14 @@ def test_the_image_window_holds_every_pixel_where_an_object_is_seen(scenes):
             _, labels = physics.render(view, projection, camera.width, camera.height)
             clouds = visibility.visible_points(physics, camera)
         assert [len(c) for c in clouds] == [int((labels == k).sum()) for k in range(len(clouds))]
+
+
+def test_a_world_refuses_interpenetrating_bodies_as_a_new_physics_does_and_serves_on(scenes):
+    other = scenes[3]
+    expected = scene_features(other).values
+    inside = make_scene(
+        "logistics", ("a", "dhl_box", [2.8, -0.4, 0.309]), ("b", "barrel", [2.85, -0.4, 0.281])
+    )
+    with pytest.raises(SceneError, match="interpenetrates"):
+        scene_features(inside)
+    assert np.array_equal(scene_features(other).values, expected)

@@ -243,13 +243,15 @@ class Physics:
         if validate:
             self._check_interpenetration()
 
-    def load(self, scene: Scene, *, validate: bool = True) -> None:
+    def load(self, scene: Scene) -> None:
         """Make this world ``scene``'s, exactly as ``Physics(scene)`` would build it (issue 16).
 
         ``scene`` has this world's scenario and object types, in the same order. The statics
         and collision shapes stay; the objects and the gripper are made anew, the last made
         removed first, so that the world's bodies keep the order of a new build and simulate
-        bitwise as in a new ``Physics``.
+        bitwise as in a new ``Physics`` (placing the old bodies does not: what they carry over
+        from the previous scene changes the simulation). A scene whose bodies interpenetrate is
+        refused as by ``Physics(scene)``.
         """
         if scene.scenario != self.scenario or [o.type for o in scene.objects] != [
             o.type for o in self.scene.objects
@@ -260,8 +262,7 @@ class Physics:
             self._client.removeBody(body)
         self._add_bodies(scene, None, self._shapes)
         self.timer = PhysicsTimer()
-        if validate:
-            self._check_interpenetration()
+        self._check_interpenetration()
 
     # -- construction -------------------------------------------------------------------------
 
