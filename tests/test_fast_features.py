@@ -1,4 +1,4 @@
-"""The fast feature path (issue 16): per-thread worlds give the features of a fresh Physics."""
+"""The fast feature path (issue 16): reused worlds give the features of a new Physics."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from mentalsim.features import FEATURE_TOLERANCE, physics_features, scene_featur
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.scene import load_scene
-from mentalsim.simulation import Physics
+from mentalsim.simulation import Physics, reused_physics
 from mentalsim.visibility import load_calibration
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "logistics_scene.json"
@@ -66,28 +66,28 @@ def test_fast_feature_path_matches_a_fresh_physics_within_tolerance(scenes, monk
             assert np.allclose(fast.values[simulated], fresh.values[simulated], rtol=0, atol=1e-12)
 
 
-def test_a_scene_gives_the_same_features_whatever_its_thread_computed_before(scenes):
+def test_a_scene_gives_the_same_features_whatever_was_computed_before(scenes):
     first = {id(s): scene_features(s).values for s in scenes}
     for scene in reversed(scenes):
         assert np.array_equal(scene_features(scene).values, first[id(scene)])
 
 
-def test_each_thread_keeps_its_own_worlds_and_reuses_them(scenes):
-    key = (scenes[0].scenario, tuple(o.type for o in scenes[0].objects))
+def test_a_world_serves_one_thread_at_a_time_and_then_any_thread(scenes):
+    scene = scenes[0]
 
-    def world():
-        scene_features(scenes[0])
-        return simulation._WORLDS.worlds[key]
+    def take():
+        with reused_physics(scene) as physics:
+            return physics
 
-    mine = world()
-    assert world() is mine
+    with reused_physics(scene) as first, reused_physics(scene) as second:
+        assert second is not first  # in use: a second world is built
     with ThreadPoolExecutor(1) as other:
-        assert other.submit(world).result() is not mine
-    assert len(simulation._WORLDS.worlds) <= simulation._WORLDS_PER_THREAD
+        assert other.submit(take).result() is first  # the last one given back
+    assert len(simulation._WORLDS) <= simulation._MAX_WORLDS
 
 
 def test_32_threads_computing_features_at_once_get_the_values_of_one_thread(scenes):
-    """Every thread builds its worlds and loads them again while the others do the same."""
+    """The threads take worlds from the idle ones, build and give them back all at once."""
     some = scenes[:4]
     expected = [scene_features(s).values for s in some]
     start = threading.Barrier(32)
@@ -109,12 +109,12 @@ def test_a_world_is_loaded_only_with_a_scene_of_its_object_types(scenes):
 
 
 def _child_features(scene, queue):
-    inherited = len(simulation._WORLDS.__dict__.get("worlds", {}))
+    inherited = len(simulation._WORLDS)
     queue.put((inherited, scene_features(scene).values))
 
 
 def test_a_forked_child_builds_its_own_worlds_and_gets_the_same_features(scenes):
-    expected = scene_features(scenes[0]).values  # this thread's world exists before the fork
+    expected = scene_features(scenes[0]).values  # the process has an idle world when it forks
     context = multiprocessing.get_context("fork")
     queue = context.Queue()
     child = context.Process(target=_child_features, args=(scenes[0], queue))

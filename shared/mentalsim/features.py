@@ -206,7 +206,7 @@ def scene_features(
 ) -> SceneFeatures:
     """The features of a scene's initial settled state.
 
-    The scene is settled in this thread's world of its scenario and object types
+    The scene is settled in an idle world of its scenario and object types
     (:func:`mentalsim.simulation.reused_physics`, issue 16), which simulates bitwise as a new
     ``Physics``; the values are those of issue 4's path within :data:`FEATURE_TOLERANCE`.
 

@@ -3,12 +3,12 @@ target 7 ms of CPU).
 
 On generated 4-object scenes of both scenarios (seeded, one variant each), every scene's
 :func:`mentalsim.features.scene_features` (in one encoding) is timed ``repeats`` times as the
-API's model path runs it: in one warm worker thread (its first request of each scenario, which
-builds the thread's worlds, is not timed) with the shipped visibility calibration already
-loaded, visibility included (pybullet runs on one core). Reported in milliseconds of wall time
-and of CPU time (``time.process_time``): median, mean, 95th percentile and maximum over all
-timings, the CPU median per scenario, the CPU time of each scenario's first request, and the
-CPU medians of the parts: getting the scene's world, settling it, the visibility image
+API's model path runs it: in one warm worker thread (the first request of each scenario, which
+builds that scenario's world, is reported apart) with the shipped visibility calibration
+already loaded, visibility included (pybullet runs on one core). Reported in milliseconds of
+wall time and of CPU time (``time.process_time``): median, mean, 95th percentile and maximum
+over all timings, the CPU median per scenario, the CPU time of each scenario's first request,
+and the CPU medians of the parts: getting the scene's world, settling it, the visibility image
 (render, back-projection, hulls) and everything else.
 """
 
@@ -44,7 +44,7 @@ def _cpu_ms(function) -> tuple[float, object]:
 
 
 def _parts(scene) -> dict[str, float]:
-    """CPU milliseconds of the parts of one scene's features, on the thread's warm world."""
+    """CPU milliseconds of the parts of one scene's features, on the scenario's warm world."""
     with ExitStack() as stack:
         load, physics = _cpu_ms(lambda: stack.enter_context(reused_physics(scene)))
         settle, _ = _cpu_ms(lambda: physics.settle(scene.ids))
@@ -84,7 +84,7 @@ def run_benchmark(
             return worker.submit(function, *args).result()
 
         first = {}
-        for name, scene in scenes:  # the worker's first request of each scenario builds
+        for name, scene in scenes:  # the first request of each scenario builds its world
             if name not in first:
                 first[name] = run(_request, scene, encoding, calibrations[name])[1]
         per_scene, timings = [], []

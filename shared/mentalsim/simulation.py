@@ -17,9 +17,10 @@ first time, whatever ran in between (``../shared/notes/pybullet-facts.md``). A c
 ``Physics`` empties its client (``resetSimulation``) and keeps it for the next one in the same
 process: connecting costs about 11 ms, and an emptied client simulates exactly as a new one.
 The spare clients and the stdout redirect around a connect are locked: the API creates
-``Physics`` in many threads at once. The scene features keep built worlds per thread
-(:func:`reused_physics`): a world loaded with a scene of the same object types
-(:meth:`Physics.load`) keeps its statics and simulates bitwise as a new one.
+``Physics`` in many threads at once. The scene features keep idle built worlds in the process
+(:func:`reused_physics`), each used by one thread at a time: a world loaded with a scene of
+the same object types (:meth:`Physics.load`) keeps its statics and simulates bitwise as a new
+one.
 """
 
 from __future__ import annotations
@@ -104,8 +105,8 @@ _PARKING_SPACING = 2.0  # metres between parked objects
 _SPARE_CLIENTS: list[BulletClient] = []  # connecting costs ~11 ms, emptying one ~0.1 ms
 _MAX_SPARE_CLIENTS = 2
 _SPARE_LOCK = threading.Lock()  # the API's threads share the spares (E4)
-_WORLDS = threading.local()  # each thread's built worlds by scenario and object types
-_WORLDS_PER_THREAD = 2
+_WORLDS: list[tuple[tuple, Physics]] = []  # idle built worlds (key, world), last used last
+_MAX_WORLDS = 4  # idle worlds kept: each holds a client, about 25 MiB (issue 16)
 
 
 def _before_fork() -> None:  # no thread is inside a redirect or the pool while it forks
@@ -116,7 +117,7 @@ def _before_fork() -> None:  # no thread is inside a redirect or the pool while 
 def _after_fork(child: bool) -> None:
     if child:
         _SPARE_CLIENTS.clear()  # a child starts its own clients
-        _WORLDS.__dict__.clear()  # and worlds (the other threads' went with the threads)
+        _WORLDS.clear()  # and its own worlds
     _SPARE_LOCK.release()
     _OUTPUT_LOCK.release()
 
@@ -741,13 +742,15 @@ class Physics:
 
 @contextlib.contextmanager
 def reused_physics(scene: Scene) -> Iterator[Physics]:
-    """``Physics(scene)`` from this thread's worlds (issue 16): the world last used with the
-    scene's scenario and object types, loaded with the scene (:meth:`Physics.load`), or a new
-    one. The thread keeps it for its next scene (``_WORLDS_PER_THREAD`` worlds, the least
-    recently used closed first); a world whose use raised is closed."""
-    worlds = _WORLDS.__dict__.setdefault("worlds", {})
+    """``Physics(scene)`` from this process's idle worlds (issue 16): the one last used with
+    the scene's scenario and object types, loaded with the scene (:meth:`Physics.load`), or a
+    new one; the caller's thread has it alone until the block ends. It is then kept for the
+    next scene (``_MAX_WORLDS`` idle worlds, the least recently used closed first), or closed
+    if the block raised."""
     key = (scene.scenario, tuple(o.type for o in scene.objects))
-    physics = worlds.pop(key, None)
+    with _SPARE_LOCK:
+        found = [k for k, (world_key, _) in enumerate(_WORLDS) if world_key == key]
+        physics = _WORLDS.pop(found[-1])[1] if found else None
     try:
         if physics is None:
             physics = Physics(scene)
@@ -758,6 +761,8 @@ def reused_physics(scene: Scene) -> Iterator[Physics]:
         if physics is not None:
             physics.close()
         raise
-    worlds[key] = physics
-    while len(worlds) > _WORLDS_PER_THREAD:
-        worlds.pop(next(iter(worlds))).close()
+    with _SPARE_LOCK:
+        _WORLDS.append((key, physics))
+        evicted = _WORLDS.pop(0)[1] if len(_WORLDS) > _MAX_WORLDS else None
+    if evicted is not None:
+        evicted.close()
