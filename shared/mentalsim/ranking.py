@@ -285,8 +285,12 @@ default=None
         Y : ndarray of int64 of shape (n_samples, n_labels)
             Rankings, ``Y[s, j]`` the position of label j, 1 = first.
         """
+        return self.rank_pairs(self.predict_proba_pairs(X))
+
+    def rank_pairs(self, P: np.ndarray) -> np.ndarray:
+        """The rankings :meth:`predict` gives for pairwise confidences ``P`` of shape
+        (n_samples, n_labels, n_labels), as :meth:`predict_proba_pairs` returns them."""
         w = self._vote_weights()
-        P = self.predict_proba_pairs(X)
         votes = (P > 0.5).astype(float) if self.voting == "binary" else P
         if w is not None:
             votes = np.where(votes > 0.5, w * votes, 0.0)

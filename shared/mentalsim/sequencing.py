@@ -99,9 +99,9 @@ def _predict(scene: Scene, model: RPCRanker, visibility) -> tuple[list[str], np.
         encoding=encoding_of(model.feature_names_in_),
         visibility=visibility(scene) if visibility else None,
     )
-    x = features.values[None, :]
-    order = ranks_to_order(model.predict(x)[0])
-    return [scene.ids[i] for i in order], model.predict_proba_pairs(x)[0]
+    pairs = model.predict_proba_pairs(features.values[None, :])
+    order = ranks_to_order(model.rank_pairs(pairs)[0])
+    return [scene.ids[i] for i in order], pairs[0]
 
 
 def _plan_matrix(sequence: list[str], objects: list[str]) -> np.ndarray:
