@@ -137,21 +137,40 @@ def test_migrate_installs_the_shipped_champions_only_into_a_database_it_creates(
     assert keys == sorted(entry["object_set"] for entry in shipped.entries())
 
 
+@pytest.fixture(scope="module")
+def re_derived(tmp_path_factory):
+    """Each shipped champion's recorded command, run as a user runs it from the repository's
+    root, all at once (one core each): object set -> the directory it wrote."""
+    import shlex
+    import subprocess
+    import sys
+
+    root = shipped.DIRECTORY.parents[3]
+    runs = {}
+    for entry in shipped.entries():
+        words = shlex.split(entry["command"])
+        assert words[:3] == ["mentalsim", "dataset", "fit"] and words[-1] == "--ship"
+        out = tmp_path_factory.mktemp("re-derived")
+        command = [sys.executable, "-m", "mentalsim.cli", *words[1:], str(out)]
+        runs[entry["object_set"]] = (
+            out,
+            subprocess.Popen(
+                command, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+            ),
+        )
+    done = {}
+    for key, (out, process) in runs.items():
+        _, error = process.communicate(timeout=600)
+        assert process.returncode == 0, error[-2000:]
+        done[key] = out
+    return done
+
+
 @pytest.mark.parametrize("entry", shipped.entries(), ids=lambda e: e["object_set"])
 def test_each_shipped_champion_is_re_derived_byte_for_byte_by_its_recorded_command(
-    entry, tmp_path, capsys, monkeypatch
+    entry, re_derived
 ):
     """The index's command is the truth about a shipped model: run from the repository's root
     with the shipped data sets, it writes the very file that is shipped."""
-    import shlex
-
-    from mentalsim.cli import main
-
-    root = shipped.DIRECTORY.parents[3]
-    monkeypatch.chdir(root)
-    words = shlex.split(entry["command"])
-    assert words[:3] == ["mentalsim", "dataset", "fit"] and words[-1] == "--ship"
-    assert main([*words[1:], str(tmp_path)]) == 0
-    capsys.readouterr()
-    shipped_file = shipped.DIRECTORY / entry["file"]
-    assert (tmp_path / entry["file"]).read_bytes() == shipped_file.read_bytes()
+    written = re_derived[entry["object_set"]] / entry["file"]
+    assert written.read_bytes() == (shipped.DIRECTORY / entry["file"]).read_bytes()
