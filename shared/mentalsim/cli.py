@@ -293,10 +293,19 @@ def _cmd_bench_features(args) -> int:
 
 
 def _cmd_bench_factory(args) -> int:
-    from mentalsim.factory_benchmark import run_benchmark
+    from mentalsim.factory_benchmark import run_benchmark, run_external
 
-    report = run_benchmark(jobs=args.jobs, repetitions=args.repetitions, progress=not args.json)
+    if args.external:
+        report = run_external(jobs=args.jobs, repetitions=args.repetitions, workers=args.workers)
+    else:
+        report = run_benchmark(jobs=args.jobs, repetitions=args.repetitions, progress=not args.json)
     return _print_report(report, args.json)
+
+
+def _cmd_bench_ranking(args) -> int:
+    from mentalsim import ranking_benchmark
+
+    return ranking_benchmark.run(args)
 
 
 def _cmd_bench_api(args) -> int:
@@ -526,6 +535,13 @@ def _build_parser() -> argparse.ArgumentParser:
     factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")
     factory.add_argument("--jobs", type=_positive, default=8, help="variants to plan")
     factory.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")
+    factory.add_argument(
+        "--external", action="store_true",
+        help="through the factory of DATABASE_URL and REDIS_URL and its running workers",
+    )  # fmt: skip
+    factory.add_argument(
+        "--workers", type=_positive, default=1, help="--external: start once this many work"
+    )
     factory.add_argument("--json", action="store_true")
     factory.set_defaults(func=_cmd_bench_factory)
     planner = benches.add_parser(
@@ -575,13 +591,20 @@ def _build_parser() -> argparse.ArgumentParser:
 
     trainer_cli.add_bench(benches, positive=_positive)
 
-    from mentalsim import ranking_benchmark
-
     ranking = benches.add_parser(
         "ranking", help="RPC on the label-ranking benchmark data sets (10-fold CV)"
     )
-    ranking_benchmark.add_arguments(ranking)
-    ranking.set_defaults(func=ranking_benchmark.run)
+    ranking.add_argument(
+        "--data", type=Path, metavar="DIR",
+        help="directory of label-ranking *.csv files (default: $MENTALSIM_LABEL_RANKING_DATA, "
+        "else ../shared/data/label_ranking beside the repository)",
+    )  # fmt: skip
+    ranking.add_argument("--json", action="store_true", help="print the results as JSON")
+    ranking.add_argument(
+        "--no-speed", action="store_true",
+        help="skip the speed measurement on 40,000 synthetic samples (about 20 s)",
+    )  # fmt: skip
+    ranking.set_defaults(func=_cmd_bench_ranking)
     return parser
 
 

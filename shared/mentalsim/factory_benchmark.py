@@ -10,6 +10,10 @@ In one run, on a private embedded Redis and SQLite database under a temporary di
 ``overhead_1_worker`` is the factory's wall time per job with one worker over the direct task
 time, minus one: the cost of the queue and the database. ``speedup_2_workers`` is the ratio of
 the two throughputs. Workers are started and report ``working`` before the clock starts.
+
+``--external`` (:func:`run_external`) sends the same jobs to the factory the settings point at
+instead, planned by the workers that serve it: ``scripts/bench-compose`` measures worker
+containers this way (issue 15).
 """
 
 from __future__ import annotations
@@ -53,6 +57,64 @@ def _wait(condition, timeout: float) -> None:
         time.sleep(_POLL)
 
 
+def _through(
+    settings, name: str, scenes, repetitions: int, seed: int, workers: int = 1
+) -> tuple[float, int]:
+    """Seconds from sending ``scenes``' jobs (campaign ``name``) until the factory of
+    ``settings`` has finished them all, once at least ``workers`` workers are working; and how
+    many were working then."""
+    engine = make_engine(settings.database_url)
+    sessions = make_sessions(engine)
+    try:
+
+        def working() -> int:
+            with sessions() as session:
+                return session.query(Worker).filter(Worker.state == "working").count()
+
+        _wait(lambda: working() >= workers, 120)
+        workers = working()
+        with sessions.begin() as session:
+            spec = CampaignSpec(
+                name=name, scenario="logistics", object_set=[], variants=1,
+                repetitions=repetitions, seed=seed,
+            )  # fmt: skip
+            campaign = get_or_create_campaign(session, spec)
+            ids = enqueue_scenes(session, campaign, [[s] for (s,) in scenes])
+        start = time.perf_counter()
+        send_queued(sessions, partial(send_jobs, producer(settings)), ids)
+
+        def done() -> bool:
+            with sessions() as session:
+                finished = (
+                    session.query(Job)
+                    .filter(Job.id.in_(ids), Job.status.in_(("done", "failed")))
+                    .count()
+                )
+            return finished == len(ids)
+
+        _wait(done, 3600)
+        return time.perf_counter() - start, workers
+    finally:
+        engine.dispose()
+
+
+def run_external(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, workers: int = 1) -> dict:
+    """The jobs of :func:`run_benchmark` through the factory the settings point at
+    (``DATABASE_URL``, ``REDIS_URL``) once ``workers`` of its workers are working (e.g.
+    containers), under a new campaign ``bench-external-<time>``."""
+    scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], jobs, seed=seed, variants=1)
+    wall, workers = _through(
+        load_settings(), f"bench-external-{time.time_ns()}", scenes, repetitions, seed, workers
+    )
+    return {
+        "jobs": jobs,
+        "repetitions": repetitions,
+        "workers": workers,
+        "seconds_per_job": wall / jobs,
+        "plans_per_hour": jobs * repetitions * 3600 / wall,
+    }
+
+
 def run_benchmark(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, progress=True) -> dict:
     from mentalsim.embedded import Factory
 
@@ -79,37 +141,9 @@ def run_benchmark(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, progre
         settings = load_settings(env)
         for workers in (1, 2):
             with Factory(settings, workers=workers, env=env):
-                engine = make_engine(settings.database_url)
-                sessions = make_sessions(engine)
-
-                def ready(sessions=sessions) -> bool:
-                    with sessions() as session:
-                        return session.query(Worker).filter(Worker.state == "working").count() > 0
-
-                _wait(ready, 120)
-                with sessions.begin() as session:
-                    spec = CampaignSpec(
-                        name=f"bench-{workers}", scenario="logistics", object_set=[],
-                        variants=1, repetitions=repetitions, seed=seed,
-                    )  # fmt: skip
-                    campaign = get_or_create_campaign(session, spec)
-                    ids = enqueue_scenes(session, campaign, [[s] for (s,) in scenes])
-                start = time.perf_counter()
-                send_queued(sessions, partial(send_jobs, producer(settings)), ids)
-
-                def done(sessions=sessions, ids=ids) -> bool:
-                    with sessions() as session:
-                        finished = (
-                            session.query(Job)
-                            .filter(Job.id.in_(ids), Job.status.in_(("done", "failed")))
-                            .count()
-                        )
-                    return finished == len(ids)
-
-                _wait(done, 3600)
-                wall = time.perf_counter() - start
-                engine.dispose()
-            results[workers] = wall
+                results[workers], _ = _through(
+                    settings, f"bench-{workers}", scenes, repetitions, seed
+                )
     per_job_1 = results[1] / jobs
     return {
         "jobs": jobs,

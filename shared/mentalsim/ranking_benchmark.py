@@ -35,23 +35,6 @@ _SPEED_FITS = 5  # median of this many fits
 _PREDICT_CALLS = 1000
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the benchmark's options to its ``mentalsim bench ranking`` parser."""
-    parser.add_argument(
-        "--data",
-        type=Path,
-        metavar="DIR",
-        help=f"directory of label-ranking *.csv files (default: ${DATA_ENV}, else "
-        "../shared/data/label_ranking beside the repository)",
-    )
-    parser.add_argument("--json", action="store_true", help="print the results as JSON")
-    parser.add_argument(
-        "--no-speed",
-        action="store_true",
-        help="skip the speed measurement on 40,000 synthetic samples (about 20 s)",
-    )
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print a Markdown table (or JSON with ``--json``) on stdout."""
     directory = find_data_dir(args.data)
