@@ -75,13 +75,18 @@ services:
   worker:
     <<: *mentalsim
     command: mentalsim worker --concurrency 1
+    environment:
+      <<: *environment
+      MENTALSIM_ALIVE_FILE: /home/mentalsim/var/worker.alive  # touched at every stored heartbeat
     depends_on:
       redis:
         condition: service_healthy
       migrate:
         condition: service_completed_successfully
     healthcheck:
-      test: ["CMD", "mentalsim", "status", "--check-worker"]  # this container's worker reports
+      # this container's worker stored a heartbeat within MENTALSIM_STALE_AFTER (a file's age:
+      # `mentalsim status --check-worker` says the same from the database, at 1 s of CPU a check)
+      test: ["CMD-SHELL", "test $$(( $$(date +%s) - $$(stat -c %Y /home/mentalsim/var/worker.alive) )) -lt $${MENTALSIM_STALE_AFTER:-120}"]
       interval: "${MENTALSIM_HEALTH_INTERVAL:-30s}"
       timeout: 10s
       retries: 3

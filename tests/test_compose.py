@@ -70,7 +70,10 @@ def _service(
 ) -> tuple[list[str], dict[str, str]]:
     service = _compose()["services"][name]
     env = dict(os.environ, MENTALSIM_VAR=str(tmp_path / "var"))
-    env.update({k: _resolve(v, redis_address, database) for k, v in service["environment"].items()})
+    env.update({
+        k: _resolve(v, redis_address, database).replace("/home/mentalsim/var", env["MENTALSIM_VAR"])
+        for k, v in service["environment"].items()
+    })  # fmt: skip
     env["MENTALSIM_HEARTBEAT"] = "0.5"
     env["MENTALSIM_API_KEY"] = env.get("MENTALSIM_API_KEY") or "compose-test-key-0123456789"  # .env
     command = shlex.split(service["command"])
@@ -134,6 +137,8 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
             env=env, check=True, capture_output=True, text=True, timeout=60,
         )  # fmt: skip
         assert '"done": 1' in status.stdout
+        alive = Path(worker_env["MENTALSIM_ALIVE_FILE"])  # the container's healthcheck reads it
+        assert time.time() - alive.stat().st_mtime < 5
         api_command, api_env = _service("api", tmp_path, redis_address, compose_database)
         api_env["MENTALSIM_API_PORT"] = str(port := free_port())  # the host side of 8000:8000
         api = subprocess.Popen(api_command, env=api_env, stdout=log, stderr=log)

@@ -202,16 +202,18 @@ def enqueue_campaign(
 
 
 def _cmd_status(args) -> int:
-    from mentalsim.factory import status_summary
     from mentalsim.settings import load_settings
-    from mentalsim.storage import make_engine, make_sessions, migrate
 
     settings = load_settings()
+    if args.check_worker:
+        return _check_worker(settings.database_url, settings.stale_after)
+
+    from mentalsim.factory import status_summary
+    from mentalsim.storage import make_engine, make_sessions, migrate
+
     migrate(settings.database_url)
     with make_sessions(make_engine(settings.database_url))() as session:
         summary = status_summary(session, stale_after=settings.stale_after)
-    if args.check_worker:
-        return _check_worker(summary["workers"], settings.stale_after)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -246,16 +248,30 @@ def _cmd_jobs_requeue(args) -> int:
     return 0
 
 
-def _check_worker(workers: list[dict], stale_after: float) -> int:
-    """The healthcheck of a worker container: a worker of this host reports in time."""
+def _check_worker(database_url: str, stale_after: float) -> int:
+    """The healthcheck of a worker container: a worker of this host reports in time. It runs
+    every few seconds in every worker container, so it reads the workers table and nothing
+    else: no migration, no domain imports (0.5 s of CPU instead of 3 s)."""
+    from sqlalchemy import select
+
+    from mentalsim.storage import Worker, database_now, make_engine, make_sessions
+
     host = socket.gethostname()
-    mine = [w for w in workers if w["name"].endswith(f"@{host}") and w["state"] != "stopped"]
-    alive = [w for w in mine if w["heartbeat_age"] < stale_after]
+    engine = make_engine(database_url)
+    with make_sessions(engine)() as session:
+        now = database_now(session)
+        mine = [
+            (w.name, w.state, (now - w.heartbeat_at).total_seconds())
+            for w in session.scalars(select(Worker).where(Worker.state != "stopped"))
+            if w.name.endswith(f"@{host}")
+        ]
+    engine.dispose()
+    alive = [(name, state) for name, state, age in mine if age < stale_after]
     if alive:
-        print(f"worker {alive[0]['name']}: {alive[0]['state']}")
+        print(f"worker {alive[0][0]}: {alive[0][1]}")
         return 0
     if mine:
-        age = min(w["heartbeat_age"] for w in mine)
+        age = min(age for _, _, age in mine)
         print(f"mentalsim: no heartbeat from a worker on {host} for {age:.0f} s", file=sys.stderr)
     else:
         print(f"mentalsim: no worker on {host} has reported", file=sys.stderr)

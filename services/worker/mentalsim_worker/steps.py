@@ -5,10 +5,11 @@ other live workers of its host reported as theirs (:func:`mentalsim.factory.sibl
 issue 15), lets the :class:`LoadGate` decide whether the worker may take new work (cancelling
 or re-adding the queue consumer), stores the worker's state, host and own CPU with its
 heartbeat (:func:`mentalsim.factory.record_worker`: a changed state also goes into the
-workers' history), and, holding a Redis lease so that one worker of the pool
-does it at a time (:func:`mentalsim.queue.lease`), requeues jobs whose heartbeat went stale and
-sends the queued jobs that have no message (enqueued while the broker was down, requeued, or
-lost in a broker restart).
+workers' history), touches ``MENTALSIM_ALIVE_FILE`` once the database took it (the
+container's healthcheck: a file's age costs nothing to read), and, holding a Redis lease so
+that one worker of the pool does it at a time (:func:`mentalsim.queue.lease`), requeues jobs
+whose heartbeat went stale and sends the queued jobs that have no message (enqueued while the
+broker was down, requeued, or lost in a broker restart).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import threading
 from datetime import datetime
 from functools import partial
+from pathlib import Path
 
 import redis
 from celery import bootsteps
@@ -101,6 +103,9 @@ class FactoryStep(bootsteps.StartStopStep):
             log.info("worker %s: %s -> %s (other CPU %.0f%%)", self.name, self.state, state, other)
             self.state = state
         self._record(state, host, other, own)
+        if alive := os.environ.get("MENTALSIM_ALIVE_FILE"):
+            Path(alive).parent.mkdir(parents=True, exist_ok=True)
+            Path(alive).touch()
         self._reap()
 
     def _record(
