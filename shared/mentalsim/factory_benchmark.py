@@ -22,6 +22,7 @@ import os
 import socket
 import tempfile
 import time
+from datetime import timedelta
 from functools import partial
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from mentalsim.generation import generate_scenes
 from mentalsim.queue import producer, send_jobs
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.settings import load_settings
-from mentalsim.storage import Job, Worker, make_engine, make_sessions
+from mentalsim.storage import Job, Worker, database_now, make_engine, make_sessions
 
 _POLL = 0.05  # seconds
 
@@ -67,9 +68,14 @@ def _through(
     sessions = make_sessions(engine)
     try:
 
-        def working() -> int:
+        def working() -> int:  # and alive: a killed worker's row may still say working
             with sessions() as session:
-                return session.query(Worker).filter(Worker.state == "working").count()
+                since = database_now(session) - timedelta(seconds=settings.stale_after)
+                return (
+                    session.query(Worker)
+                    .filter(Worker.state == "working", Worker.heartbeat_at >= since)
+                    .count()
+                )
 
         _wait(lambda: working() >= workers, 120)
         workers = working()
