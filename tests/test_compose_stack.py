@@ -2,7 +2,7 @@
 
 One stack for the module, under a project name of its own, from the image that conftest.py
 builds: Redis and PostgreSQL run from that image too (docker/), so no registry is needed. It
-comes up with two workers and docker-compose.remote.yml's published ports, answers a scene
+comes up with three workers and docker-compose.remote.yml's published ports, answers a scene
 through the API, and then survives the faults of issue 15, each checked on a small campaign
 whose every sample must be stored exactly once: PostgreSQL restarted (the API answers 503
 meanwhile), Redis SIGKILLed and started again, a worker cut off the network for longer than
@@ -86,7 +86,7 @@ class Stack:
         return dict(line.split() for line in out.splitlines())
 
     def sql(self, query: str) -> str:
-        """One query's rows through psql in the postgres container (no port is published)."""
+        """One query's rows through psql in the postgres container."""
         return self.run(
             "exec", "-T", "-e", f"PGPASSWORD={self.env['POSTGRES_PASSWORD']}", "postgres",
             "psql", "-h", "127.0.0.1", "-U", "mentalsim", "-d", "mentalsim", "-tAc", query,
@@ -106,6 +106,8 @@ class Stack:
         of = f"JOIN campaigns c ON c.id = j.campaign_id WHERE c.name = '{campaign}'"
 
         def done() -> bool:
+            failed = self.sql(f"SELECT j.error FROM jobs j {of} AND j.status = 'failed'")
+            assert not failed, f"a job of campaign {campaign} failed: {failed}"
             jobs, finished = self.sql(
                 f"SELECT count(*), count(*) FILTER (WHERE j.status = 'done') FROM jobs j {of}"
             ).split("|")
@@ -141,14 +143,14 @@ class Stack:
 
 @pytest.fixture(scope="module")
 def stack(image):
-    """The stack up with two workers and every container healthy; ``down -v`` afterwards."""
+    """The stack up with three workers and every container healthy; ``down -v`` afterwards."""
     _, tag = image
     stack = Stack(tag)
     started = time.monotonic()
     try:
-        stack.run("up", "-d", "--scale", "worker=2", timeout=UP_TIMEOUT)
+        stack.run("up", "-d", "--scale", "worker=3", timeout=UP_TIMEOUT)
         wait_for(
-            lambda: len(h := stack.health()) == 7 and set(h.values()) == {"healthy"},
+            lambda: len(h := stack.health()) == 8 and set(h.values()) == {"healthy"},
             UP_TIMEOUT, "every container of the stack to be healthy", every=1,
         )  # fmt: skip
         stack.up_seconds = time.monotonic() - started
@@ -161,10 +163,10 @@ def stack(image):
         stack.run("down", "-v", "-t", "5", timeout=300, check=False)
 
 
-def test_the_stack_comes_up_healthy_with_two_workers_on_one_host(stack):
-    assert len(stack.containers("worker")) == 2
+def test_the_stack_comes_up_healthy_with_three_workers_on_one_host(stack):
+    assert len(stack.containers("worker")) == 3
     rows = stack.sql("SELECT host_id FROM workers WHERE state <> 'stopped'").split()
-    assert len(rows) == 2 and len(set(rows)) == 1  # the kernel's boot id, shared by containers
+    assert len(rows) == 3 and len(set(rows)) == 1  # the kernel's boot id, shared by containers
     assert stack.sql("SHOW password_encryption") == "scram-sha-256"
     assert stack.sql("SELECT current_setting('TimeZone')") == "Europe/Berlin"  # TZ passed on
 
@@ -272,7 +274,7 @@ def test_a_sigkilled_redis_started_again_loses_no_job(stack):
 def test_a_worker_cut_off_longer_than_stale_after_stores_no_duplicate(stack):
     stack.enqueue("cut-off", "--scenes", "2", "--variants", "1", "--repetitions", "8")
     running = wait_for(lambda: len(r := stack.running_jobs("cut-off")) == 2 and r, 120,
-                       "both workers to run a job of the campaign", every=0.5)  # fmt: skip
+                       "two workers to run a job of the campaign", every=0.5)  # fmt: skip
     job, victim = next(iter(running.items()))
     network = f"{stack.project}_default"
     subprocess.run(["docker", "network", "disconnect", network, victim], check=True,
@@ -344,8 +346,8 @@ def test_a_trained_campaign_completes_while_a_worker_container_is_killed_mid_job
         ).split()
         return max(map(float, values), default=0.0)
 
-    wait_for(lambda: len(running_on_workers()) == 2, 120, "both workers to run a job", every=0.5)
-    # both containers busy: each gate counts the other's CPU as own work, not as other work
+    wait_for(lambda: len(running_on_workers()) >= 2, 120, "two workers to run a job", every=0.5)
+    # two containers busy: each gate counts the other's CPU as own work, not as other work
     wait_for(lambda: sibling_subtracted() > 10, 30, "a gate to leave its sibling out", every=0.5)
     victim = running_on_workers()[0]
     subprocess.run(["docker", "kill", victim], check=True, capture_output=True, timeout=60)
