@@ -20,6 +20,7 @@ import json
 import os
 import secrets
 import socket
+import statistics
 import subprocess
 import threading
 import time
@@ -34,6 +35,7 @@ from factory_support import free_port, wait_for
 SERVICES = ("redis", "postgres", "worker", "api", "dashboard", "trainer")
 FILES = ("docker-compose.yml", "docker-compose.remote.yml")  # the ports remote workers use
 UP_TIMEOUT = 300  # seconds from `up` to every container healthy
+DEFAULT_LOAD_THRESHOLD = 50  # % (MENTALSIM_LOAD_THRESHOLD); the stack runs with 100
 
 
 class Stack:
@@ -260,6 +262,9 @@ def test_the_api_answers_503_not_500_while_postgres_restarts(stack):
         done.set()
         poller.join()
     assert set(answers) == {200, 503}, answers  # the next test's campaign: the workers too
+    dashboard = f"http://127.0.0.1:{stack.dashboard_port}/api/factory"
+    wait_for(lambda: httpx.get(dashboard, timeout=30).status_code == 200, 60,
+             "the dashboard to answer again", every=0.5)  # fmt: skip
 
 
 def test_a_sigkilled_redis_started_again_loses_no_job(stack):
@@ -349,6 +354,12 @@ def test_a_trained_campaign_completes_while_a_worker_container_is_killed_mid_job
     wait_for(lambda: len(running_on_workers()) >= 2, 120, "two workers to run a job", every=0.5)
     # two containers busy: each gate counts the other's CPU as own work, not as other work
     wait_for(lambda: sibling_subtracted() > 10, 30, "a gate to leave its sibling out", every=0.5)
+    busy = "SELECT other_cpu FROM workers WHERE state = 'working' AND own_cpu > 20"
+    seen = []  # what the busy workers' gates took for other work (%)
+    for _ in range(8):
+        seen += map(float, stack.sql(busy).split())
+        time.sleep(0.5)
+    assert seen and statistics.median(seen) < DEFAULT_LOAD_THRESHOLD, seen  # would not pause
     victim = running_on_workers()[0]
     subprocess.run(["docker", "kill", victim], check=True, capture_output=True, timeout=60)
 
