@@ -285,6 +285,18 @@ def test_factory_benchmark_compares_the_factory_with_direct_planning():
     assert report["overhead_1_worker"] > -0.5  # the factory cannot be much faster than direct
 
 
+def test_the_external_factory_benchmark_names_a_database_it_cannot_use(tmp_path):
+    env = dict(os.environ, DATABASE_URL=f"sqlite:///{tmp_path / 'empty.db'}",
+               MENTALSIM_VAR=str(tmp_path / "var"))  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-m", "mentalsim.cli", "bench", "factory", "--external"],
+        env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "the factory's database (sqlite:///" in done.stderr
+    assert "cannot be used: no such table: workers" in done.stderr
+
+
 def test_a_queued_job_whose_message_was_lost_is_sent_again_once_the_queue_is_empty(
     tmp_path, monkeypatch
 ):

@@ -26,8 +26,10 @@ from datetime import timedelta
 from functools import partial
 from pathlib import Path
 
+from sqlalchemy.exc import SQLAlchemyError
 from tqdm import tqdm
 
+from mentalsim.errors import MentalsimError
 from mentalsim.factory import (
     CampaignSpec,
     enqueue_scenes,
@@ -38,7 +40,7 @@ from mentalsim.factory import (
 from mentalsim.generation import generate_scenes
 from mentalsim.queue import producer, send_jobs
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.settings import load_settings
+from mentalsim.settings import load_settings, redacted
 from mentalsim.storage import Job, Worker, database_now, make_engine, make_sessions
 
 _POLL = 0.05  # seconds
@@ -50,11 +52,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait(condition, timeout: float) -> None:
+def _wait(condition, timeout: float, what: str = "the factory benchmark") -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         if time.monotonic() > deadline:
-            raise TimeoutError("the factory benchmark timed out")
+            raise MentalsimError(f"{what} timed out after {timeout:.0f} s")
         time.sleep(_POLL)
 
 
@@ -77,7 +79,7 @@ def _through(
                     .count()
                 )
 
-        _wait(lambda: working() >= workers, 120)
+        _wait(lambda: working() >= workers, 120, f"waiting for {workers} working worker(s)")
         workers = working()
         with sessions.begin() as session:
             spec = CampaignSpec(
@@ -108,10 +110,17 @@ def run_external(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, workers
     """The jobs of :func:`run_benchmark` through the factory the settings point at
     (``DATABASE_URL``, ``REDIS_URL``) once ``workers`` of its workers are working (e.g.
     containers), under a new campaign ``bench-external-<time>``."""
+    settings = load_settings()
     scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], jobs, seed=seed, variants=1)
-    wall, workers = _through(
-        load_settings(), f"bench-external-{time.time_ns()}", scenes, repetitions, seed, workers
-    )
+    try:
+        wall, workers = _through(
+            settings, f"bench-external-{time.time_ns()}", scenes, repetitions, seed, workers
+        )
+    except SQLAlchemyError as error:
+        raise MentalsimError(
+            f"the factory's database ({redacted(settings.database_url)}) cannot be used: "
+            f"{str(getattr(error, 'orig', None) or error).splitlines()[0]}"
+        ) from None
     return {
         "jobs": jobs,
         "repetitions": repetitions,
