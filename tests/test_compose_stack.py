@@ -356,7 +356,8 @@ def test_a_trained_campaign_completes_while_a_worker_container_is_killed_mid_job
     wait_for(lambda: sibling_subtracted() > 10, 30, "a gate to leave its sibling out", every=0.5)
     busy = "SELECT other_cpu FROM workers WHERE state = 'working' AND own_cpu > 20"
     seen = []  # what the busy workers' gates took for other work (%)
-    for _ in range(8):
+    deadline = time.monotonic() + 30  # a slow machine's workers may be between heartbeats
+    while len(seen) < 4 and time.monotonic() < deadline:
         seen += map(float, stack.sql(busy).split())
         time.sleep(0.5)
     assert seen and statistics.median(seen) < DEFAULT_LOAD_THRESHOLD, seen  # would not pause

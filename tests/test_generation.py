@@ -11,8 +11,8 @@ from conftest import make_scene
 from mentalsim.clustering import clusters, plan_scene
 from mentalsim.generation import generate_scenes, write_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.scene import check_in_workspace, load_scene
-from mentalsim.simulation import Physics
+from mentalsim.scene import check_in_workspace, load_scene, parse_scene
+from mentalsim.simulation import REST_CHECK, Physics
 
 
 def test_generated_scenes_are_identical_for_the_same_seed():
@@ -37,6 +37,17 @@ def test_generated_scenes_rest_inside_the_workspace_with_the_published_object_se
                         for o in scene.objects
                     ]
                 assert max(moved) < 0.01  # settled scenes stay put
+
+
+def test_a_generated_scene_started_in_a_new_world_is_at_rest_at_once():
+    """Scene 11 of the held-out container seed (``bench strategy``) once came to rest only in
+    the world that dropped it: started anew from its poses, its boxes slid for the whole 3 s of
+    settling (720 steps of every plan and every API request). Its stored form is at rest now."""
+    (group,) = generate_scenes(BUILTIN_SCENARIOS["logistics"], 1, seed=1013, first=11, variants=2)
+    for scene in group:
+        stored = parse_scene(scene.to_dict())
+        with Physics(stored) as physics:
+            assert physics.settle(stored.ids) == REST_CHECK  # at rest at the first check
 
 
 def test_variants_of_a_scene_differ_but_stay_close():

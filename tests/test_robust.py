@@ -102,7 +102,9 @@ def test_on_a_scene_whose_nominal_optimum_is_brittle_the_robust_answer_does_less
 
 
 def test_a_robust_answer_reports_its_expected_damage_spread_and_lost_objects(regrasp_scene):
-    answer = plan_robust(regrasp_scene, seed=0, time_budget=1.5, processes=2)
+    # 5 s: time for runs under noise on a machine 3x slower than the development one, where
+    # 1.5 s gave only the nominal plan (an answer with no runs reports no spread)
+    answer = plan_robust(regrasp_scene, seed=0, time_budget=5, processes=2)
     report = answer.to_dict()
     assert sorted(report["sequence"]) == sorted(regrasp_scene.ids)
     low, high = report["damage_range"]

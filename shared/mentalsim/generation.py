@@ -3,7 +3,10 @@
 Objects are spawned in clusters around random centroids drawn from the scenario's spawn region,
 each with a random 6-D pose, so that they are likely to touch, support or obstruct each other.
 Interpenetrations are removed (the paper uses PROMTS; here each object is raised until it
-overlaps nothing already placed), then the scene is dropped and settled until at rest. A scene
+overlaps nothing already placed), then the scene is dropped and settled until at rest. The
+settled poses are then started again in a new world, as every user of the scene starts them
+(a world that dropped the objects keeps their contacts' history, a new one does not): where they
+still move, they are settled there and taken again, up to :data:`_RESETTLES` times. A scene
 that does not come to rest inside the workspace is drawn again.
 
 Variants of a base scene (paper: 5; variant 0 is the base scene itself) perturb the settled
@@ -28,7 +31,7 @@ from mentalsim.catalogue import BUILTIN_TYPES, ObjectType
 from mentalsim.errors import SceneError
 from mentalsim.scenarios import Scenario
 from mentalsim.scene import Scene, SceneObject, canonical_order, check_in_workspace
-from mentalsim.simulation import Physics
+from mentalsim.simulation import REST_CHECK, Physics
 
 VARIANT_POSITION_NOISE = 0.01  # metres per horizontal axis
 VARIANT_TILT_NOISE = 0.25  # radians of roll and pitch
@@ -38,6 +41,7 @@ _SETTLE_SECONDS = 4.0
 _REST_LINEAR = 0.001  # m/s: a training scene is settled more strictly than a removal
 _REST_ANGULAR = 0.01  # rad/s
 _MAX_ATTEMPTS = 50
+_RESETTLES = 3  # new worlds a scene's poses get to come to rest in at the first rest check
 _REDRAWS = 3  # further random streams tried for a scene index whose stream gives no stable scene
 
 
@@ -111,13 +115,26 @@ def _drop(scenario: Scenario, spawns: list[_Spawn]) -> Scene | None:
         if not physics.at_rest(ids, _REST_LINEAR, _REST_ANGULAR):
             return None
         settled = [o.with_pose(physics.pose(o.id)[:3], physics.pose(o.id)[3:]) for o in objects]
-    scene = Scene(scenario, tuple(canonical_order(settled)))
-    try:
-        for o in scene.objects:
-            check_in_workspace(scenario, o)
-    except SceneError:
-        return None
-    return scene
+    return _at_rest_anew(Scene(scenario, tuple(canonical_order(settled))))
+
+
+def _at_rest_anew(scene: Scene) -> Scene | None:
+    """``scene`` with poses at rest at the first rest check of a new world (what the planner and
+    the features start from), settled again in new worlds as needed; ``None`` if they never
+    come to rest so, or leave the workspace."""
+    for _ in range(_RESETTLES + 1):
+        try:
+            for o in scene.objects:
+                check_in_workspace(scene.scenario, o)
+        except SceneError:
+            return None
+        with Physics(scene, validate=False) as physics:
+            if physics.settle(scene.ids) <= REST_CHECK:
+                return scene
+            scene = scene.with_objects(
+                o.with_pose(physics.pose(o.id)[:3], physics.pose(o.id)[3:]) for o in scene.objects
+            )
+    return None
 
 
 def generate_scene(

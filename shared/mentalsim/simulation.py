@@ -95,7 +95,7 @@ _MOVED_TRANSLATION = 0.02  # metres: the active object moved during the approach
 _MOVED_ROTATION = 0.2  # radians
 _REST_LINEAR = 0.005  # m/s below which an object is at rest
 _REST_ANGULAR = 0.05  # rad/s
-_REST_CHECK = 8  # steps between rest tests
+REST_CHECK = 8  # steps between rest tests
 _MAX_SETTLE = 1.5  # seconds of settling after a removal
 _MAX_INITIAL_SETTLE = 3.0  # seconds of settling of a new scene
 _PARKING_Z = -10.0  # metres: removed objects rest on a platform far below the workspace
@@ -449,7 +449,7 @@ class Physics:
             self._step()
             if record is not None:
                 record()
-            if steps % _REST_CHECK == 0 and self.at_rest(object_ids, linear, angular):
+            if steps % REST_CHECK == 0 and self.at_rest(object_ids, linear, angular):
                 break
         return steps
 
