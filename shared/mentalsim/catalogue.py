@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -56,14 +57,22 @@ class Shape:
         return float(ConvexHull(np.array(self.vertices)).volume)
 
     def model_points(self) -> np.ndarray:
-        """Points whose convex hull is the object's model, shape (k, 3) (Algorithm 1, line 2)."""
+        """Points whose convex hull is the object's model, shape (k, 3) (Algorithm 1, line 2);
+        made once per shape (an API request asks for them about 20 times): never modify them.
+        Not flagged read-only, since scipy's ``Rotation.apply`` refuses read-only arrays."""
+        return self._model_points
+
+    @cached_property
+    def _model_points(self) -> np.ndarray:
         from mentalsim import cost
 
         if self.kind == "box":
-            return cost.box_points(self.size)
-        if self.kind == "cylinder":
-            return cost.cylinder_points(self.radius, self.height, segments=_CYLINDER_SEGMENTS)
-        return np.array(self.vertices)
+            points = cost.box_points(self.size)
+        elif self.kind == "cylinder":
+            points = cost.cylinder_points(self.radius, self.height, segments=_CYLINDER_SEGMENTS)
+        else:
+            points = np.array(self.vertices)
+        return points
 
     def principal_axes(self) -> np.ndarray:
         """Unit outward normals of the grasp faces in the object frame, shape (6, 3) (Sec. 2.1.2).
