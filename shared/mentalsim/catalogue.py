@@ -67,12 +67,10 @@ class Shape:
         from mentalsim import cost
 
         if self.kind == "box":
-            points = cost.box_points(self.size)
-        elif self.kind == "cylinder":
-            points = cost.cylinder_points(self.radius, self.height, segments=_CYLINDER_SEGMENTS)
-        else:
-            points = np.array(self.vertices)
-        return points
+            return cost.box_points(self.size)
+        if self.kind == "cylinder":
+            return cost.cylinder_points(self.radius, self.height, segments=_CYLINDER_SEGMENTS)
+        return np.array(self.vertices)
 
     def principal_axes(self) -> np.ndarray:
         """Unit outward normals of the grasp faces in the object frame, shape (6, 3) (Sec. 2.1.2).
