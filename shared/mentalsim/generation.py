@@ -114,8 +114,13 @@ def _drop(scenario: Scenario, spawns: list[_Spawn]) -> Scene | None:
         physics.settle(ids, _SETTLE_SECONDS, linear=_REST_LINEAR, angular=_REST_ANGULAR)
         if not physics.at_rest(ids, _REST_LINEAR, _REST_ANGULAR):
             return None
-        settled = [o.with_pose(physics.pose(o.id)[:3], physics.pose(o.id)[3:]) for o in objects]
+        settled = _posed(physics, objects)
     return _at_rest_anew(Scene(scenario, tuple(canonical_order(settled))))
+
+
+def _posed(physics: Physics, objects) -> list[SceneObject]:
+    """The objects at their poses in ``physics``."""
+    return [o.with_pose(*np.split(physics.pose(o.id), [3])) for o in objects]
 
 
 def _at_rest_anew(scene: Scene) -> Scene | None:
@@ -131,9 +136,7 @@ def _at_rest_anew(scene: Scene) -> Scene | None:
         with Physics(scene, validate=False) as physics:
             if physics.settle(scene.ids) <= REST_CHECK:
                 return scene
-            scene = scene.with_objects(
-                o.with_pose(physics.pose(o.id)[:3], physics.pose(o.id)[3:]) for o in scene.objects
-            )
+            scene = scene.with_objects(_posed(physics, scene.objects))
     return None
 
 
