@@ -1,4 +1,8 @@
-"""Shared test data: small scenes built in one place, and a fresh registry database."""
+"""Shared test data: small scenes built in one place, and a fresh registry database.
+
+``scripts/test`` runs the tests in two passes: every module not marked ``serial`` on one
+process per core (pytest-xdist, whole modules to a process, so that module fixtures are made
+once), then the ``serial`` ones alone, because they measure wall time or the host's load."""
 
 from __future__ import annotations
 
@@ -10,6 +14,11 @@ from docker_support import build_image
 from factory_support import fresh_database
 from mentalsim.scene import parse_scene
 from mentalsim.storage import make_engine, make_sessions
+
+
+def pytest_collection_modifyitems(items):
+    """The soak first: its minutes of wall time are filled by the other processes' modules."""
+    items.sort(key=lambda item: item.path.name != "test_soak.py")
 
 
 def make_scene(scenario: str, *objects: tuple[str, str, list[float]]):

@@ -17,6 +17,8 @@ import pytest
 from factory_support import free_port, wait_for
 from mentalsim.embedded import api_command
 
+pytestmark = pytest.mark.serial  # budgets and latencies in wall time: alone (scripts/test)
+
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).resolve().parents[1]
 MAX_PLANS = 2
@@ -78,7 +80,8 @@ def test_the_whole_request_budget_is_honoured_on_a_12_object_scene(api):
     assert len(body["clusters"]) == 3
     for cluster in body["clusters"]:
         assert isinstance(cluster["plan_complete"], bool) and cluster["plan_source"]
-        if cluster["plan_source"] in ("nearest-first", "highest-first"):
+        unscored = cluster["runs"] < 3  # too few runs under noise to overrule the search
+        if cluster["plan_source"] in ("nearest-first", "highest-first") and unscored:
             assert cluster["plan_complete"] is False  # no search found an order in time
 
 

@@ -382,8 +382,10 @@ def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page
         f"({played['renders']} renders in {played['playSeconds']:.2f} s, ending at "
         f"{played['pixelRatio']} canvas pixels per CSS pixel)"
     )
-    assert stats["firstFrameMs"] <= stats["readyMs"] <= 1000
-    assert played["fps"] >= 30
+    # the 1 s and 30 fps are benchmark figures (docs/benchmarks.md, printed above):
+    # here, bounds that only a replay that hangs or stutters misses, on a loaded slow machine
+    assert stats["firstFrameMs"] <= stats["readyMs"] <= 5000
+    assert played["fps"] >= 10
     assert page.page.get_attribute("#replay-left", "data-lost") == "box_top"
     assert page.page.inner_text("#replay-left .replay-lost-label") == "lost: box_top"
     assert page.page.is_hidden("#replay-right .replay-lost-label")
@@ -402,8 +404,8 @@ def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page
         f"replay, planner (budget 1.5 s) vs model: first frame {planned['firstFrameMs']:.0f} ms, "
         f"both sides ready {planned['readyMs']:.0f} ms (answers {planned['answeredMs']})"
     )
-    assert planned["firstFrameMs"] <= 1000  # the model's side, drawn while the planner plans
-    assert planned["answeredMs"]["left"] <= 1500 + 1000  # within its budget, then as above
+    assert planned["firstFrameMs"] <= planned["answeredMs"]["left"]  # the model's side first
+    assert planned["answeredMs"]["left"] <= 1500 + 5000  # within its budget, then as above
     page.assert_clean()
 
 

@@ -13,6 +13,10 @@ from __future__ import annotations
 
 import subprocess
 
+import pytest
+
+pytestmark = pytest.mark.serial  # with the compose stack: one image build per session
+
 
 def _run(image, *command: str, timeout: float = 120) -> subprocess.CompletedProcess:
     docker, tag = image

@@ -195,6 +195,7 @@ def test_a_scene_that_fails_validation_becomes_a_failed_job_with_a_readable_reas
         assert done.status == "done"
 
 
+@pytest.mark.serial  # the gate reads the host's CPU load
 def test_a_worker_pauses_while_the_host_is_busy_with_other_work_and_resumes_after(tmp_path):
     burn = "import time\nend = time.time() + 60\nwhile time.time() < end: pass\n"
     with fresh_database("sqlite", tmp_path) as database, redis_server(tmp_path / "r") as broker:

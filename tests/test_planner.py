@@ -164,6 +164,7 @@ def test_scene_without_a_strictly_feasible_order_still_gets_a_full_sequence():
     assert result.pruned["active_moved"] > 0
 
 
+@pytest.mark.serial  # the robust answers' wall time
 def test_planner_benchmark_reports_the_figures_the_issue_names():
     from mentalsim import planner_benchmark
 

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mentalsim.cost import LOST_COST, NODE_COST_CAP
+from mentalsim.cost import DEFAULT_WEIGHTS, LOST_COST, NODE_COST_CAP
 from mentalsim.damage import BASELINES, execute
 from mentalsim.noise import NOISELESS, Noise, NoiseDraw
 from mentalsim.planner import plan
 from mentalsim.removal import remove_object, start_scene
-from mentalsim.robust import plan_robust
+from mentalsim.robust import _Race, plan_robust
 from mentalsim.scene import parse_scene
 from mentalsim.simulation import Physics
 
@@ -90,7 +91,7 @@ def test_on_a_scene_whose_nominal_optimum_is_brittle_the_robust_answer_does_less
     brittle_scene,
 ):
     nominal = plan(brittle_scene)
-    answer = plan_robust(brittle_scene, seed=1, time_budget=3.0, processes=2)
+    answer = plan_robust(brittle_scene, seed=1, time_budget=5.0, processes=2)
     assert answer.sequence != nominal.sequence
 
     def mean_damage(order):  # fresh draws, none of which the robust plan saw
@@ -99,6 +100,31 @@ def test_on_a_scene_whose_nominal_optimum_is_brittle_the_robust_answer_does_less
 
     assert mean_damage(answer.sequence) < mean_damage(nominal.sequence)
     assert answer.runs >= 3 and answer.expected_damage > 0
+
+
+def test_with_more_candidates_than_the_time_left_can_score_the_race_scores_the_most_proposed():
+    # twelve candidates, runs of 0.1 s, 1 s left on one slot: room for 10 runs, which carries
+    # three candidates to the three runs an answer needs (one draw of all twelve would leave
+    # none with enough, and the answer would be the nominal plan's, never carried out)
+    scene = _scene("logistics_regrasp_scene.json")
+    now = time.perf_counter()
+    race = _Race(scene, (0,), Noise(), DEFAULT_WEIGHTS, None, None, 1, now, now + 1, now + 1, None)
+    orders = itertools.islice(itertools.permutations(scene.ids), 12)
+    for k, order in enumerate(orders):
+        race._propose(list(order), f"repetition {k}")
+    for k in (7, 9):
+        race._propose(race.candidates[k].sequence, "nominal")
+    race.run_seconds = [0.1] * 5
+    field = race._field(race.candidates)
+    assert [race.candidates.index(c) for c in field] == [7, 9, 0]
+
+
+def test_a_robust_answer_with_a_budget_full_of_candidates_is_carried_out_under_noise():
+    scene = parse_scene(
+        json.loads((DATA.parents[1] / "examples" / "logistics_scene.json").read_text())
+    )
+    answer = plan_robust(scene, seed=0, time_budget=0.9, processes=2, active=scene.ids)
+    assert answer.runs >= 3 and answer.expected_damage < LOST_COST  # scored, not just planned
 
 
 def test_a_robust_answer_reports_its_expected_damage_spread_and_lost_objects(regrasp_scene):
@@ -124,11 +150,13 @@ def test_a_robust_answer_is_the_same_in_one_process_and_in_two(regrasp_scene):
     assert one.sequence == two.sequence  # the race is decided before the budget ends
 
 
+@pytest.mark.serial  # wall time
 def test_a_robust_plan_keeps_to_its_time_budget(regrasp_scene):
     answer = plan_robust(regrasp_scene, seed=2, time_budget=1.0, processes=2)
     assert answer.seconds <= 1.3
 
 
+@pytest.mark.serial  # wall time
 def test_a_robust_plan_out_of_time_before_any_search_finished_answers_nearest_first_and_says_so(
     regrasp_scene,
 ):

@@ -19,7 +19,8 @@ uses those repetitions to answer:
 3. **racing**: draw after draw, every live candidate is carried out, and one whose damage
    exceeds the leader's draw by draw by more than two standard errors of the differences is
    dropped, until the budget ends or the race is decided (one candidate left with
-   ``ENOUGH_RUNS`` runs, or every one left with ``MAX_RUNS``);
+   ``ENOUGH_RUNS`` runs, or every one left with ``MAX_RUNS``); when the time left cannot carry
+   every candidate to three runs, only a field of them that it can is scored (``_field``);
 4. **answer**: of the live candidates with at least three runs, the one with the lowest mean
    damage over the draws all of them saw, with its spread over its runs; with none, the
    nominal plan's sequence, and without one (the budget ended before the nominal search found
@@ -340,10 +341,30 @@ class _Race:
         """A cautious duration: the 90th percentile of those measured so far."""
         return float(np.percentile(seconds, 90)) if seconds else default
 
+    def _field(self, alive: list[Candidate]) -> list[Candidate]:
+        """The live candidates the time left can carry to the runs an answer needs
+        (``_MIN_RUNS_TO_ANSWER``): those with runs first, then those proposed by more plans,
+        then the earlier proposed, each admitted while the runs still needed by it and by those
+        before it fit in the slots until the deadline (with too many candidates for the time,
+        scoring all of them once would leave none with enough runs)."""
+        per_run = self._estimate(self.run_seconds, 0.07)
+        room = (self.deadline - time.perf_counter()) * self.slots / per_run
+        ranked = sorted(
+            alive, key=lambda c: (-min(len(c.runs), _MIN_RUNS_TO_ANSWER), -len(c.sources))
+        )
+        field, needed = [], 0
+        for c in ranked:
+            needed += max(_MIN_RUNS_TO_ANSWER - len(c.runs), 0)
+            if needed > room and field:
+                break
+            field.append(c)
+        return field
+
     def _next_runs(self) -> tuple[int, list[Candidate]] | None:
         """The draw to carry out next and its candidates: the earliest draw some live candidate
         still lacks (so that all are compared on the same draws), else a new one."""
-        alive = [c for c in self.candidates if not c.dropped and len(c.runs) < MAX_RUNS]
+        alive = self._field([c for c in self.candidates if not c.dropped])
+        alive = [c for c in alive if len(c.runs) < MAX_RUNS]
         for j in range(self.draws):
             if j in self.bad_draws:
                 continue
@@ -371,10 +392,12 @@ class _Race:
                     continue
                 return
             j, candidates = choice
-            if now + len(candidates) * self._estimate(self.run_seconds, 0.07) > self.deadline:
+            fit = int((self.deadline - now) / self._estimate(self.run_seconds, 0.07))
+            if fit < 1:
                 if j == self.draws - 1 and all(j not in c.runs for c in self.candidates):
                     self.draws -= 1  # not begun after all
                 return
+            candidates = candidates[:fit]  # the field's order: the first ones first
             for c in candidates:
                 c.in_flight.add(j)
             orders = [c.sequence for c in candidates]

@@ -88,7 +88,8 @@ class ClusterPublic(BaseModel):
     plan_source: str | None = Field(
         None,
         description="plan: who proposed the answer: nominal, repetition k, runner-up, or "
-        "nearest-first / highest-first when no search found a better order in time",
+        "nearest-first / highest-first (which won the race under noise, or, with fewer than "
+        "3 runs, no search found an order in time)",
     )
     expected_damage: float | None = Field(
         None, description="plan: mean damage of the order carried out under perception noise"
