@@ -842,7 +842,7 @@ def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside
         for operation in schema.get_all_operations():
             strategy = operation.ok().as_strategy()
 
-            @settings(max_examples=25, deadline=None, database=None,
+            @settings(max_examples=25, deadline=None, database=None, derandomize=True,
                       suppress_health_check=list(HealthCheck))  # fmt: skip
             @given(case=strategy)
             def check(case):
@@ -856,7 +856,8 @@ def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside
                 check()
             except Exception as error:  # collect every operation's failure, then report all
                 failures.append(f"{operation.ok().label}: {error}")
-    assert not failures, "\n\n".join(failures)
+    if failures:  # without a traceback: formatting this test's once crashed pytest itself
+        pytest.fail("\n\n".join(failures), pytrace=False)  # ("AST constructor recursion ...")
 
 
 def test_a_fresh_install_answers_the_readme_curl_with_the_shipped_learned_order(

@@ -46,7 +46,16 @@ from mentalsim.queue import producer, send_jobs
 from mentalsim.scenarios import load_scenario
 from mentalsim.scene import load_scene
 from mentalsim.settings import load_settings
-from mentalsim.storage import Campaign, Job, Scene, Variant, make_engine, make_sessions, utcnow
+from mentalsim.storage import (
+    Campaign,
+    Job,
+    Scene,
+    Variant,
+    database_now,
+    make_engine,
+    make_sessions,
+    utcnow,
+)
 
 EXAMPLES = Path(__file__).parent.parent / "examples"
 
@@ -351,7 +360,8 @@ def test_a_backlog_beyond_postgresqls_parameter_limit_is_sent_once_in_ticks(tmp_
 def test_a_job_whose_attempt_failed_before_its_send_was_recorded_is_sent_again(sessions, one_job):
     """R8: the message was taken and the attempt failed (requeued, no message) before the
     sender recorded the send; recording it then hid the job from the dispatcher for good."""
-    before = utcnow()  # the sender takes the time and sends; a worker takes the message
+    with sessions() as session:  # the sender takes the database's time and sends (as
+        before = database_now(session)  # dispatch does); a worker takes the message
 
     def transient_failure(*args):
         raise RuntimeError("connection reset")

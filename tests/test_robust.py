@@ -102,21 +102,28 @@ def test_on_a_scene_whose_nominal_optimum_is_brittle_the_robust_answer_does_less
     assert answer.runs >= 3 and answer.expected_damage > 0
 
 
-def test_with_more_candidates_than_the_time_left_can_score_the_race_scores_the_most_proposed():
-    # twelve candidates, runs of 0.1 s, 1 s left on one slot: room for 10 runs, which carries
-    # three candidates to the three runs an answer needs (one draw of all twelve would leave
-    # none with enough, and the answer would be the nominal plan's, never carried out)
+def test_with_more_candidates_than_time_to_score_the_nominal_and_the_most_proposed_go_first():
+    # twelve candidates, runs of 0.1 s, 1.05 s left on one slot: room for 10 runs. One draw of all
+    # twelve would leave none with the three runs an answer needs (the answer would then be the
+    # nominal plan's, never carried out); the field is carried to three runs instead: the one
+    # with runs, the nominal plan's, the one three plans proposed, then the first proposed of
+    # the rest, the search-free baselines last
     scene = _scene("logistics_regrasp_scene.json")
     now = time.perf_counter()
-    race = _Race(scene, (0,), Noise(), DEFAULT_WEIGHTS, None, None, 1, now, now + 1, now + 1, None)
-    orders = itertools.islice(itertools.permutations(scene.ids), 12)
-    for k, order in enumerate(orders):
+    end = now + 1.05
+    race = _Race(scene, (0,), Noise(), DEFAULT_WEIGHTS, None, None, 1, now, end, end, None)
+    orders = list(itertools.islice(itertools.permutations(scene.ids), 12))
+    race._propose(list(orders[0]), "nearest-first")
+    race._propose(list(orders[1]), "highest-first")
+    for k, order in enumerate(orders[2:], start=2):
         race._propose(list(order), f"repetition {k}")
-    for k in (7, 9):
-        race._propose(race.candidates[k].sequence, "nominal")
+    race._propose(list(orders[5]), "nominal")
+    race._propose(list(orders[8]), "repetition 12")
+    race._propose(list(orders[8]), "repetition 13")
+    race.candidates[10].runs = {0: (1.0, 0), 1: (1.2, 0)}
     race.run_seconds = [0.1] * 5
     field = race._field(race.candidates)
-    assert [race.candidates.index(c) for c in field] == [7, 9, 0]
+    assert [race.candidates.index(c) for c in field] == [10, 5, 8, 2]
 
 
 def test_a_robust_answer_with_a_budget_full_of_candidates_is_carried_out_under_noise():

@@ -65,6 +65,7 @@ _BUDGET_MARGIN = 0.08  # share of the budget kept free: runs take longer than es
 _MIN_RUNS_TO_DROP = 3  # runs a candidate and the leader need before one can be dropped
 _MIN_RUNS_TO_ANSWER = 3  # runs a candidate needs to be the answer (else: the nominal plan's)
 _BASELINE_CANDIDATES = ("nearest_first", "highest_first")
+_BASELINE_SOURCES = tuple(name.replace("_", "-") for name in _BASELINE_CANDIDATES)
 MAX_REPETITIONS = 20  # noisy plans proposing candidates, however long the budget
 MAX_RUNS = 30  # runs per candidate, however long the budget
 ENOUGH_RUNS = 8  # runs of the last candidate standing after which the race ends
@@ -343,15 +344,19 @@ class _Race:
 
     def _field(self, alive: list[Candidate]) -> list[Candidate]:
         """The live candidates the time left can carry to the runs an answer needs
-        (``_MIN_RUNS_TO_ANSWER``): those with runs first, then those proposed by more plans,
-        then the earlier proposed, each admitted while the runs still needed by it and by those
+        (``_MIN_RUNS_TO_ANSWER``), each admitted while the runs still needed by it and by those
         before it fit in the slots until the deadline (with too many candidates for the time,
-        scoring all of them once would leave none with enough runs)."""
+        scoring all of them once would leave none with enough runs). In order: those with
+        runs, the nominal plan's, those proposed by more plans, the baselines last."""
         per_run = self._estimate(self.run_seconds, 0.07)
         room = (self.deadline - time.perf_counter()) * self.slots / per_run
-        ranked = sorted(
-            alive, key=lambda c: (-min(len(c.runs), _MIN_RUNS_TO_ANSWER), -len(c.sources))
-        )
+
+        def rank(c: Candidate) -> tuple:
+            baseline = any(s in _BASELINE_SOURCES for s in c.sources)
+            has_runs = min(len(c.runs), _MIN_RUNS_TO_ANSWER)
+            return (-has_runs, "nominal" not in c.sources, -len(c.sources), baseline)
+
+        ranked = sorted(alive, key=rank)
         field, needed = [], 0
         for c in ranked:
             needed += max(_MIN_RUNS_TO_ANSWER - len(c.runs), 0)
@@ -473,8 +478,9 @@ class _Race:
         scene = self.scene
         if self.active is not None:
             scene = scene.with_objects(scene.object(i) for i in self.active)
-        for name in _BASELINE_CANDIDATES:  # orders that need no search: never worse than these
-            self._propose(BASELINES[name](scene, np.random.default_rng(0)), name.replace("_", "-"))
+        for name, source in zip(_BASELINE_CANDIDATES, _BASELINE_SOURCES, strict=True):
+            # orders that need no search: never worse than these
+            self._propose(BASELINES[name](scene, np.random.default_rng(0)), source)
         while True:
             self._fill()
             if not self.pending:
