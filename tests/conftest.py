@@ -1,5 +1,9 @@
 """Shared test data: small scenes built in one place, and a fresh registry database.
 
+Tiers (markers): ``integration`` (starts servers or processes: Redis, PostgreSQL, workers, the
+API, the CLI), ``browser`` (Chromium), ``compose`` (a Docker engine); every other test is
+``unit`` (in one process, physics and SQLite at most; ``scripts/test --fast``).
+
 ``scripts/test`` runs the tests in two passes: every module not marked ``serial`` on one
 process per core (pytest-xdist, whole modules to a process, so that module fixtures are made
 once), then the ``serial`` ones alone, because they measure wall time or the host's load."""
@@ -15,9 +19,15 @@ from factory_support import fresh_database
 from mentalsim.scene import parse_scene
 from mentalsim.storage import make_engine, make_sessions
 
+TIERS = ("integration", "browser", "compose")  # every other test is a unit test
+
 
 def pytest_collection_modifyitems(items):
-    """The soak first: its minutes of wall time are filled by the other processes' modules."""
+    """Unit tests marked as such; the soak first: its minutes of wall time are filled by the
+    other processes' modules."""
+    for item in items:
+        if not any(item.get_closest_marker(tier) for tier in TIERS):
+            item.add_marker(pytest.mark.unit)
     items.sort(key=lambda item: item.path.name != "test_soak.py")
 
 

@@ -17,7 +17,8 @@ import pytest
 from factory_support import free_port, wait_for
 from mentalsim.embedded import api_command
 
-pytestmark = pytest.mark.serial  # budgets and latencies in wall time: alone (scripts/test)
+# serial: budgets and latencies in wall time: alone (scripts/test)
+pytestmark = [pytest.mark.integration, pytest.mark.serial]
 
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).resolve().parents[1]

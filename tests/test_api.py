@@ -30,6 +30,8 @@ from mentalsim.scene import parse_scene
 from mentalsim.storage import Model, make_engine, make_sessions
 from mentalsim.training import object_set_key
 
+pytestmark = pytest.mark.integration  # Redis, PostgreSQL and the API
+
 ROOT = Path(__file__).resolve().parents[1]
 KEY = "test-key-0123456789"
 

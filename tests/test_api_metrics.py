@@ -10,10 +10,13 @@ import subprocess
 import sys
 
 import httpx
+import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from factory_support import free_port, redis_server, wait_for
 from mentalsim.storage import migrate
+
+pytestmark = pytest.mark.integration  # uvicorn workers
 
 KEY = "metrics-test-key-0123456789"
 

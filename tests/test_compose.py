@@ -37,6 +37,8 @@ from factory_support import (
     wait_for,
 )
 
+pytestmark = pytest.mark.integration  # the compose services as local processes
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -32,7 +32,8 @@ import pytest
 from docker_support import ROOT, compose_command
 from factory_support import free_port, wait_for
 
-pytestmark = pytest.mark.serial  # its load gates read the host's CPU: alone (scripts/test)
+# serial: its load gates read the host's CPU: alone (scripts/test)
+pytestmark = [pytest.mark.compose, pytest.mark.serial]
 
 SERVICES = ("redis", "postgres", "worker", "api", "dashboard", "trainer")
 FILES = ("docker-compose.yml", "docker-compose.remote.yml")  # the ports remote workers use

@@ -49,6 +49,8 @@ from mentalsim.storage import (
     make_sessions,
 )
 
+pytestmark = pytest.mark.browser  # Chromium against the dashboard
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "mentalsim.cli"]
 CHROMIUM = "/usr/bin/chromium"

@@ -15,7 +15,8 @@ import subprocess
 
 import pytest
 
-pytestmark = pytest.mark.serial  # with the compose stack: one image build per session
+# serial: with the compose stack: one image build per session
+pytestmark = [pytest.mark.compose, pytest.mark.serial]
 
 
 def _run(image, *command: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -31,6 +31,8 @@ from mentalsim.scene import load_scene
 from mentalsim.settings import load_settings
 from mentalsim.storage import Features, Job, Sample, Scene, Variant, make_engine, make_sessions
 
+pytestmark = pytest.mark.integration  # Redis, databases and worker processes
+
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 
 

@@ -29,7 +29,8 @@ from mentalsim.load_gate import CpuMeter, host_id, other_work
 from mentalsim.storage import Worker, database_now, make_engine, make_sessions
 from test_factory import _enqueue
 
-pytestmark = pytest.mark.serial  # the gate reads the host's CPU load: alone (scripts/test)
+# serial: the gate reads the host's CPU load: alone (scripts/test)
+pytestmark = [pytest.mark.integration, pytest.mark.serial]
 
 THRESHOLD = 30.0  # below what one busy worker of two uses on a 2-core host (50 %)
 QUIET = 15.0  # background CPU % under which two workers must not pause each other

@@ -14,6 +14,8 @@ from factory_support import fresh_database
 from mentalsim import storage
 from mentalsim.storage import Model, make_engine, make_sessions, migrate
 
+pytestmark = pytest.mark.integration  # SQLite and PostgreSQL
+
 
 def _config(url: str) -> Config:
     config = Config()

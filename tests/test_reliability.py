@@ -57,6 +57,8 @@ from mentalsim.storage import (
     utcnow,
 )
 
+pytestmark = pytest.mark.integration  # Redis, databases and worker processes
+
 EXAMPLES = Path(__file__).parent.parent / "examples"
 
 SPEC = CampaignSpec(

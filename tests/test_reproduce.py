@@ -27,6 +27,8 @@ from mentalsim.planner import PRUNE_CATEGORIES
 from mentalsim.reproduction import Config, estimate_seconds, live_factory
 from mentalsim.storage import Worker, make_engine, make_sessions, migrate, utcnow
 
+pytestmark = pytest.mark.integration  # a factory and the CLI
+
 TINY = ["--scenario", "logistics", "--scenes", "4", "--variants", "1", "--repetitions", "3",
         "--splits", "3", "--executions", "2"]  # fmt: skip
 

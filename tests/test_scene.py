@@ -116,6 +116,7 @@ def test_explicit_shapes_and_user_scenario_files_load(tmp_path):
     assert sorted(plan(loaded).sequence) == ["brick", "tin"]
 
 
+@pytest.mark.integration  # the CLI in a process
 def test_cli_reports_a_bad_scene_file_in_one_line_without_traceback(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text('{"scenario": "logistics", "objects": [')

@@ -22,6 +22,8 @@ from mentalsim.training import (
 )
 from mentalsim.training_benchmark import OBJECT_SET, synthetic_campaign
 
+pytestmark = pytest.mark.integration  # the recorded commands
+
 
 def _campaign(sessions, name="night", scenes=24, **policy):
     return synthetic_campaign(

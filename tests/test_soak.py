@@ -24,6 +24,8 @@ from mentalsim.storage import (
     make_sessions,
 )
 
+pytestmark = pytest.mark.integration  # a chaos soak of a real factory
+
 CLI = [sys.executable, "-m", "mentalsim.cli"]
 #: .ci/run sets MENTALSIM_TEST_SOAK_MINUTES=4: this test is then the issue's 4-minute CI soak
 MINUTES, SEED = os.environ.get("MENTALSIM_TEST_SOAK_MINUTES", "1.5"), 0

@@ -50,6 +50,8 @@ from mentalsim.training import (
 )
 from mentalsim.training_benchmark import LABELS, synthetic_campaign
 
+pytestmark = pytest.mark.integration  # databases and trainer processes
+
 CLI = [sys.executable, "-m", "mentalsim.cli"]
 
 

@@ -8,8 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from factory_support import all_finished, up_env, wait_for
 from mentalsim.broker import RedisServer
+
+pytestmark = pytest.mark.integration  # mentalsim up
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "mentalsim.cli"]

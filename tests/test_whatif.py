@@ -16,6 +16,8 @@ from mentalsim.damage import execute
 from mentalsim.scene import load_scene
 from mentalsim.storage import migrate
 
+pytestmark = pytest.mark.integration  # the API and the CLI
+
 ROOT = Path(__file__).resolve().parents[1]
 STACKED = ROOT / "examples" / "logistics_scene.json"  # box_top stands on box_bottom
 KEY = "test-key-0123456789"
