@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -103,6 +105,30 @@ def test_32_threads_computing_features_at_once_get_the_values_of_one_thread(scen
             assert np.array_equal(scene_values, want)
 
 
+def test_a_burst_of_32_threads_queues_for_at_most_four_worlds(scenes):
+    """Beyond ``_MAX_WORLDS`` worlds in use a thread waits for one, rather than building its
+    own: a loaded API kept building and closing worlds, and served fewer requests per second
+    the more it was asked."""
+    scene, lock, in_use, seen = scenes[0], threading.Lock(), [0], {"most": 0, "worlds": set()}
+    start = threading.Barrier(32)
+
+    def hold(_):
+        start.wait()
+        with reused_physics(scene) as physics:
+            with lock:
+                in_use[0] += 1
+                seen["most"] = max(seen["most"], in_use[0])
+                seen["worlds"].add(id(physics))
+            time.sleep(0.02)
+            with lock:
+                in_use[0] -= 1
+
+    with ThreadPoolExecutor(32) as pool:
+        list(pool.map(hold, range(32)))
+    assert seen["most"] == simulation._MAX_WORLDS == 4
+    assert len(seen["worlds"]) <= simulation._MAX_WORLDS
+
+
 def test_a_world_is_loaded_only_with_a_scene_of_its_object_types(scenes):
     with Physics(scenes[0]) as physics, pytest.raises(SceneError, match="its scenario and types"):
         physics.load(scenes[3])
@@ -111,6 +137,20 @@ def test_a_world_is_loaded_only_with_a_scene_of_its_object_types(scenes):
 def _child_features(scene, queue):
     inherited = len(simulation._WORLDS)
     queue.put((inherited, scene_features(scene).values))
+
+
+def test_a_child_forked_while_every_world_is_in_use_gets_its_own(scenes):
+    with contextlib.ExitStack() as held:
+        for _ in range(simulation._MAX_WORLDS):
+            held.enter_context(reused_physics(scenes[0]))
+        context = multiprocessing.get_context("fork")
+        queue = context.Queue()
+        child = context.Process(target=_child_features, args=(scenes[0], queue))
+        child.start()
+        _, values = queue.get(timeout=60)  # waited forever for a turn the parent held
+        child.join(60)
+    assert child.exitcode == 0
+    assert np.array_equal(values, scene_features(scenes[0]).values)
 
 
 def test_a_forked_child_builds_its_own_worlds_and_gets_the_same_features(scenes):

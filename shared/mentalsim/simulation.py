@@ -106,7 +106,8 @@ _SPARE_CLIENTS: list[BulletClient] = []  # connecting costs ~11 ms, emptying one
 _MAX_SPARE_CLIENTS = 2
 _SPARE_LOCK = threading.Lock()  # the API's threads share the spares (E4)
 _WORLDS: list[tuple[tuple, Physics]] = []  # idle built worlds (key, world), last used last
-_MAX_WORLDS = 4  # idle worlds kept: each holds a client, about 25 MiB (issue 16)
+_MAX_WORLDS = 4  # worlds in use at once, and idle worlds kept: each about 25 MiB (issue 16)
+_WORLD_TURNS = threading.BoundedSemaphore(_MAX_WORLDS)  # a thread waits for a turn to use one
 
 
 def _before_fork() -> None:  # no thread is inside a redirect or the pool while it forks
@@ -115,9 +116,11 @@ def _before_fork() -> None:  # no thread is inside a redirect or the pool while 
 
 
 def _after_fork(child: bool) -> None:
+    global _WORLD_TURNS
     if child:
         _SPARE_CLIENTS.clear()  # a child starts its own clients
         _WORLDS.clear()  # and its own worlds
+        _WORLD_TURNS = threading.BoundedSemaphore(_MAX_WORLDS)  # no other thread holds one
     _SPARE_LOCK.release()
     _OUTPUT_LOCK.release()
 
@@ -744,25 +747,28 @@ class Physics:
 def reused_physics(scene: Scene) -> Iterator[Physics]:
     """``Physics(scene)`` from this process's idle worlds (issue 16): the one last used with
     the scene's scenario and object types, loaded with the scene (:meth:`Physics.load`), or a
-    new one; the caller's thread has it alone until the block ends. It is then kept for the
-    next scene (``_MAX_WORLDS`` idle worlds, the least recently used closed first), or closed
-    if the block raised."""
+    new one; the caller's thread has it alone until the block ends. At most ``_MAX_WORLDS``
+    are in use at once: beyond that a caller waits for a turn, so that a burst of threads
+    queues for warm worlds instead of each building one (which made a loaded API slower the
+    more it was loaded). It is then kept for the next scene (``_MAX_WORLDS`` idle worlds, the
+    least recently used closed first), or closed if the block raised."""
     key = (scene.scenario, tuple(o.type for o in scene.objects))
-    with _SPARE_LOCK:
-        found = [k for k, (world_key, _) in enumerate(_WORLDS) if world_key == key]
-        physics = _WORLDS.pop(found[-1])[1] if found else None
-    try:
-        if physics is None:
-            physics = Physics(scene)
-        else:
-            physics.load(scene)
-        yield physics
-    except BaseException:
-        if physics is not None:
-            physics.close()
-        raise
-    with _SPARE_LOCK:
-        _WORLDS.append((key, physics))
-        evicted = _WORLDS.pop(0)[1] if len(_WORLDS) > _MAX_WORLDS else None
+    with _WORLD_TURNS:
+        with _SPARE_LOCK:
+            found = [k for k, (world_key, _) in enumerate(_WORLDS) if world_key == key]
+            physics = _WORLDS.pop(found[-1])[1] if found else None
+        try:
+            if physics is None:
+                physics = Physics(scene)
+            else:
+                physics.load(scene)
+            yield physics
+        except BaseException:
+            if physics is not None:
+                physics.close()
+            raise
+        with _SPARE_LOCK:
+            _WORLDS.append((key, physics))
+            evicted = _WORLDS.pop(0)[1] if len(_WORLDS) > _MAX_WORLDS else None
     if evicted is not None:
         evicted.close()
