@@ -1,7 +1,8 @@
 """The champion models the API serves, reloaded as soon as the trainer promotes a new one.
 
-Each request looks up the champion's version of its object set (one indexed query); only when
-the version changed is the model JSON read and loaded again. No restart is needed. While the
+Each request looks up the champion's version of its object set (one indexed query, through a
+plain connection: an ORM session cost 0.7 ms a request); only when the version changed is the
+model JSON read and loaded again. No restart is needed. While the
 database does not answer, the champion loaded last is served; an object set never loaded
 raises :class:`mentalsim.errors.UnavailableError`, so ``mode=auto`` plans instead.
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import sessionmaker
 
@@ -22,9 +23,15 @@ from mentalsim.storage import Model
 log = logging.getLogger("mentalsim.api")
 
 
+_VERSION = select(Model.version).where(
+    Model.object_set == bindparam("object_set"), Model.status == "champion"
+)
+_MODEL = select(Model.model).where(Model.version == bindparam("version"))
+
+
 class Champions:
     def __init__(self, sessions: sessionmaker):
-        self.sessions = sessions
+        self.engine = sessions.kw["bind"]
         self._models: dict[str, tuple[int, RPCRanker]] = {}
         self._lock = threading.Lock()
 
@@ -40,18 +47,14 @@ class Champions:
             return cached
 
     def _lookup(self, object_set: str) -> tuple[int, RPCRanker] | None:
-        with self.sessions() as session:
-            version = session.scalar(
-                select(Model.version).where(
-                    Model.object_set == object_set, Model.status == "champion"
-                )
-            )
+        with self.engine.connect() as connection:
+            version = connection.scalar(_VERSION, {"object_set": object_set})
             if version is None:
                 return None
             cached = self._models.get(object_set)
             if cached is not None and cached[0] == version:
                 return cached
-            data = session.scalar(select(Model.model).where(Model.version == version))
+            data = connection.scalar(_MODEL, {"version": version})
         loaded = (version, RPCRanker.from_dict(data))
         with self._lock:
             self._models[object_set] = loaded

@@ -97,7 +97,7 @@ class State:
         return calibration
 
 
-def _state(request: Request) -> State:
+async def _state(request: Request) -> State:  # async: no thread hop for what does no I/O
     return request.app.state.mentalsim
 
 
@@ -115,7 +115,7 @@ API_KEY = APIKeyHeader(
 )
 
 
-def _require_key(
+async def _require_key(
     state: Annotated[State, Depends(_state)],
     x_api_key: Annotated[str | None, Security(API_KEY)],
 ) -> None:
