@@ -3,7 +3,7 @@
 The machine has no container registry: the base comes from debootstrap
 (scripts/docker-base), the Python dependencies from a wheelhouse made on the host
 (scripts/wheelhouse), and the build runs with no network. Both are reused when present, so
-only the first run on a machine pays for them (docs/benchmarks.md#docker-image). Every
+only the first run on a machine pays for them (docs/benchmarks.md#docker-image-issue-15). Every
 container runs with ``--network none``. The image is conftest.py's ``image`` fixture, built
 once per session (docker_support.py): without an engine the tests skip, except on CI
 (``CI=true``) with ``docker`` on PATH, where they fail.

@@ -1,5 +1,6 @@
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -408,17 +409,23 @@ def test_loader_rejects_malformed_files_naming_the_line(tmp_path, text, message)
         load_label_ranking(path)
 
 
-def test_data_directory_comes_from_the_environment_or_beside_the_repository(tmp_path, monkeypatch):
+IRIS = Path(__file__).resolve().parent / "data" / "label_ranking" / "iris.csv"  # 150 x 4, 3 labels
+
+
+def test_data_directory_comes_from_the_option_or_the_environment_or_is_asked_for(
+    tmp_path, monkeypatch
+):
     monkeypatch.setenv(DATA_ENV, str(tmp_path))
     assert find_data_dir(None) == tmp_path
     monkeypatch.delenv(DATA_ENV)
-    assert (find_data_dir(None) / "iris.csv").is_file()
+    with pytest.raises(RankingInputError, match="pass --data DIR or set"):
+        find_data_dir(None)
     with pytest.raises(RankingInputError, match="does not exist"):
         find_data_dir(tmp_path / "missing")
 
 
 def test_benchmark_runs_on_iris_and_prints_json(tmp_path, capsys):
-    shutil.copy(find_data_dir(None) / "iris.csv", tmp_path)
+    shutil.copy(IRIS, tmp_path)
     assert main(["bench", "ranking", "--data", str(tmp_path), "--json", "--no-speed"]) == 0
     report = json.loads(capsys.readouterr().out)
     (iris,) = report["datasets"]

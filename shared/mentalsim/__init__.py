@@ -1,6 +1,7 @@
 """mentalsim: damage-avoiding manipulation planning by mental simulation.
 
-The modules follow the paper (``../shared/paper/mental-simulation-paper.md``):
+The modules follow the paper (T. Doernbach, *Self-Supervised Damage-Avoiding Manipulation
+Strategy Optimization via Mental Simulation*; ``docs/references.md#the-paper``):
 
 - :mod:`mentalsim.catalogue`, :mod:`mentalsim.scenarios`: objects and workspaces (Section 2.1)
 - :mod:`mentalsim.scene`: the scene model and its JSON format

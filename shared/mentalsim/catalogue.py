@@ -3,7 +3,7 @@
 The paper models every object by a simple primitive (Fig. 3) so that spawned scenes are stable.
 A :class:`Shape` is a box, an upright cylinder (axis along its local z) or the convex hull of a
 mesh file; an :class:`ObjectType` adds mass and friction. The published objects and their
-numbers come from ``../shared/notes/reference-facts.md``. Units: metres, kilograms.
+numbers come from ``docs/facts.md#objects``. Units: metres, kilograms.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ class ObjectType:
     name: str
     shape: Shape
     mass: float
-    friction: float = 1.0  # reference facts: mu = mu2 = 1 on every object
+    friction: float = 1.0  # mu = mu2 = 1 on every object (docs/facts.md#physics-of-the-original)
     damping: float = 0.0  # linear/angular damping; cylinders had 0.005 in the original
     description: str = ""
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
@@ -108,7 +108,8 @@ def _cylinder(name: str, radius: float, height: float, mass: float, text: str) -
     return ObjectType(name, shape, mass, damping=0.005, description=text)
 
 
-#: The seven objects of the published worlds plus a sack (reference facts), in catalogue order.
+#: The seven objects of the published worlds plus a sack (docs/facts.md#objects), in catalogue
+#: order.
 #: This order is the canonical label order of a scene's objects.
 BUILTIN_TYPES: dict[str, ObjectType] = {
     t.name: t

@@ -13,6 +13,7 @@ import os
 import sys
 from pathlib import Path
 
+from mentalsim import __version__
 from mentalsim.errors import MentalsimError
 
 
@@ -421,6 +422,7 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="mentalsim",
         description="Damage-avoiding manipulation planning by mental simulation.",
     )
+    parser.add_argument("--version", action="version", version=f"mentalsim {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = commands.add_parser("plan", help="plan the damage-minimising removal order of a scene")
@@ -596,8 +598,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     ranking.add_argument(
         "--data", type=Path, metavar="DIR",
-        help="directory of label-ranking *.csv files (default: $MENTALSIM_LABEL_RANKING_DATA, "
-        "else ../shared/data/label_ranking beside the repository)",
+        help="your directory of label-ranking *.csv files, e.g. the KEBI benchmark data sets "
+        "(docs/references.md; default: $MENTALSIM_LABEL_RANKING_DATA)",
     )  # fmt: skip
     ranking.add_argument("--json", action="store_true", help="print the results as JSON")
     ranking.add_argument(

@@ -11,8 +11,8 @@ that does not come to rest inside the workspace is drawn again.
 
 Variants of a base scene (paper: 5; variant 0 is the base scene itself) perturb the settled
 base scene with stochastic pose noise, 1 cm horizontally and 0.25 rad in roll and pitch
-(reference facts: the published variants spread by 1.4 cm and a median 0.23 rad), and drop and
-settle it again.
+(``docs/facts.md#training-scenes``: the published variants spread by 1.4 cm and a median
+0.23 rad), and drop and settle it again.
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from mentalsim.catalogue import Shape
 from mentalsim.noise import Noise
 from mentalsim.scenarios import Scenario
 
-APPROACH_OFFSET = 0.10  # metres from the grasp point along the face normal (reference facts)
+APPROACH_OFFSET = 0.10  # metres from the grasp point, along the normal (docs/facts.md#the-shelf)
 _MIN_FACING = 0.2  # cosine: faces turned further away from the robot are not grasped
 _FREE_MARGIN = 0.01  # metres a pre-grasp point must stay clear of static geometry
 _REACH_SOFTNESS = 0.03  # metres: width of the planner's success fall-off at the reach limit

@@ -1,5 +1,5 @@
-"""Reader for label-ranking data files (the benchmark data sets in
-``../shared/data/label_ranking/`` and any file in their format).
+"""Reader for label-ranking data files: the KEBI benchmark data sets of Cheng and Hüllermeier
+(``docs/references.md#label-ranking-benchmark-data``, not shipped) and any file in their format.
 
 Format: a header line ``n_samples,n_features,n_labels``, then one line per sample holding
 ``n_features`` numbers and then ``n_labels`` ranks, ``rank[j]`` the position of label j

@@ -2,7 +2,7 @@
 
 The worker service (``services/worker``) consumes it; anything that enqueues (the CLI, later
 the API and the trainer) produces with :func:`send_jobs`. Configuration lives here once, as
-data, so producers and consumers cannot disagree (``../shared/notes/service-facts.md``).
+data, so producers and consumers cannot disagree (``docs/facts.md#celery-for-long-tasks``).
 """
 
 from __future__ import annotations

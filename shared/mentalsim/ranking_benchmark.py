@@ -63,22 +63,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def find_data_dir(given: Path | None) -> Path:
-    """``given``, else ``$MENTALSIM_LABEL_RANKING_DATA``, else the handbook's
-    ``shared/data/label_ranking`` beside the repository holding this module or the cwd."""
+    """``given``, else ``$MENTALSIM_LABEL_RANKING_DATA``: the user's directory of the benchmark
+    data sets (``docs/references.md#label-ranking-benchmark-data``)."""
     if given is None and os.environ.get(DATA_ENV):
         given = Path(os.environ[DATA_ENV])
-    if given is not None:
-        if not given.is_dir():
-            raise RankingInputError(f"label-ranking data directory {given} does not exist")
-        return given
-    for start in (Path(__file__).resolve().parent, Path.cwd().resolve()):
-        for directory in (start, *start.parents):
-            candidate = directory.parent / "shared" / "data" / "label_ranking"
-            if (directory / "pyproject.toml").is_file() and candidate.is_dir():
-                return candidate
-    raise RankingInputError(
-        f"no label-ranking data directory found: pass --data DIR or set {DATA_ENV}"
-    )
+    if given is None:
+        raise RankingInputError(
+            f"no label-ranking data directory: pass --data DIR or set {DATA_ENV} "
+            "(the data sets: docs/references.md)"
+        )
+    if not given.is_dir():
+        raise RankingInputError(f"label-ranking data directory {given} does not exist")
+    return given
 
 
 class PlainRPC:

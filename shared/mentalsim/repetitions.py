@@ -5,9 +5,9 @@ result does not depend on how repetitions are spread over processes. The first-r
 give a histogram (Figs. 11-12, centre) and the pairwise preference weights w_ij (Eq. 4.5).
 A repetition whose noisy world does not settle inside the workspace (an object rolls off) is a
 failed repetition, listed in ``Repetitions.unsettled``, not a failed scene. Repetitions run in
-forked processes: pybullet holds the GIL while stepping, so threads would not
-help (``../shared/notes/pybullet-facts.md``); forking (not spawning) keeps the API usable from a
-plain script without a ``__main__`` guard.
+forked processes: pybullet holds the GIL while stepping, so threads would not help
+(``docs/facts.md#threads-do-not-parallelise-stepping``); forking (not spawning) keeps the API
+usable from a plain script without a ``__main__`` guard.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Scenarios (Section 2.1): the workspace, its static geometry and the robot that works in it.
 
-Frames as in the published worlds (``../shared/notes/reference-facts.md``): the robot stands in
+Frames as in the published worlds (``docs/facts.md#frames``): the robot stands in
 front of the workspace looking along +x, z is up, y points to the robot's left.
 
 - ``logistics``: a container, inner space x 2.1..3.94, y -1.065..1.065, z 0.16..2.56, walls and
@@ -97,7 +97,7 @@ class Scenario:
     spawn_lo: tuple[float, float, float]  # where training scene clusters are centred
     spawn_hi: tuple[float, float, float]
     object_set: tuple[str, ...]  # the object types of the published scenes
-    static_friction: float = 100.0  # reference facts: 100 on container floor / shelf
+    static_friction: float = 100.0  # container floor, shelf (docs/facts.md#physics-of-the-original)
     max_objects: int = 12
     description: str = ""
     camera: Camera | None = None  # the robot's depth sensor; None: :func:`default_camera`

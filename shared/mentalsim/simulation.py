@@ -13,7 +13,7 @@ object's pose is recorded at every step. Free-space stretches of a motion, where
 bounding box touches nothing, are skipped by teleporting: they cannot change the outcome.
 
 Determinism: ``deterministicOverlappingPairs`` makes a restored state simulate exactly as the
-first time, whatever ran in between (``../shared/notes/pybullet-facts.md``). A closed
+first time, whatever ran in between (``docs/facts.md#deterministic-restores``). A closed
 ``Physics`` empties its client (``resetSimulation``) and keeps it for the next one in the same
 process: connecting costs about 11 ms, and an emptied client simulates exactly as a new one.
 The spare clients and the stdout redirect around a connect are locked: the API creates

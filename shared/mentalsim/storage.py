@@ -2,9 +2,9 @@
 
 SQLAlchemy 2 with Alembic migrations (``mentalsim/migrations``). SQLite is the embedded default:
 several worker processes write to it, so every connection runs in WAL mode with a busy timeout
-and every transaction starts with ``BEGIN IMMEDIATE`` (``../shared/notes/service-facts.md``:
-plain transactions lost updates or raised "database is locked"). PostgreSQL (psycopg 3) serves a
-cluster. Engines must be created after a fork, never before.
+and every transaction starts with ``BEGIN IMMEDIATE`` (plain transactions lost updates or raised
+"database is locked": ``docs/facts.md#sqlite-with-several-writer-processes``). PostgreSQL
+(psycopg 3) serves a cluster. Engines must be created after a fork, never before.
 
 The jobs table is the source of truth for the state of the work; the broker only carries job
 ids. Samples are unique per (variant, repetition), so storing a retried job's result twice
