@@ -88,9 +88,21 @@ def test_auto_mode_predicts_with_the_champion_of_the_object_set(client):
 
 
 def test_plan_mode_always_plans(client):
-    body = client.post("/v1/sequence?mode=plan", json=_example_in_the_trained_object_set()).json()
+    # 5 s: the nominal search must finish although the soak, run beside it, loads the other core
+    example = _example_in_the_trained_object_set()
+    body = client.post("/v1/sequence?mode=plan&budget=5", json=example).json()
     assert body["method"] == "plan" and body["model_version"] is None
     assert body["clusters"][0]["plan_complete"] is True
+
+
+def test_the_planning_processes_run_at_a_lower_priority_than_the_server(client):
+    """So that a burst of plans leaves the server the CPU to answer /healthz and the model path."""
+    from mentalsim_api.deps import PLANNING_NICENESS
+
+    pool = client.app.state.mentalsim.planning_pool()
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    theirs = {pool.submit(os.getpriority, os.PRIO_PROCESS, 0).result(60) for _ in range(4)}
+    assert theirs == {min(19, mine + PLANNING_NICENESS)}
 
 
 def test_model_mode_uses_the_model_and_refuses_an_object_set_without_one(client):

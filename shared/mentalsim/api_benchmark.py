@@ -10,8 +10,9 @@ anytime deployment); for ``auto`` the latencies of kept and of rejected predicti
 apart.
 
 ``--fleet`` measures issue 16's fleet instead, on 2 uvicorn workers: one client in a loop;
-Poisson arrivals at a fixed rate (the open loop: latency counts from each request's scheduled
-arrival, so a slow answer delays no later request's clock); the highest rate whose p99 stays
+Poisson arrivals at a fixed rate from a lean keep-alive HTTP/1.1 client (the open loop: latency
+counts from each request's scheduled arrival, so a slow answer delays no later request's
+clock); the highest rate whose p99 stays
 under 250 ms with no error (saturation: rising rates, 15 s each, up to the first that fails);
 and a burst of 64 concurrent ``mode=plan`` requests with ``budget=600`` on a 12-object scene
 while a probe asks ``/healthz`` every 20 ms.
@@ -23,6 +24,7 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -31,6 +33,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from importlib.resources import files
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -189,6 +192,59 @@ def run_benchmark(*, requests: int = 400, workers: int = 1, mode: str = "model")
     }  # fmt: skip
 
 
+_CONTENT_LENGTH = re.compile(rb"\r\ncontent-length:[ \t]*(\d+)", re.IGNORECASE)
+
+
+class _Connections:
+    """Keep-alive HTTP/1.1 connections to the API, opened as requests need them: the open
+    loop's load generator. It shares the server's two cores, and httpx's asynchronous client
+    took 2.6-3.1 ms of CPU a request there (a fifth of the server's), so it writes the request
+    and reads the answer's length-delimited body itself. A reused connection that the server
+    closed while idle is tried once more on a new one, as HTTP clients do."""
+
+    def __init__(self, url: str):
+        parts = urlsplit(url)
+        self.host, self.port = parts.hostname, parts.port
+        self._idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self._all: list[asyncio.StreamWriter] = []
+
+    async def post(self, target: str, body: bytes) -> int:
+        """The status of one ``POST target`` with a JSON ``body``; 0 if it failed."""
+        request = (
+            b"POST %s HTTP/1.1\r\nhost: %s:%d\r\ncontent-type: application/json\r\n"
+            b"content-length: %d\r\n\r\n%s"
+            % (target.encode(), self.host.encode(), self.port, len(body), body)
+        )
+        for reused in (bool(self._idle), False):
+            try:
+                reader, writer = self._idle.pop() if reused else await self._connect()
+            except OSError:
+                return 0
+            try:
+                async with asyncio.timeout(60):
+                    writer.write(request)
+                    head = await reader.readuntil(b"\r\n\r\n")
+                    length = _CONTENT_LENGTH.search(head)
+                    await reader.readexactly(int(length[1]) if length else 0)
+            except (OSError, TimeoutError, asyncio.IncompleteReadError, asyncio.LimitOverrunError):
+                writer.close()
+                if reused:
+                    continue
+                return 0
+            self._idle.append((reader, writer))
+            return int(head[9:12])
+        return 0
+
+    async def _connect(self):
+        reader, writer = await asyncio.open_connection(self.host, self.port)
+        self._all.append(writer)
+        return reader, writer
+
+    def close(self) -> None:
+        for writer in self._all:
+            writer.close()
+
+
 async def _open_loop(url: str, bodies, rate: float, seconds: float, rng) -> dict:
     """Poisson arrivals at ``rate`` per second for ``seconds``, ``mode=model``: latency from
     each request's scheduled arrival to its answer."""
@@ -196,22 +252,19 @@ async def _open_loop(url: str, bodies, rate: float, seconds: float, rng) -> dict
     arrivals = np.cumsum(gaps)
     arrivals = arrivals[arrivals < seconds]
     loop = asyncio.get_running_loop()
-    limits = httpx.Limits(max_connections=1024, max_keepalive_connections=256)
-    async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client:
-        start = loop.time() + 0.1
+    encoded = [json.dumps(body).encode() for body in bodies]
+    connections = _Connections(url)
+    start = loop.time() + 0.1
 
-        async def one(k: int, at: float) -> tuple[float, int]:
-            await asyncio.sleep(max(0.0, start + at - loop.time()))
-            try:
-                response = await client.post(
-                    "/v1/sequence?mode=model", json=bodies[k % len(bodies)]
-                )
-                status = response.status_code
-            except httpx.HTTPError:
-                status = 0
-            return loop.time() - (start + at), status
+    async def one(k: int, at: float) -> tuple[float, int]:
+        await asyncio.sleep(max(0.0, start + at - loop.time()))
+        status = await connections.post("/v1/sequence?mode=model", encoded[k % len(encoded)])
+        return loop.time() - (start + at), status
 
+    try:
         results = await asyncio.gather(*(one(k, at) for k, at in enumerate(arrivals)))
+    finally:
+        connections.close()
     statuses = [s for _, s in results]
     return {
         "rate": rate, "seconds": seconds, **_percentiles([t for t, _ in results]),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
@@ -21,6 +22,16 @@ from mentalsim.visibility import VisibilityCalibration, load_calibration, scenar
 from mentalsim_api.admission import Admission
 from mentalsim_api.champions import Champions
 from mentalsim_api.security import key_matches
+
+PLANNING_NICENESS = 5
+"""Added to the planning processes' niceness: a burst of plans leaves the server's own
+process (``/healthz``, the model path) the CPU it needs to answer at once (S1); the factory's
+workers run at 19 and yield to both."""
+
+
+def _planning_process(flags) -> None:
+    os.nice(PLANNING_NICENESS)
+    install_stop_flags(flags)
 
 
 @dataclass
@@ -54,7 +65,8 @@ class State:
         """The processes robust plans run in, one per core (started by :meth:`start_planning`).
 
         They are forked from a clean server process that has the planner imported, not from
-        this threaded one (``forkserver``), and share the admission's stop flags.
+        this threaded one (``forkserver``), share the admission's stop flags and run at a
+        lower priority than the server (:data:`PLANNING_NICENESS`).
         """
         with self._lock:
             if self._planning is None:
@@ -62,7 +74,7 @@ class State:
                 context.set_forkserver_preload(["mentalsim.robust"])
                 self._planning = ProcessPoolExecutor(
                     default_processes(), mp_context=context,
-                    initializer=install_stop_flags, initargs=(self.admission.flags,),
+                    initializer=_planning_process, initargs=(self.admission.flags,),
                 )  # fmt: skip
             return self._planning
 
