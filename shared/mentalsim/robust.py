@@ -41,6 +41,7 @@ runs the budget allowed, not on the number of processes.
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
@@ -73,11 +74,14 @@ _STOP_POLL = 0.1  # seconds between the race's looks at its Stop
 _FLAGS = None  # in a pool's process: the server's shared stop flags (install_stop_flags)
 
 
-def install_stop_flags(flags) -> None:
+def install_stop_flags(flags, niceness: int = 0) -> None:
     """Pool initializer: share a server's stop flags (a ``multiprocessing`` int64 ``Array``)
-    with this process, so that its plans stop when a :class:`Stop` bound to one is set."""
+    with this process, so that its plans stop when a :class:`Stop` bound to one is set; and
+    add ``niceness`` to its own, so that the server that started it keeps the CPU it needs."""
     global _FLAGS
     _FLAGS = flags
+    if niceness:
+        os.nice(niceness)
 
 
 class Stop:

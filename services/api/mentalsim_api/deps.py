@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
@@ -27,11 +26,6 @@ PLANNING_NICENESS = 5
 """Added to the planning processes' niceness: a burst of plans leaves the server's own
 process (``/healthz``, the model path) the CPU it needs to answer at once (S1); the factory's
 workers run at 19 and yield to both."""
-
-
-def _planning_process(flags) -> None:
-    os.nice(PLANNING_NICENESS)
-    install_stop_flags(flags)
 
 
 @dataclass
@@ -74,7 +68,8 @@ class State:
                 context.set_forkserver_preload(["mentalsim.robust"])
                 self._planning = ProcessPoolExecutor(
                     default_processes(), mp_context=context,
-                    initializer=_planning_process, initargs=(self.admission.flags,),
+                    initializer=install_stop_flags,
+                    initargs=(self.admission.flags, PLANNING_NICENESS),
                 )  # fmt: skip
             return self._planning
 
