@@ -12,9 +12,8 @@ from __future__ import annotations
 import logging
 import threading
 
-from sqlalchemy import bindparam, select
+from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.exc import SQLAlchemyError
-from sqlalchemy.orm import sessionmaker
 
 from mentalsim.errors import UnavailableError
 from mentalsim.ranking import RPCRanker
@@ -30,8 +29,8 @@ _MODEL = select(Model.model).where(Model.version == bindparam("version"))
 
 
 class Champions:
-    def __init__(self, sessions: sessionmaker):
-        self.engine = sessions.kw["bind"]
+    def __init__(self, engine: Engine):
+        self.engine = engine
         self._models: dict[str, tuple[int, RPCRanker]] = {}
         self._lock = threading.Lock()
 

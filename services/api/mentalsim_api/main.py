@@ -109,7 +109,8 @@ def create_app() -> FastAPI:
         log.warning("database unreachable at start (%s); /readyz migrates it when it is back",
                     type(error).__name__)  # fmt: skip
         migrated = False
-    sessions = make_sessions(make_engine(settings.database_url))
+    engine = make_engine(settings.database_url)
+    sessions = make_sessions(engine)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -126,7 +127,7 @@ def create_app() -> FastAPI:
     app.state.mentalsim = State(
         settings=settings,
         sessions=sessions,
-        champions=Champions(sessions),
+        champions=Champions(engine),
         api_key=load_or_create_key(settings.var_dir),
         migrated=migrated,
     )
