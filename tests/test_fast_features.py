@@ -125,8 +125,8 @@ def test_a_burst_of_32_threads_queues_for_at_most_four_worlds(scenes):
 
     with ThreadPoolExecutor(32) as pool:
         list(pool.map(hold, range(32)))
-    assert seen["most"] == simulation._MAX_WORLDS == 4
     assert len(seen["worlds"]) <= simulation._MAX_WORLDS
+    assert seen["most"] == simulation._MAX_WORLDS == 4
 
 
 def test_a_world_is_loaded_only_with_a_scene_of_its_object_types(scenes):
