@@ -410,6 +410,21 @@ def test_models_are_listed_and_a_promotion_is_served_without_a_restart(client, t
         ]
         == 1
     )
+
+
+def test_the_model_path_answers_while_a_worker_holds_the_sqlite_write_lock(client, trained):
+    """The champion's version lookup only reads: it neither waits for a writer (a worker storing
+    a result) nor takes the write lock itself (the lookup once began ``BEGIN IMMEDIATE``)."""
+    client.post("/v1/sequence?mode=model", json=_example_in_the_trained_object_set())  # warm
+    engine = make_engine(trained[0])
+    with make_sessions(engine).begin() as session:  # BEGIN IMMEDIATE: the write lock is held
+        session.get(Model, 1)
+        start = time.perf_counter()
+        response = client.post("/v1/sequence?mode=model", json=_example_in_the_trained_object_set())
+        seconds = time.perf_counter() - start
+    engine.dispose()
+    assert response.status_code == 200 and response.json()["model_version"] is not None
+    assert seconds < 5  # a write lock would have made it wait for the 30 s busy timeout
     engine.dispose()
 
 

@@ -29,6 +29,7 @@ a probability density (1 / unit of r_vis). See ``docs/features.md``.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -314,9 +315,9 @@ def _linear_object(o: SceneObject, scenario: Scenario, rho: float, free: float) 
 
 def _paper_pair(a: SceneObject, b: SceneObject, contact) -> list:
     """Table 1's 17 values of a pair; the contact's point and normal are 0 without contact."""
-    delta = np.asarray(a.position) - np.asarray(b.position)
+    delta, distance = np.subtract(a.position, b.position), math.dist(a.position, b.position)
     point, normal, force = contact or (np.zeros(3), np.zeros(3), 0.0)
-    return [delta, [np.linalg.norm(delta)], point, normal, [force], spatial_relations(a, b)]
+    return [delta, [distance], point, normal, [force], spatial_relations(a, b)]
 
 
 def _linear_pair(a: SceneObject, b: SceneObject, contact) -> list:

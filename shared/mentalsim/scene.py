@@ -82,7 +82,9 @@ class Scene:
 def rotation_matrix(orientation) -> np.ndarray:
     """The rotation matrix of a quaternion (x, y, z, w), normalised first, shape (3, 3): scipy's
     ``Rotation.from_quat(q).as_matrix()`` without its per-call overhead."""
-    x, y, z, w = np.asarray(orientation, float) / np.linalg.norm(orientation)
+    x, y, z, w = (float(v) for v in orientation)
+    norm = math.hypot(x, y, z, w)
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
     return np.array(
         [
             [x * x - y * y - z * z + w * w, 2 * (x * y - z * w), 2 * (x * z + y * w)],

@@ -432,7 +432,7 @@ class Physics:
         """Whether every listed object moves slower than ``linear`` m/s and ``angular`` rad/s."""
         for object_id in object_ids:
             v, w = self._get_velocity(self.bodies[object_id])
-            if np.linalg.norm(v) > linear or np.linalg.norm(w) > angular:
+            if math.hypot(*v) > linear or math.hypot(*w) > angular:  # numpy's norm: 10x slower
                 return False
         return True
 
@@ -694,7 +694,7 @@ class Physics:
         data = np.array([(*c[5], *c[6], *c[7], c[9]) for c in points])
         point = (data[:, 0:3] + data[:, 3:6]).mean(axis=0) / 2
         normal = data[:, 6:9].mean(axis=0)
-        length = float(np.linalg.norm(normal))
+        length = math.hypot(*normal)
         if length > 1e-9:
             normal = normal / length
         return point, normal, float(data[:, 9].sum())

@@ -29,6 +29,7 @@ landmark and not to a single point.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -107,7 +108,7 @@ def acceptabilities(
     focus = landmark[np.argmin(np.einsum("ij,ij->i", offsets, offsets))]
     attention = np.exp(-np.linalg.norm(landmark - focus, axis=1) / (LAMBDA * landmark_size))
     vector = attention @ offsets
-    length = float(np.linalg.norm(vector))
+    length = math.hypot(*vector)
     if length < 1e-12:
         return np.zeros(len(PREPOSITIONS))
     cosines = np.clip(REFERENCE_DIRECTIONS @ (vector / length), -1.0, 1.0)
@@ -134,5 +135,5 @@ def spatial_relations(trajector: SceneObject, landmark: SceneObject) -> np.ndarr
     shape = landmark.type.shape
     rotation = rotation_matrix(landmark.orientation)
     points = _grid(shape) @ rotation.T + np.asarray(landmark.position)
-    size = float(np.linalg.norm(shape.extents))
+    size = math.hypot(*shape.extents)
     return acceptabilities(np.asarray(trajector.position), points, size)

@@ -355,9 +355,15 @@ def make_sessions(engine: Engine) -> sessionmaker:
     return _SQLiteSessions(engine)
 
 
+def reader(engine: Engine) -> Engine:
+    """``engine`` for reads only: on SQLite its transactions begin with a plain ``BEGIN``,
+    which takes no lock in WAL mode, so a reader never waits for a writer nor holds one up."""
+    return engine.execution_options(**{_READ_ONLY: True})
+
+
 class _SQLiteSessions(sessionmaker):
     def __init__(self, engine: Engine):
-        super().__init__(engine.execution_options(**{_READ_ONLY: True}), expire_on_commit=False)
+        super().__init__(reader(engine), expire_on_commit=False)
         self.writer = engine
 
     @contextmanager

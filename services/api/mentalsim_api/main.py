@@ -18,7 +18,7 @@ from mentalsim import __version__
 from mentalsim.errors import ConflictError, MentalsimError, UnavailableError
 from mentalsim.sequencing import NoModelError
 from mentalsim.settings import load_settings
-from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim.storage import make_engine, make_sessions, migrate, reader
 from mentalsim_api.admission import PlanningBusy
 from mentalsim_api.champions import Champions
 from mentalsim_api.deps import State
@@ -127,7 +127,7 @@ def create_app() -> FastAPI:
     app.state.mentalsim = State(
         settings=settings,
         sessions=sessions,
-        champions=Champions(engine),
+        champions=Champions(reader(engine)),
         api_key=load_or_create_key(settings.var_dir),
         migrated=migrated,
     )
