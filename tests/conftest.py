@@ -16,8 +16,8 @@ import pytest
 
 from docker_support import build_image
 from factory_support import fresh_database
+from mentalsim.factory.storage import make_engine, make_sessions
 from mentalsim.scene import parse_scene
-from mentalsim.storage import make_engine, make_sessions
 
 TIERS = ("integration", "browser", "compose")  # every other test is a unit test
 

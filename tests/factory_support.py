@@ -18,8 +18,8 @@ from urllib.parse import urlsplit, urlunsplit
 import psycopg
 from sqlalchemy import select
 
-from mentalsim.broker import RedisServer
-from mentalsim.storage import Job, make_engine, make_sessions, migrate
+from mentalsim.factory.broker import RedisServer
+from mentalsim.factory.storage import Job, make_engine, make_sessions, migrate
 
 LOCAL_POSTGRES = "postgresql://postgres@127.0.0.1:5432/postgres"
 
@@ -119,7 +119,14 @@ class WorkerProcess:
     def __init__(self, env: dict[str, str], log: Path, concurrency: int = 1):
         self.log = open(log, "ab")  # noqa: SIM115 - closed in stop()
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "mentalsim.cli", "worker", "--concurrency", str(concurrency)],
+            [
+                sys.executable,
+                "-m",
+                "mentalsim.app.cli.main",
+                "worker",
+                "--concurrency",
+                str(concurrency),
+            ],
             env=env,
             stdout=self.log,
             stderr=subprocess.STDOUT,
@@ -174,7 +181,7 @@ def all_finished(database_url: str) -> bool:
 def plan_here(sessions, spec, groups) -> None:
     """Store a campaign's base scenes (each a list of variants) and plan every job in this
     process, as a worker would (``factory.execute_job``)."""
-    from mentalsim.factory import enqueue_scenes, execute_job, get_or_create_campaign
+    from mentalsim.factory.jobs import enqueue_scenes, execute_job, get_or_create_campaign
 
     with sessions.begin() as session:
         jobs = enqueue_scenes(session, get_or_create_campaign(session, spec), groups)
@@ -186,8 +193,8 @@ def run_campaign_here(sessions, spec) -> None:
     """Create a trained campaign and run it to its end in this process: every queued job
     planned as a worker would, and the trainer's loop ticked (``campaigns.tick``) as the
     trainer service does, so every batch is retrained and gated."""
-    from mentalsim.campaigns import create_campaign, pending_work, tick
-    from mentalsim.factory import execute_job
+    from mentalsim.factory.campaigns import create_campaign, pending_work, tick
+    from mentalsim.factory.jobs import execute_job
 
     create_campaign(sessions, spec, send=None)
     while True:

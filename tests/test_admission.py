@@ -15,7 +15,7 @@ import psutil
 import pytest
 
 from factory_support import free_port, wait_for
-from mentalsim.embedded import api_command
+from mentalsim.app.embedded import api_command
 
 # serial: budgets and latencies in wall time: alone (scripts/test)
 pytestmark = [pytest.mark.integration, pytest.mark.serial]
@@ -167,7 +167,7 @@ def test_the_fleet_benchmark_measures_an_open_loop_and_a_burst_that_gets_429_not
     """``mentalsim bench api --fleet`` at a small size: every Poisson arrival is answered, the
     saturation search stops at the first rate whose p99 exceeds 250 ms or errs, and a burst
     beyond the planning slots of 2 uvicorn workers gets 429s while /healthz answers."""
-    from mentalsim.api_benchmark import run_fleet
+    from mentalsim.app.benchmarks.api import run_fleet
 
     report = run_fleet(
         rate=10, seconds=2, rates=(10, 30), step_seconds=1, burst=8, probe_seconds=2,

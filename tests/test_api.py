@@ -18,17 +18,16 @@ from hypothesis import given
 from sqlalchemy.engine import make_url
 
 from factory_support import fresh_database
-from mentalsim import shipped
-from mentalsim.api_benchmark import train_champion
-from mentalsim.factory import CampaignSpec, get_or_create_campaign
+from mentalsim.app.benchmarks.api import train_champion
+from mentalsim.factory import shipped
+from mentalsim.factory.jobs import CampaignSpec, get_or_create_campaign
+from mentalsim.factory.storage import Model, make_engine, make_sessions
 from mentalsim.features import scene_features
 from mentalsim.generation import generate_scenes
 from mentalsim.planner import plan
 from mentalsim.ranking import RPCRanker
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.scene import parse_scene
-from mentalsim.storage import Model, make_engine, make_sessions
-from mentalsim.training import object_set_key
+from mentalsim.scene import object_set_key, parse_scene
 
 pytestmark = pytest.mark.integration  # Redis, PostgreSQL and the API
 
@@ -620,7 +619,7 @@ def test_racing_promotions_and_scene_posts_on_postgresql_get_success_or_409_neve
     from sqlalchemy import func, select
 
     from factory_support import redis_server
-    from mentalsim.storage import Job, ScenePost
+    from mentalsim.factory.storage import Job, ScenePost
 
     with fresh_database("postgresql", tmp_path) as url, redis_server(tmp_path / "r") as broker:
         for name, value in (
@@ -839,7 +838,7 @@ def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside
     from schemathesis.specs.openapi.checks import positive_data_acceptance
 
     from factory_support import redis_server
-    from mentalsim import campaigns
+    from mentalsim.factory import campaigns
 
     real, made = campaigns._generate, {}
 
@@ -892,7 +891,7 @@ def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside
 def test_a_fresh_install_answers_the_readme_curl_with_the_shipped_learned_order(
     tmp_path, monkeypatch
 ):
-    from mentalsim.storage import migrate
+    from mentalsim.factory.storage import migrate
 
     url = f"sqlite:///{tmp_path / 'fresh.db'}"
     migrate(url)  # as every service does on a new machine: the shipped champions come with it

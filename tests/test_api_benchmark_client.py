@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 
-from mentalsim.api_benchmark import _Connections
+from mentalsim.app.benchmarks.api import _Connections
 
 
 async def _serve(close_after: int, seen: list):

@@ -14,7 +14,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from factory_support import free_port, redis_server, wait_for
-from mentalsim.storage import migrate
+from mentalsim.factory.storage import migrate
 
 pytestmark = pytest.mark.integration  # uvicorn workers
 

@@ -80,7 +80,7 @@ def _service(
     env["MENTALSIM_API_KEY"] = env.get("MENTALSIM_API_KEY") or "compose-test-key-0123456789"  # .env
     command = shlex.split(service["command"])
     assert command[0] == "mentalsim"
-    return [sys.executable, "-m", "mentalsim.cli", *command[1:]], env
+    return [sys.executable, "-m", "mentalsim.app.cli.main", *command[1:]], env
 
 
 def _status(url: str) -> int | None:
@@ -127,7 +127,14 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
     worker = subprocess.Popen(worker_command, env=worker_env, stdout=log, stderr=log)
     try:
         scene = str(ROOT / "examples" / "supermarket_scene.json")
-        enqueue = [sys.executable, "-m", "mentalsim.cli", "enqueue", "--campaign", "compose"]
+        enqueue = [
+            sys.executable,
+            "-m",
+            "mentalsim.app.cli.main",
+            "enqueue",
+            "--campaign",
+            "compose",
+        ]
         subprocess.run(
             [*enqueue, "--scene", scene, "--repetitions", "2"],
             env=env, check=True, capture_output=True, timeout=120,
@@ -135,7 +142,7 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
         database = env["DATABASE_URL"].replace("postgresql://", "postgresql+psycopg://")
         wait_for(lambda: all_finished(database), 180, "the compose worker to plan the scene")
         status = subprocess.run(
-            [sys.executable, "-m", "mentalsim.cli", "status", "--json"],
+            [sys.executable, "-m", "mentalsim.app.cli.main", "status", "--json"],
             env=env, check=True, capture_output=True, text=True, timeout=60,
         )  # fmt: skip
         assert '"done": 1' in status.stdout
@@ -178,7 +185,7 @@ def test_compose_services_run_as_local_processes_and_plan_a_queued_scene(
 
 def _cli(*args: str, env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", *args],
+        [sys.executable, "-m", "mentalsim.app.cli.main", *args],
         env=env, capture_output=True, text=True, timeout=timeout,
     )  # fmt: skip
 
@@ -236,7 +243,7 @@ def test_migrate_wait_retries_until_the_database_answers(tmp_path):
         port = free_port()
         late = urlunsplit((real.scheme, f"{real.username}@127.0.0.1:{port}", real.path, "", ""))
         migrate = subprocess.Popen(
-            [sys.executable, "-m", "mentalsim.cli", "migrate", "--wait", "60"],
+            [sys.executable, "-m", "mentalsim.app.cli.main", "migrate", "--wait", "60"],
             env=dict(os.environ, DATABASE_URL=late), stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True,
         )  # fmt: skip

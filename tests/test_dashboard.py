@@ -7,8 +7,8 @@ The page is opened before any work starts, so the live test sees the curve grow 
 Set ``MENTALSIM_SCREENSHOTS=docs`` to write the README's screenshots to ``docs/``.
 
 The night's history (issue 17, item 3) needs no worker either: a campaign of 25 scenes whose
-jobs ran through :func:`mentalsim.factory.execute_job` (one fails on its unknown object type),
-and workers' state changes recorded by :func:`mentalsim.factory.record_worker`, the function
+jobs ran through :func:`mentalsim.factory.jobs.execute_job` (one fails on its unknown object type),
+and workers' state changes recorded by :func:`mentalsim.factory.jobs.record_worker`, the function
 the worker's heartbeat calls.
 
 The 3-D replay's tests need no campaign run: one stored scene (the stacked
@@ -37,7 +37,7 @@ from factory_support import (
     redis_server,
     wait_for,
 )
-from mentalsim.storage import (
+from mentalsim.factory.storage import (
     Evaluation,
     Job,
     Model,
@@ -52,7 +52,7 @@ from mentalsim.storage import (
 pytestmark = pytest.mark.browser  # Chromium against the dashboard
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "mentalsim.cli"]
+CLI = [sys.executable, "-m", "mentalsim.app.cli.main"]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -65,7 +65,7 @@ STATIC = ROOT / "services" / "dashboard" / "mentalsim_dashboard" / "static"
 
 
 def test_the_best_fit_line_is_the_least_squares_line_of_the_medians():
-    from mentalsim.overview import best_fit_line
+    from mentalsim.factory.overview import best_fit_line
 
     line = best_fit_line([2, 4, 6, 8], [0.1, 0.3, 0.4, 0.6])
     assert line["slope"] == pytest.approx(0.08) and line["intercept"] == pytest.approx(-0.05)
@@ -102,7 +102,7 @@ def test_the_vendored_files_match_their_recorded_checksums():
 def test_up_opens_a_browser_only_at_a_terminal_with_a_display(monkeypatch):
     import webbrowser
 
-    from mentalsim import embedded
+    from mentalsim.app import embedded
 
     opened = []
     monkeypatch.setattr(webbrowser, "open", lambda url: opened.append(url) or True)
@@ -301,9 +301,9 @@ BOTTOM_FIRST = ["box_bottom", "box_top", "bottle", "barrel"]  # loses box_top
 @pytest.fixture(scope="module")
 def stored(tmp_path_factory):
     """A dashboard on a database holding the stacked scene as scene 0 of campaign 'stacked'."""
-    from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign
+    from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, get_or_create_campaign
+    from mentalsim.factory.storage import migrate
     from mentalsim.scene import load_scene
-    from mentalsim.storage import migrate
 
     tmp = tmp_path_factory.mktemp("replay")
     url = f"sqlite:///{tmp / 'replay.db'}"
@@ -626,15 +626,15 @@ def night(tmp_path_factory):
 
     from sqlalchemy import update
 
-    from mentalsim.factory import (
+    from mentalsim.factory.jobs import (
         CampaignSpec,
         enqueue_scenes,
         execute_job,
         get_or_create_campaign,
         record_worker,
     )
+    from mentalsim.factory.storage import WorkerState, database_now, migrate
     from mentalsim.scene import load_scene
-    from mentalsim.storage import WorkerState, database_now, migrate
 
     tmp = tmp_path_factory.mktemp("night")
     url = f"sqlite:///{tmp / 'night.db'}"
@@ -698,8 +698,8 @@ def night(tmp_path_factory):
 
 
 def test_the_worker_state_history_gets_a_row_only_on_a_change(tmp_path):
-    from mentalsim.factory import record_worker
-    from mentalsim.storage import WorkerState
+    from mentalsim.factory.jobs import record_worker
+    from mentalsim.factory.storage import WorkerState
 
     with fresh_database("sqlite", tmp_path) as url:
         engine = make_engine(url)
@@ -769,7 +769,7 @@ def test_the_history_panel_shows_a_failed_jobs_reason_and_its_link_opens_the_sce
 
 
 def test_a_pause_for_load_shows_in_the_worker_state_history(night, open_page):
-    from mentalsim.factory import record_worker
+    from mentalsim.factory.jobs import record_worker
 
     with night.sessions.begin() as session:  # what the worker's heartbeat does
         assert record_worker(session, "celery@busy", "working", host_cpu=20.0, other_cpu=5.0)
@@ -858,9 +858,9 @@ def test_the_history_counts_workers_per_state_in_time_weighted_buckets(tmp_path)
 
     from sqlalchemy import update
 
-    from mentalsim.factory import record_worker
-    from mentalsim.overview import night_history
-    from mentalsim.storage import WorkerState
+    from mentalsim.factory.jobs import record_worker
+    from mentalsim.factory.overview import night_history
+    from mentalsim.factory.storage import WorkerState
 
     at = lambda hh, mm: datetime(2026, 12, 23, hh, mm)  # noqa: E731
     with fresh_database("sqlite", tmp_path) as url:

@@ -9,10 +9,9 @@ import pytest
 from sqlalchemy import select, update
 
 from factory_support import fresh_database, run_campaign_here
-from mentalsim import shipped, training
-from mentalsim.campaigns import learning_curve
-from mentalsim.cli import main
-from mentalsim.datasets import (
+from mentalsim.app.benchmarks.training import synthetic_campaign
+from mentalsim.app.cli.main import main
+from mentalsim.app.datasets import (
     export_campaign,
     fit,
     load_dataset,
@@ -20,13 +19,18 @@ from mentalsim.datasets import (
     replay,
     write_dataset,
 )
-from mentalsim.factory import CampaignSpec
+from mentalsim.factory import shipped, training
+from mentalsim.factory.campaigns import learning_curve
+from mentalsim.factory.jobs import CampaignSpec
+from mentalsim.factory.simulation_statistics import campaign_table2
+from mentalsim.factory.storage import Sample, Scene, Variant, make_engine, make_sessions
+from mentalsim.factory.training import (
+    DEFAULT_PAIR_WEIGHTS,
+    DEFAULT_REJECTED_SAMPLES,
+    current_champion,
+)
 from mentalsim.features import feature_names
 from mentalsim.ranking import RPCRanker
-from mentalsim.simulation_statistics import campaign_table2
-from mentalsim.storage import Sample, Scene, Variant, make_engine, make_sessions
-from mentalsim.training import DEFAULT_PAIR_WEIGHTS, DEFAULT_REJECTED_SAMPLES, current_champion
-from mentalsim.training_benchmark import synthetic_campaign
 
 #: A real trained campaign: 5 shelf scenes x 2 variants x 3 repetitions, retrained after the 3
 #: initial scenes and after each further scene.

@@ -50,7 +50,7 @@ def test_image_runs_as_mentalsim_with_writable_var_and_cache(image):
     """Not root, and the runtime data and the calibration cache (R10) go where it may write."""
     probe = (
         "import getpass, os\n"
-        "from mentalsim.settings import load_settings\n"
+        "from mentalsim.factory.settings import load_settings\n"
         "from mentalsim.visibility import default_cache_dir\n"
         "cache = default_cache_dir()\n"
         "cache.mkdir(parents=True, exist_ok=True)\n"

@@ -24,12 +24,20 @@ from factory_support import (
     redis_server,
     wait_for,
 )
-from mentalsim.factory import CampaignSpec, enqueue_scenes, get_or_create_campaign, send_queued
-from mentalsim.load_gate import LoadGate, in_window
-from mentalsim.queue import producer, send_jobs
+from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, get_or_create_campaign, send_queued
+from mentalsim.factory.load_gate import LoadGate, in_window
+from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.settings import load_settings
+from mentalsim.factory.storage import (
+    Features,
+    Job,
+    Sample,
+    Scene,
+    Variant,
+    make_engine,
+    make_sessions,
+)
 from mentalsim.scene import load_scene
-from mentalsim.settings import load_settings
-from mentalsim.storage import Features, Job, Sample, Scene, Variant, make_engine, make_sessions
 
 pytestmark = pytest.mark.integration  # Redis, databases and worker processes
 
@@ -207,7 +215,7 @@ def test_a_worker_pauses_while_the_host_is_busy_with_other_work_and_resumes_afte
         sessions = make_sessions(engine)
 
         def state():
-            from mentalsim.storage import Worker
+            from mentalsim.factory.storage import Worker
 
             with sessions() as session:
                 row = session.scalars(select(Worker)).first()
@@ -226,7 +234,7 @@ def test_a_worker_pauses_while_the_host_is_busy_with_other_work_and_resumes_afte
                 b.kill()
             worker.stop()
         # its history (issue 17): a row per change of state, none per heartbeat
-        from mentalsim.storage import Worker, WorkerState
+        from mentalsim.factory.storage import Worker, WorkerState
 
         with sessions() as session:
             history = session.scalars(select(WorkerState).order_by(WorkerState.id)).all()
@@ -280,7 +288,7 @@ def test_scenes_of_a_campaign_keep_their_variants_and_splits(tmp_path):
 
 
 def test_factory_benchmark_compares_the_factory_with_direct_planning():
-    from mentalsim.factory_benchmark import run_benchmark
+    from mentalsim.app.benchmarks.factory import run_benchmark
 
     report = run_benchmark(jobs=2, repetitions=2, progress=False)
     assert report["jobs"] == 2
@@ -292,7 +300,7 @@ def test_the_external_factory_benchmark_names_a_database_it_cannot_use(tmp_path)
     env = dict(os.environ, DATABASE_URL=f"sqlite:///{tmp_path / 'empty.db'}",
                MENTALSIM_VAR=str(tmp_path / "var"))  # fmt: skip
     done = subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", "bench", "factory", "--external"],
+        [sys.executable, "-m", "mentalsim.app.cli.main", "bench", "factory", "--external"],
         env=env, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 2 and "Traceback" not in done.stderr
@@ -307,8 +315,8 @@ def test_a_queued_job_whose_message_was_lost_is_sent_again_once_the_queue_is_emp
 
     from sqlalchemy import update
 
-    from mentalsim.factory import dispatch
-    from mentalsim.storage import utcnow
+    from mentalsim.factory.jobs import dispatch
+    from mentalsim.factory.storage import utcnow
 
     with fresh_database("sqlite", tmp_path) as database:
         engine = make_engine(database)
@@ -339,7 +347,7 @@ def test_a_queued_job_whose_message_was_lost_is_sent_again_once_the_queue_is_emp
 def test_a_killed_worker_fails_the_healthcheck_and_shows_as_lost_in_status(broker, tmp_path):
     with fresh_database("sqlite", tmp_path) as database:
         env = factory_env(database, broker.url, tmp_path, MENTALSIM_STALE_AFTER="3")
-        check = [sys.executable, "-m", "mentalsim.cli", "status", "--check-worker"]
+        check = [sys.executable, "-m", "mentalsim.app.cli.main", "status", "--check-worker"]
 
         def healthcheck():
             return subprocess.run(check, env=env, capture_output=True, text=True)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import make_scene
-from mentalsim.cli import main
+from mentalsim.app.cli.main import main
 from mentalsim.errors import CalibrationError, FeatureError
 from mentalsim.features import ENCODINGS, encoding_of, feature_names, scene_features
 from mentalsim.generation import generate_scenes

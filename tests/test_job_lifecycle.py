@@ -15,14 +15,22 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 from sqlalchemy import func, select
 
-from mentalsim.factory import (
+from mentalsim.factory.jobs import (
     CampaignSpec,
     dispatch,
     execute_job,
     get_or_create_campaign,
     reap_stale_jobs,
 )
-from mentalsim.storage import Job, Sample, Scene, Variant, make_engine, make_sessions, migrate
+from mentalsim.factory.storage import (
+    Job,
+    Sample,
+    Scene,
+    Variant,
+    make_engine,
+    make_sessions,
+    migrate,
+)
 
 JOBS, REPETITIONS, MAX_ATTEMPTS = 3, 2, 3
 

@@ -24,9 +24,9 @@ from factory_support import (
     redis_server,
     wait_for,
 )
-from mentalsim.factory import sibling_cpu
-from mentalsim.load_gate import CpuMeter, host_id, other_work
-from mentalsim.storage import Worker, database_now, make_engine, make_sessions
+from mentalsim.factory.jobs import sibling_cpu
+from mentalsim.factory.load_gate import CpuMeter, host_id, other_work
+from mentalsim.factory.storage import Worker, database_now, make_engine, make_sessions
 from test_factory import _enqueue
 
 # serial: the gate reads the host's CPU load: alone (scripts/test)

@@ -11,8 +11,8 @@ from sqlalchemy import inspect as sa_inspect
 from sqlalchemy import select, text
 
 from factory_support import fresh_database
-from mentalsim import storage
-from mentalsim.storage import Model, make_engine, make_sessions, migrate
+from mentalsim.factory import storage
+from mentalsim.factory.storage import Model, make_engine, make_sessions, migrate
 
 pytestmark = pytest.mark.integration  # SQLite and PostgreSQL
 
@@ -100,8 +100,8 @@ def test_workers_upgrade_to_a_host_and_own_cpu_and_back(kind, tmp_path):
 def test_workers_upgrade_to_a_state_history_and_back(kind, tmp_path):
     """0008 adds ``worker_states`` (issue 17): a worker of the day before keeps its row and
     starts its history at its next change; the downgrade drops the history, not the worker."""
-    from mentalsim.factory import record_worker
-    from mentalsim.storage import WorkerState
+    from mentalsim.factory.jobs import record_worker
+    from mentalsim.factory.storage import WorkerState
 
     with fresh_database(kind, tmp_path) as url:
         config = _config(url)

@@ -166,7 +166,7 @@ def test_scene_without_a_strictly_feasible_order_still_gets_a_full_sequence():
 
 @pytest.mark.serial  # the robust answers' wall time
 def test_planner_benchmark_reports_the_figures_the_issue_names():
-    from mentalsim import planner_benchmark
+    from mentalsim.app.benchmarks import planner as planner_benchmark
 
     speed = planner_benchmark.speed(scenes_per_scenario=1)
     for key in ("seconds_per_plan", "pruned_fraction", "speedup_2_processes", "physics_fraction"):

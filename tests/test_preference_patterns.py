@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from factory_support import fresh_database, plan_here
-from mentalsim.campaigns import CampaignError
-from mentalsim.factory import CampaignSpec
-from mentalsim.preference_patterns import campaign_patterns, preference_pattern, scene_views
-from mentalsim.storage import make_engine, make_sessions
+from mentalsim.factory.campaigns import CampaignError
+from mentalsim.factory.jobs import CampaignSpec
+from mentalsim.factory.preference_patterns import campaign_patterns, preference_pattern, scene_views
+from mentalsim.factory.storage import make_engine, make_sessions
 
 LABELS = ["a", "b", "c", "d"]
 

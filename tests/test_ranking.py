@@ -9,18 +9,18 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.preprocessing import StandardScaler
 from tqdm import tqdm
 
-from mentalsim.cli import main
-from mentalsim.errors import RankingInputError
-from mentalsim.label_ranking_data import load_label_ranking
-from mentalsim.metrics import order_to_ranks
-from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
-from mentalsim.ranking_benchmark import (
+from mentalsim.app.benchmarks.ranking import (
     DATA_ENV,
     find_data_dir,
     format_report,
     make_repeated_scenes,
     measure_speed,
 )
+from mentalsim.app.cli.main import main
+from mentalsim.errors import RankingInputError
+from mentalsim.label_ranking_data import load_label_ranking
+from mentalsim.metrics import order_to_ranks
+from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
 
 
 def _repeated_scene(orders_and_counts):

@@ -28,9 +28,9 @@ from factory_support import (
     redis_server,
     wait_for,
 )
-from mentalsim import campaigns, factory
-from mentalsim.campaigns import CampaignExistsError, create_campaign
-from mentalsim.factory import (
+from mentalsim.factory import campaigns, jobs
+from mentalsim.factory.campaigns import CampaignExistsError, create_campaign
+from mentalsim.factory.jobs import (
     CampaignSpec,
     dispatch,
     enqueue_scenes,
@@ -41,12 +41,9 @@ from mentalsim.factory import (
     reap_stale_jobs,
     send_queued,
 )
-from mentalsim.generation import generate_scenes
-from mentalsim.queue import producer, send_jobs
-from mentalsim.scenarios import load_scenario
-from mentalsim.scene import load_scene
-from mentalsim.settings import load_settings
-from mentalsim.storage import (
+from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.settings import load_settings
+from mentalsim.factory.storage import (
     Campaign,
     Job,
     Scene,
@@ -56,6 +53,9 @@ from mentalsim.storage import (
     make_sessions,
     utcnow,
 )
+from mentalsim.generation import generate_scenes
+from mentalsim.scenarios import load_scenario
+from mentalsim.scene import load_scene
 
 pytestmark = pytest.mark.integration  # Redis, databases and worker processes
 
@@ -183,7 +183,7 @@ def test_a_worker_whose_clock_is_five_minutes_behind_keeps_its_job_alive(
     reaped, while a job whose heartbeats stop is still reaped."""
     from datetime import timedelta
 
-    from mentalsim import storage
+    from mentalsim.factory import storage
 
     host = storage.utcnow
 
@@ -192,7 +192,7 @@ def test_a_worker_whose_clock_is_five_minutes_behind_keeps_its_job_alive(
         return host() - timedelta(seconds=300 if behind else 0)
 
     monkeypatch.setattr(storage, "utcnow", clock)
-    monkeypatch.setattr(factory, "utcnow", clock, raising=False)  # where it was imported
+    monkeypatch.setattr(jobs, "utcnow", clock, raising=False)  # where it was imported
     reaped, planning = [], threading.Event()
 
     def reaper():
@@ -237,7 +237,7 @@ def test_two_concurrent_enqueues_into_one_campaign_store_four_different_scenes(
     re-read one: the same two scenes twice. The second now generates again for its index."""
     from factory_support import free_port
     from mentalsim import generation
-    from mentalsim.factory_cli import enqueue_campaign
+    from mentalsim.app.cli.factory import enqueue_campaign
 
     real, lock, calls = generation.generate_scenes, threading.Lock(), []
     both_generated = threading.Barrier(2, timeout=30)
@@ -253,7 +253,7 @@ def test_two_concurrent_enqueues_into_one_campaign_store_four_different_scenes(
 
     monkeypatch.setattr(generation, "generate_scenes", generate)
     with fresh_database(kind, tmp_path) as url:  # migrated: Alembic is not for two threads
-        monkeypatch.setattr("mentalsim.storage.migrate", lambda url: None)
+        monkeypatch.setattr("mentalsim.factory.storage.migrate", lambda url: None)
         monkeypatch.setenv("DATABASE_URL", url)
         monkeypatch.setenv("REDIS_URL", f"redis://127.0.0.1:{free_port()}/0")  # nobody there
         with ThreadPoolExecutor(2) as pool:
@@ -272,7 +272,7 @@ def test_two_concurrent_enqueues_into_one_campaign_store_four_different_scenes(
 def test_a_reaper_round_longer_than_a_heartbeat_keeps_the_others_out(tmp_path):
     """R11: the reaper lock lived int(heartbeat) + 1 s and was never renewed, so a round slowed
     by a backlog or a busy database let a second worker reap and dispatch beside it."""
-    from mentalsim.queue import lease
+    from mentalsim.factory.queue import lease
 
     with redis_server(tmp_path) as server:
         client = redis.Redis.from_url(server.url)
@@ -298,13 +298,13 @@ def test_services_starting_together_on_a_new_postgresql_database_migrate_it_once
     import psycopg
 
     from factory_support import postgres_admin, postgres_url
-    from mentalsim.storage import Model
+    from mentalsim.factory.storage import Model
 
     name = f"mentalsim_test_{uuid.uuid4().hex[:10]}"
     with psycopg.connect(postgres_admin(), autocommit=True) as admin:
         admin.execute(f'CREATE DATABASE "{name}"')
     url = postgres_url(name).replace("postgresql://", "postgresql+psycopg://", 1)
-    code = f"from mentalsim.storage import migrate; migrate({url!r})"
+    code = f"from mentalsim.factory.storage import migrate; migrate({url!r})"
     try:
         services = [subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE)
                     for _ in range(4)]  # fmt: skip
@@ -417,7 +417,7 @@ def test_failed_jobs_are_requeued_with_fresh_attempts_by_one_command(
     sessions, one_job, tmp_path, monkeypatch, capsys
 ):
     """R4: ``mentalsim jobs requeue --failed`` after an outage failed jobs at the cap."""
-    from mentalsim.cli import main
+    from mentalsim.app.cli.main import main
 
     with sessions.begin() as session:
         job = session.get(Job, one_job)
@@ -449,14 +449,14 @@ def test_a_job_over_its_soft_time_limit_fails_at_once_saying_so(sessions, one_jo
 def test_a_store_that_fails_is_retried_and_then_requeued_uncharged(sessions, one_job, monkeypatch):
     """R4: a database error while storing used to escape, leaving the job to be reaped with its
     attempt spent."""
-    monkeypatch.setattr(factory, "STORE_RETRIES", (0.01, 0.01))
+    monkeypatch.setattr(jobs, "STORE_RETRIES", (0.01, 0.01))
     calls = []
 
     def store_fails(*args):
         calls.append(1)
         raise OperationalError("INSERT INTO samples", {}, Exception("disk full"))
 
-    monkeypatch.setattr(factory, "_store", store_fails)
+    monkeypatch.setattr(jobs, "_store", store_fails)
     assert execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=60,
                        stale_after=120, work=plan_variant) == "retry"  # fmt: skip
     assert len(calls) == 3
@@ -472,8 +472,8 @@ def test_a_store_retried_through_an_outage_longer_than_staleness_keeps_its_job(
     """The soak found it: the heartbeat stopped when planning ended, so a store retried for
     longer than MENTALSIM_STALE_AFTER (a PostgreSQL restart) had the job reaped and its attempt
     spent. The heartbeat now beats until the samples are stored."""
-    monkeypatch.setattr(factory, "STORE_RETRIES", (0.5, 0.5, 0.5))
-    real, calls, reaped = factory._store, [], []
+    monkeypatch.setattr(jobs, "STORE_RETRIES", (0.5, 0.5, 0.5))
+    real, calls, reaped = jobs._store, [], []
 
     def store_after_an_outage(*args):
         calls.append(1)
@@ -482,7 +482,7 @@ def test_a_store_retried_through_an_outage_longer_than_staleness_keeps_its_job(
             raise OperationalError("INSERT INTO samples", {}, Exception("connection is bad"))
         return real(*args)
 
-    monkeypatch.setattr(factory, "_store", store_after_an_outage)
+    monkeypatch.setattr(jobs, "_store", store_after_an_outage)
     assert execute_job(sessions, one_job, worker="w", max_attempts=3, heartbeat=0.2,
                        stale_after=0.8, work=plan_variant) == "done"  # fmt: skip
     assert reaped == [] and len(calls) == 4
@@ -527,7 +527,7 @@ def test_a_reaped_workers_late_writes_leave_the_new_attempts_claim_alone(session
 
 def test_no_password_of_a_database_or_broker_url_is_printed(tmp_path):
     """S5: the factory printed its URLs as given, passwords and all."""
-    from mentalsim.settings import redacted
+    from mentalsim.factory.settings import redacted
 
     assert redacted("redis://:hunter2-pw@redis:6379/0") == "redis://:***@redis:6379/0"
     assert redacted("postgresql://me:hunter2-pw@db/mentalsim") == "postgresql://me:***@db/mentalsim"
@@ -535,8 +535,8 @@ def test_no_password_of_a_database_or_broker_url_is_printed(tmp_path):
     with fresh_database("postgresql", tmp_path) as url:
         with_password = url.replace("postgres@", "postgres:hunter2-pw@", 1)  # trust auth
         done = subprocess.run(
-            [sys.executable, "-m", "mentalsim.cli", "migrate"], capture_output=True, text=True,
-            env=os.environ | {"DATABASE_URL": with_password}, timeout=120,
+            [sys.executable, "-m", "mentalsim.app.cli.main", "migrate"], capture_output=True,
+            text=True, env=os.environ | {"DATABASE_URL": with_password}, timeout=120,
         )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "postgres:***@" in done.stdout and "hunter2-pw" not in done.stdout + done.stderr

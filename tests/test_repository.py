@@ -93,8 +93,8 @@ def _documents() -> list[Path]:
 
 
 def test_github_slugs_follow_its_rules():
-    assert slug("Retrain, evaluate, gate (`mentalsim.training`)") == (
-        "retrain-evaluate-gate-mentalsimtraining"
+    assert slug("Retrain, evaluate, gate (`mentalsim.factory.training`)") == (
+        "retrain-evaluate-gate-mentalsimfactorytraining"
     )
     assert slug("What if: an order, carried out (`POST /v1/simulate`)") == (
         "what-if-an-order-carried-out-post-v1simulate"

@@ -23,9 +23,9 @@ from factory_support import (
     redis_server,
     wait_for,
 )
+from mentalsim.app.reproduction import Config, estimate_seconds, live_factory
+from mentalsim.factory.storage import Worker, make_engine, make_sessions, migrate, utcnow
 from mentalsim.planner import PRUNE_CATEGORIES
-from mentalsim.reproduction import Config, estimate_seconds, live_factory
-from mentalsim.storage import Worker, make_engine, make_sessions, migrate, utcnow
 
 pytestmark = pytest.mark.integration  # a factory and the CLI
 
@@ -35,7 +35,7 @@ TINY = ["--scenario", "logistics", "--scenes", "4", "--variants", "1", "--repeti
 
 def _reproduce(*args: str, env=None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", "reproduce", *args],
+        [sys.executable, "-m", "mentalsim.app.cli.main", "reproduce", *args],
         capture_output=True,
         text=True,
         timeout=600,
@@ -178,7 +178,7 @@ def test_damage_is_measured_for_every_strategy_on_test_scenes(run):
 
 
 def test_a_fall_worth_a_hundred_nodes_is_capped_and_the_interval_is_over_scenes():
-    from mentalsim.reproduction import RUN_CAP, summarise_damage
+    from mentalsim.app.reproduction import RUN_CAP, summarise_damage
 
     def scene(index, strategy, costs):
         n = len(costs)
@@ -240,7 +240,7 @@ def test_a_reproduction_from_an_exported_data_set_plans_nothing_and_trains_again
         "logistics"
     )
     export = subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", "dataset", "export", "--campaign", name,
+        [sys.executable, "-m", "mentalsim.app.cli.main", "dataset", "export", "--campaign", name,
          "--out", str(dataset)], capture_output=True, text=True, env=env, timeout=120,
     )  # fmt: skip
     assert export.returncode == 0, export.stderr
@@ -278,7 +278,7 @@ def test_an_interrupted_runs_partial_data_set_continues_with_the_same_plans(run,
         "logistics"
     )
     export = subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", "dataset", "export", "--campaign", name,
+        [sys.executable, "-m", "mentalsim.app.cli.main", "dataset", "export", "--campaign", name,
          "--out", str(dataset)], capture_output=True, text=True, timeout=120,
         env=os.environ | {"DATABASE_URL": f"sqlite:///{copy}"},
     )  # fmt: skip
@@ -340,7 +340,7 @@ def test_a_running_factory_plans_and_trains_the_campaigns(tmp_path):
         env = factory_env(url, redis.url, tmp_path / "var")
         worker = WorkerProcess(env, tmp_path / "worker.log", concurrency=2)
         trainer = subprocess.Popen(
-            [sys.executable, "-m", "mentalsim.cli", "trainer"], env=env,
+            [sys.executable, "-m", "mentalsim.app.cli.main", "trainer"], env=env,
             stdout=open(tmp_path / "trainer.log", "ab"), stderr=subprocess.STDOUT,  # noqa: SIM115
             start_new_session=True,
         )  # fmt: skip
@@ -367,8 +367,8 @@ def test_a_damage_run_whose_noisy_world_does_not_settle_is_drawn_again(monkeypat
     """An object falling out while the noisy scene settles, before any removal, used to end
     the whole run after hours of planning; that draw is replaced by the next one."""
     from mentalsim import damage
+    from mentalsim.app.reproduction import _damage_task
     from mentalsim.errors import SceneError
-    from mentalsim.reproduction import _damage_task
 
     real, draws = damage.execute, []
 

@@ -121,7 +121,9 @@ def test_cli_reports_a_bad_scene_file_in_one_line_without_traceback(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text('{"scenario": "logistics", "objects": [')
     run = subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", "plan", str(path)], capture_output=True, text=True
+        [sys.executable, "-m", "mentalsim.app.cli.main", "plan", str(path)],
+        capture_output=True,
+        text=True,
     )
     assert run.returncode == 2
     assert "is not valid JSON" in run.stderr

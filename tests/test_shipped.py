@@ -9,10 +9,11 @@ from dataclasses import replace
 import pytest
 from sqlalchemy import func, select
 
-from mentalsim import shipped
-from mentalsim.campaigns import learning_curve
-from mentalsim.storage import Model, Sample, make_engine, make_sessions
-from mentalsim.training import (
+from mentalsim.app.benchmarks.training import OBJECT_SET, synthetic_campaign
+from mentalsim.factory import shipped
+from mentalsim.factory.campaigns import learning_curve
+from mentalsim.factory.storage import Model, Sample, make_engine, make_sessions
+from mentalsim.factory.training import (
     SHIPPED_MIN_TEST_SCENES,
     current_champion,
     fit_ranker,
@@ -20,7 +21,6 @@ from mentalsim.training import (
     object_set_key,
     retrain,
 )
-from mentalsim.training_benchmark import OBJECT_SET, synthetic_campaign
 
 pytestmark = pytest.mark.integration  # the recorded commands
 
@@ -111,7 +111,7 @@ def test_a_small_campaign_does_not_replace_even_a_worse_shipped_champion_and_kee
 
 
 def test_campaign_show_says_whether_the_shipped_champion_was_beaten(sessions, tmp_path, capsys):
-    from mentalsim.cli import main
+    from mentalsim.app.cli.main import main
 
     campaign = _campaign(sessions)
     (version,) = _ship(sessions, campaign, tmp_path / "champions")
@@ -127,7 +127,7 @@ def test_campaign_show_says_whether_the_shipped_champion_was_beaten(sessions, tm
 
 
 def test_migrate_installs_the_shipped_champions_only_into_a_database_it_creates(tmp_path):
-    from mentalsim.storage import migrate
+    from mentalsim.factory.storage import migrate
 
     url = f"sqlite:///{tmp_path / 'new.db'}"
     migrate(url)
@@ -153,7 +153,7 @@ def re_derived(tmp_path_factory):
         words = shlex.split(entry["command"])
         assert words[:3] == ["mentalsim", "dataset", "fit"] and words[-1] == "--ship"
         out = tmp_path_factory.mktemp("re-derived")
-        command = [sys.executable, "-m", "mentalsim.cli", *words[1:], str(out)]
+        command = [sys.executable, "-m", "mentalsim.app.cli.main", *words[1:], str(out)]
         runs[entry["object_set"]] = (
             out,
             subprocess.Popen(

@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 
 from factory_support import fresh_database, plan_here
-from mentalsim.campaigns import CampaignError
-from mentalsim.factory import CampaignSpec
+from mentalsim.factory.campaigns import CampaignError
+from mentalsim.factory.jobs import CampaignSpec
+from mentalsim.factory.simulation_statistics import PAPER_TABLE2, campaign_table2, table2
+from mentalsim.factory.storage import make_engine, make_sessions
 from mentalsim.planner import PRUNE_CATEGORIES, plan
-from mentalsim.simulation_statistics import PAPER_TABLE2, campaign_table2, table2
-from mentalsim.storage import make_engine, make_sessions
 
 
 def _plan(node_costs, second, pruned, significant, total=40):

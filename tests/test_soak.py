@@ -12,8 +12,8 @@ import psutil
 import pytest
 from sqlalchemy import delete, select, update
 
-from mentalsim.soak import LABELS, Postgres, check_invariants, exit_status
-from mentalsim.storage import (
+from mentalsim.app.soak import LABELS, Postgres, check_invariants, exit_status
+from mentalsim.factory.storage import (
     Evaluation,
     Features,
     Job,
@@ -26,7 +26,7 @@ from mentalsim.storage import (
 
 pytestmark = pytest.mark.integration  # a chaos soak of a real factory
 
-CLI = [sys.executable, "-m", "mentalsim.cli"]
+CLI = [sys.executable, "-m", "mentalsim.app.cli.main"]
 #: .ci/run sets MENTALSIM_TEST_SOAK_MINUTES=4: this test is then the issue's 4-minute CI soak
 MINUTES, SEED = os.environ.get("MENTALSIM_TEST_SOAK_MINUTES", "1.5"), 0
 

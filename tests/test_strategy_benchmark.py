@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 
-from mentalsim.cli import main
+from mentalsim.app.benchmarks.strategy import RUN_CAP, STRATEGIES
+from mentalsim.app.cli.main import main
 from mentalsim.features import scene_features
 from mentalsim.generation import generate_scenes
 from mentalsim.planner import plan
 from mentalsim.ranking import RPCRanker
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.strategy_benchmark import RUN_CAP, STRATEGIES
 
 
 def _trained_logistics_model(path):

@@ -17,12 +17,11 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import OperationalError
 
 from factory_support import factory_env, free_port, fresh_database, wait_for
-from mentalsim.campaigns import learning_curve
-from mentalsim.cli import main
-from mentalsim.factory import execute_job
-from mentalsim.metrics import order_to_ranks
-from mentalsim.ranking import RPCRanker, group_folds
-from mentalsim.storage import (
+from mentalsim.app.benchmarks.training import LABELS, synthetic_campaign
+from mentalsim.app.cli.main import main
+from mentalsim.factory.campaigns import learning_curve
+from mentalsim.factory.jobs import execute_job
+from mentalsim.factory.storage import (
     Evaluation,
     Features,
     Job,
@@ -34,7 +33,7 @@ from mentalsim.storage import (
     make_engine,
     make_sessions,
 )
-from mentalsim.training import (
+from mentalsim.factory.training import (
     CS,
     DEFAULT_PAIR_WEIGHTS,
     FOLDS,
@@ -48,11 +47,12 @@ from mentalsim.training import (
     scene_split,
     training_rows,
 )
-from mentalsim.training_benchmark import LABELS, synthetic_campaign
+from mentalsim.metrics import order_to_ranks
+from mentalsim.ranking import RPCRanker, group_folds
 
 pytestmark = pytest.mark.integration  # databases and trainer processes
 
-CLI = [sys.executable, "-m", "mentalsim.cli"]
+CLI = [sys.executable, "-m", "mentalsim.app.cli.main"]
 
 
 def _two_batches(sessions, **extra) -> int:
@@ -94,7 +94,7 @@ def test_the_split_is_two_to_one_by_base_scene_and_deterministic_for_the_seed():
 
 
 def test_the_gate_promotes_unless_tau_w_dropped():
-    from mentalsim.training import Score, gate
+    from mentalsim.factory.training import Score, gate
 
     def at(median):
         return Score(median, median, median, [])
@@ -135,7 +135,7 @@ def test_a_batch_with_shuffled_labels_lowers_tau_w_and_is_rejected(kind, tmp_pat
 
 
 def test_a_discarding_retrain_after_a_rejected_batch_trains_without_its_samples(sessions):
-    from mentalsim.training import load_campaign_data
+    from mentalsim.factory.training import load_campaign_data
 
     campaign = _two_batches(sessions, rejected_samples="discard")
     retrain(sessions, campaign, 0)
@@ -149,7 +149,7 @@ def test_a_discarding_retrain_after_a_rejected_batch_trains_without_its_samples(
 def test_samples_a_late_job_stores_after_its_batch_was_rejected_stay_out_of_training(sessions):
     """R7: a batch-1 job that finishes after the gate rejected batch 1 (a reaped worker that
     was still alive) stores its samples rejected, like the rest of its batch."""
-    from mentalsim.training import load_campaign_data
+    from mentalsim.factory.training import load_campaign_data
 
     campaign = _two_batches(sessions, rejected_samples="discard")
     retrain(sessions, campaign, 0)
@@ -245,7 +245,7 @@ def test_a_rolled_back_champion_stays_until_unpinned_and_every_change_is_logged(
     the model's reason. Now a rollback pins: the gate's model is stored rejected, the batch's
     samples stay (a pin is no verdict on them, even under discard), and the history keeps
     every change with who made it."""
-    from mentalsim.storage import ModelEvent
+    from mentalsim.factory.storage import ModelEvent
 
     campaign = synthetic_campaign(
         sessions, "pinned", scenes=36, variants=3, repetitions=10, initial=12, batch=12,
@@ -376,7 +376,7 @@ def test_damage_aware_weights_a_pair_whose_inversion_drops_a_box_weighs_more(
 ):
     # than a pair whose inversion costs nothing: the regrets of the planner's own search
     from factory_support import plan_here
-    from mentalsim.factory import CampaignSpec
+    from mentalsim.factory.jobs import CampaignSpec
 
     spec = CampaignSpec(name="stack", scenario="logistics", object_set=[], repetitions=2)
     plan_here(sessions, spec, [[stacked_boxes]])
@@ -447,7 +447,7 @@ def test_a_champion_trained_on_other_features_is_not_compared_with(sessions):
 
 
 def test_a_worker_computes_the_features_in_its_campaigns_encoding(sessions):
-    from mentalsim.factory import CampaignSpec, get_or_create_campaign, plan_variant
+    from mentalsim.factory.jobs import CampaignSpec, get_or_create_campaign, plan_variant
     from mentalsim.features import DEFAULT_ENCODING, feature_names
     from mentalsim.generation import generate_scenes
     from mentalsim.scenarios import BUILTIN_SCENARIOS
@@ -481,7 +481,7 @@ def test_campaign_create_names_a_bad_option_in_one_line(sessions, monkeypatch, c
 
 
 def test_campaign_show_names_the_training_policy(sessions, monkeypatch, capsys):
-    from mentalsim.storage import Campaign
+    from mentalsim.factory.storage import Campaign
 
     synthetic_campaign(sessions, "kept", scenes=3, variants=1, repetitions=2, initial=3,
                        rejected_samples="keep")  # fmt: skip
@@ -568,7 +568,7 @@ def test_compose_runs_one_trainer_after_the_migration():
 
 
 def test_trainer_benchmark_retrains_and_evaluates_synthetic_rows():
-    from mentalsim.training_benchmark import run_benchmark
+    from mentalsim.app.benchmarks.training import run_benchmark
 
     report = run_benchmark(scenes=12, variants=2, repetitions=5)
     assert report["samples"] == 120
@@ -577,7 +577,7 @@ def test_trainer_benchmark_retrains_and_evaluates_synthetic_rows():
 
 
 def test_scenes_that_name_their_identical_objects_in_another_order_are_all_trained_on(tmp_path):
-    from mentalsim.storage import (
+    from mentalsim.factory.storage import (
         Campaign,
         Features,
         Job,
@@ -587,7 +587,7 @@ def test_scenes_that_name_their_identical_objects_in_another_order_are_all_train
         make_engine,
         make_sessions,
     )
-    from mentalsim.training import load_campaign_data
+    from mentalsim.factory.training import load_campaign_data
 
     with fresh_database("sqlite", tmp_path) as database:
         engine = make_engine(database)
@@ -676,7 +676,7 @@ def test_a_trainer_that_lost_the_database_mid_training_closes_its_row_when_it_tr
     """The soak found it: with PostgreSQL down, a live trainer could store neither the
     training nor its failure; it trained the batch again under a new row and the first stayed
     'running', a trainer that died mid-training to every reader."""
-    from mentalsim import training
+    from mentalsim.factory import training
 
     campaign = _two_batches(sessions)
     real, sessions_down = training._mark_failed, []

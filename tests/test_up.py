@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 
 from factory_support import all_finished, up_env, wait_for
-from mentalsim.broker import RedisServer
+from mentalsim.factory.broker import RedisServer
 
 pytestmark = pytest.mark.integration  # mentalsim up
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "mentalsim.cli"]
+CLI = [sys.executable, "-m", "mentalsim.app.cli.main"]
 
 
 def _get(url: str) -> int | None:

@@ -13,8 +13,8 @@ from sklearn.mixture import GaussianMixture
 
 from conftest import make_scene
 from mentalsim import visibility
+from mentalsim.app.cli.main import main
 from mentalsim.catalogue import BUILTIN_TYPES, Shape
-from mentalsim.cli import main
 from mentalsim.errors import CalibrationError, SceneError
 from mentalsim.scenarios import BUILTIN_SCENARIOS, load_scenario, scenario_from_dict
 from mentalsim.scene import parse_scene

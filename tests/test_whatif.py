@@ -13,8 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from mentalsim.damage import execute
+from mentalsim.factory.storage import migrate
 from mentalsim.scene import load_scene
-from mentalsim.storage import migrate
 
 pytestmark = pytest.mark.integration  # the API and the CLI
 
@@ -111,7 +111,7 @@ def test_trajectories_replay_each_step_and_a_four_object_answer_stays_under_1_mb
 
 def _cli(*args):
     return subprocess.run(
-        [sys.executable, "-m", "mentalsim.cli", "simulate", str(STACKED), *args],
+        [sys.executable, "-m", "mentalsim.app.cli.main", "simulate", str(STACKED), *args],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 

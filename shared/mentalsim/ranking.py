@@ -508,7 +508,7 @@ class RPCRankerCV(RPCRanker):
     ----------
     Cs : int or sequence of float, default=8
         The grid of C; an integer k stands for k values log-spaced from 1e-3 to 1e2, a range
-        suited to sample weights that sum to 1 per scene (``mentalsim.training``).
+        suited to sample weights that sum to 1 per scene (``mentalsim.factory.training``).
     cv : int, default=5
         Number of folds (at most the number of groups).
     scoring : callable or None, default=None

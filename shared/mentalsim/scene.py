@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -77,6 +78,12 @@ class Scene:
             "scenario": self.scenario.name,
             "objects": [_object_to_dict(o) for o in self.objects],
         }
+
+
+def object_set_key(types: Iterable[str]) -> str:
+    """The key of an object set, by which the registry files a scene's model (Section 4): its
+    type names, sorted, comma-separated."""
+    return ",".join(sorted(types))
 
 
 def rotation_matrix(orientation) -> np.ndarray:

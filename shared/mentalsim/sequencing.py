@@ -36,8 +36,7 @@ from mentalsim.noise import NOISELESS, NoiseDraw
 from mentalsim.planner import SIGNIFICANT_COST
 from mentalsim.ranking import RPCRanker
 from mentalsim.robust import DEFAULT_BUDGET, Stop, plan_robust
-from mentalsim.scene import Scene
-from mentalsim.training import object_set_key
+from mentalsim.scene import Scene, object_set_key
 
 MODES = ("auto", "plan", "model")
 

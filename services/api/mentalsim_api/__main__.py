@@ -10,7 +10,7 @@ from pathlib import Path
 import uvicorn
 
 from mentalsim.errors import MentalsimError
-from mentalsim.settings import load_settings
+from mentalsim.factory.settings import load_settings
 from mentalsim_api.security import load_or_create_key
 
 #: seconds a SIGTERM leaves requests in progress before it stops them (and their planning)

@@ -16,8 +16,8 @@ from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.exc import SQLAlchemyError
 
 from mentalsim.errors import UnavailableError
+from mentalsim.factory.storage import Model
 from mentalsim.ranking import RPCRanker
-from mentalsim.storage import Model
 
 log = logging.getLogger("mentalsim.api")
 

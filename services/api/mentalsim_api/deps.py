@@ -13,10 +13,10 @@ from fastapi import Depends, HTTPException, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session, sessionmaker
 
+from mentalsim.factory.settings import Settings
+from mentalsim.factory.storage import migrate
 from mentalsim.repetitions import default_processes
 from mentalsim.robust import install_stop_flags
-from mentalsim.settings import Settings
-from mentalsim.storage import migrate
 from mentalsim.visibility import VisibilityCalibration, load_calibration, scenario_key, type_key
 from mentalsim_api.admission import Admission
 from mentalsim_api.champions import Champions

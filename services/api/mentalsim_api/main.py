@@ -16,9 +16,9 @@ from sqlalchemy.exc import TimeoutError as SQLAlchemyTimeoutError
 
 from mentalsim import __version__
 from mentalsim.errors import ConflictError, MentalsimError, UnavailableError
+from mentalsim.factory.settings import load_settings
+from mentalsim.factory.storage import make_engine, make_sessions, migrate, reader
 from mentalsim.sequencing import NoModelError
-from mentalsim.settings import load_settings
-from mentalsim.storage import make_engine, make_sessions, migrate, reader
 from mentalsim_api.admission import PlanningBusy
 from mentalsim_api.champions import Champions
 from mentalsim_api.deps import State

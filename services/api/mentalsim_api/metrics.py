@@ -17,8 +17,8 @@ from prometheus_client.core import GaugeMetricFamily
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
-from mentalsim.overview import factory_overview
-from mentalsim.storage import Model
+from mentalsim.factory.overview import factory_overview
+from mentalsim.factory.storage import Model
 
 log = logging.getLogger("mentalsim.api")
 MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"  # set by python -m mentalsim_api

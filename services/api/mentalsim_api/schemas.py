@@ -23,8 +23,8 @@ from pydantic import (
 
 from mentalsim.cost import LOST_COST
 from mentalsim.damage import BASELINES
+from mentalsim.factory.training import PAIR_WEIGHTS, REJECTED_SAMPLES
 from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
-from mentalsim.training import PAIR_WEIGHTS, REJECTED_SAMPLES
 from mentalsim.whatif import REPLAY_FPS, STRATEGIES
 
 MAX_OBJECTS = 12

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from mentalsim.errors import MentalsimError
-from mentalsim.settings import missing_api_key
+from mentalsim.factory.settings import missing_api_key
 
 KEY_FILE = "api-key"
 MIN_KEY_LENGTH = 16

@@ -13,8 +13,8 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 
+from mentalsim.factory.settings import Settings
 from mentalsim.repetitions import default_processes
-from mentalsim.settings import Settings
 
 
 class ReplayBusy(Exception):

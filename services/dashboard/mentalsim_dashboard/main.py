@@ -19,11 +19,11 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from mentalsim import __version__
-from mentalsim.campaigns import CampaignError
 from mentalsim.errors import MentalsimError
+from mentalsim.factory.campaigns import CampaignError
+from mentalsim.factory.settings import load_settings
+from mentalsim.factory.storage import make_engine, make_sessions, migrate
 from mentalsim.sequencing import NoModelError
-from mentalsim.settings import load_settings
-from mentalsim.storage import make_engine, make_sessions, migrate
 from mentalsim_dashboard.deps import ReplayBusy, State
 from mentalsim_dashboard.routes import campaigns, factory, replay
 

@@ -1,4 +1,5 @@
-"""The trainer's loop: every ``MENTALSIM_HEARTBEAT`` seconds one :func:`mentalsim.campaigns.tick`.
+"""The trainer's loop: every ``MENTALSIM_HEARTBEAT`` seconds one
+:func:`mentalsim.factory.campaigns.tick`.
 
 SIGTERM or SIGINT stop it after the current step; a SIGKILL mid-training loses only that
 training run (its ``trainings`` row stays ``running``) and the next start redoes it.
@@ -17,11 +18,11 @@ import threading
 from functools import partial
 from pathlib import Path
 
-from mentalsim.campaigns import tick
 from mentalsim.errors import MentalsimError
-from mentalsim.queue import producer, send_jobs
-from mentalsim.settings import load_settings, redacted
-from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim.factory.campaigns import tick
+from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.settings import load_settings, redacted
+from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
 log = logging.getLogger("mentalsim.trainer")
 

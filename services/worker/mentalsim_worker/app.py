@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from celery import Celery
 
-from mentalsim.queue import celery_config
-from mentalsim.settings import load_settings
+from mentalsim.factory.queue import celery_config
+from mentalsim.factory.settings import load_settings
 
 settings = load_settings()
 app = Celery("mentalsim", include=["mentalsim_worker.tasks"])

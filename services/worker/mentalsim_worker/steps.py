@@ -1,13 +1,13 @@
 """A consumer bootstep in the worker's main process: heartbeat, load-free times, reaper.
 
 Every ``MENTALSIM_HEARTBEAT`` seconds it samples the host CPU and its own, takes off what the
-other live workers of its host reported as theirs (:func:`mentalsim.factory.sibling_cpu`;
+other live workers of its host reported as theirs (:func:`mentalsim.factory.jobs.sibling_cpu`;
 issue 15), lets the :class:`LoadGate` decide whether the worker may take new work (cancelling
 or re-adding the queue consumer), stores the worker's state, host and own CPU with its
-heartbeat (:func:`mentalsim.factory.record_worker`: a changed state also goes into the
+heartbeat (:func:`mentalsim.factory.jobs.record_worker`: a changed state also goes into the
 workers' history), touches ``MENTALSIM_ALIVE_FILE`` once the database took it (the
 container's healthcheck: a file's age costs nothing to read), and, holding a Redis lease so
-that one worker of the pool does it at a time (:func:`mentalsim.queue.lease`), requeues jobs
+that one worker of the pool does it at a time (:func:`mentalsim.factory.queue.lease`), requeues jobs
 whose heartbeat went stale and sends the queued jobs that have no message (enqueued while the
 broker was down, requeued, or lost in a broker restart).
 """
@@ -26,10 +26,10 @@ from celery import bootsteps
 from celery.worker import state as worker_state
 from sqlalchemy import select
 
-from mentalsim.factory import dispatch, reap_stale_jobs, record_worker, requeue, sibling_cpu
-from mentalsim.load_gate import CpuMeter, LoadGate, host_id, other_work
-from mentalsim.queue import QUEUE, lease, send_jobs
-from mentalsim.storage import Job, make_engine, make_sessions
+from mentalsim.factory.jobs import dispatch, reap_stale_jobs, record_worker, requeue, sibling_cpu
+from mentalsim.factory.load_gate import CpuMeter, LoadGate, host_id, other_work
+from mentalsim.factory.queue import QUEUE, lease, send_jobs
+from mentalsim.factory.storage import Job, make_engine, make_sessions
 
 log = logging.getLogger("mentalsim.worker")
 _REAPER_LOCK = "mentalsim:reaper"

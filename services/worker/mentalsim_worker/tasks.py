@@ -9,9 +9,9 @@ from celery.signals import worker_process_init
 
 import mentalsim.features  # noqa: F401  (imported before the pool forks: no per-child cost)
 import mentalsim.repetitions  # noqa: F401
-from mentalsim.factory import execute_job
-from mentalsim.queue import PLAN_TASK
-from mentalsim.storage import make_engine, make_sessions
+from mentalsim.factory.jobs import execute_job
+from mentalsim.factory.queue import PLAN_TASK
+from mentalsim.factory.storage import make_engine, make_sessions
 from mentalsim_worker.app import app, settings
 
 _sessions = None

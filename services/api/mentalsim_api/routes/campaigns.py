@@ -9,13 +9,13 @@ from fastapi import APIRouter, Body, Header, HTTPException, Query
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
-from mentalsim import factory
-from mentalsim.campaigns import create_campaign, learning_curve
 from mentalsim.errors import ConflictError
-from mentalsim.factory import send_queued
-from mentalsim.queue import producer, send_jobs
+from mentalsim.factory import jobs
+from mentalsim.factory.campaigns import create_campaign, learning_curve
+from mentalsim.factory.jobs import send_queued
+from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.storage import Campaign, Job
 from mentalsim.scene import parse_scene
-from mentalsim.storage import Campaign, Job
 from mentalsim_api.deps import KeyDep, SessionDep, StateDep
 from mentalsim_api.openapi import errors, scene_examples
 from mentalsim_api.schemas import (
@@ -43,7 +43,7 @@ def _send(state, job_ids: list[int]) -> bool:
 )  # fmt: skip
 def post_campaign(body: CampaignCreate, state: StateDep) -> CampaignCreated:
     """Create a trained campaign (Algorithm 4) and queue its initial scenes."""
-    from mentalsim.factory import CampaignSpec
+    from mentalsim.factory.jobs import CampaignSpec
 
     spec = CampaignSpec(
         name=body.name, scenario=body.scenario, object_set=[], variants=body.variants,
@@ -109,7 +109,7 @@ def post_scenes(
             campaign = session.scalar(select(Campaign).where(Campaign.name == name))
             if campaign is None:
                 raise HTTPException(404, f"no campaign {name!r}")
-            job_ids, replayed = factory.post_scenes(session, campaign, scenes, key=idempotency_key)
+            job_ids, replayed = jobs.post_scenes(session, campaign, scenes, key=idempotency_key)
     except IntegrityError:  # the same key, posted at the same moment: the other one stored it
         raise ConflictError(
             f"Idempotency-Key {idempotency_key!r} is in use by a concurrent request; retry"

@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 from sqlalchemy import func, select, text
 
-from mentalsim.storage import Model
+from mentalsim.factory.storage import Model
 from mentalsim_api.deps import State, StateDep
 from mentalsim_api.metrics import exposition
 from mentalsim_api.schemas import Health, Readiness

@@ -9,9 +9,8 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Body, Query, Request
 
 from mentalsim.robust import DEFAULT_BUDGET
-from mentalsim.scene import parse_scene
+from mentalsim.scene import object_set_key, parse_scene
 from mentalsim.sequencing import VERIFY_BUDGET, decide
-from mentalsim.training import object_set_key
 from mentalsim_api.admission import until_disconnect
 from mentalsim_api.deps import StateDep
 from mentalsim_api.openapi import errors, scene_examples

@@ -6,9 +6,9 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from mentalsim.overview import campaign_list, campaign_scenes, learning_curve_fit
-from mentalsim.preference_patterns import campaign_patterns
-from mentalsim.simulation_statistics import PAPER_TABLE2, campaign_table2
+from mentalsim.factory.overview import campaign_list, campaign_scenes, learning_curve_fit
+from mentalsim.factory.preference_patterns import campaign_patterns
+from mentalsim.factory.simulation_statistics import PAPER_TABLE2, campaign_table2
 from mentalsim_dashboard.deps import SessionDep
 
 router = APIRouter(prefix="/api", tags=["campaigns"])

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 
-from mentalsim.overview import HISTORY_HOURS, factory_overview, night_history, registry
+from mentalsim.factory.overview import HISTORY_HOURS, factory_overview, night_history, registry
 from mentalsim_dashboard.deps import SessionDep, StateDep
 
 router = APIRouter(prefix="/api", tags=["factory"])

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from mentalsim.replay import registry_champions, replay, stored_scene
+from mentalsim.factory.replay import registry_champions, replay, stored_scene
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.whatif import STRATEGIES

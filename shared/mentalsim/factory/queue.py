@@ -14,7 +14,7 @@ from kombu.exceptions import OperationalError
 from redis.exceptions import RedisError
 
 from mentalsim.errors import MentalsimError
-from mentalsim.settings import Settings, redacted
+from mentalsim.factory.settings import Settings, redacted
 
 
 class BrokerUnavailable(MentalsimError):

@@ -16,7 +16,7 @@ from urllib.parse import urlparse
 import redis
 
 from mentalsim.errors import MentalsimError
-from mentalsim.settings import redacted
+from mentalsim.factory.settings import redacted
 
 _START_TIMEOUT = 10.0  # seconds
 

@@ -18,9 +18,9 @@ import time
 from functools import partial
 from urllib.parse import urlparse
 
-from mentalsim.broker import RedisServer
-from mentalsim.settings import Settings, redacted
-from mentalsim.storage import make_engine, make_sessions, migrate
+from mentalsim.factory.broker import RedisServer
+from mentalsim.factory.settings import Settings, redacted
+from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
 _STOP_GRACE = 15.0  # seconds a worker gets to finish its shutdown before it is killed
 _LINE_EVERY = 10.0  # seconds between progress lines when stderr is not a terminal
@@ -184,8 +184,8 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     """
     from tqdm import tqdm
 
-    from mentalsim.campaigns import pending_work
-    from mentalsim.factory import status_summary
+    from mentalsim.factory.campaigns import pending_work
+    from mentalsim.factory.jobs import status_summary
 
     print(f"mentalsim factory: database {redacted(settings.database_url)}")
     print(f"                   broker   {redacted(settings.redis_url)}")

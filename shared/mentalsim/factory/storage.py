@@ -1,9 +1,9 @@
 """Storage of the data factory (Section 5): campaigns, scenes, jobs, samples, features, workers.
 
-SQLAlchemy 2 with Alembic migrations (``mentalsim/migrations``). SQLite is the embedded default:
-several worker processes write to it, so every connection runs in WAL mode with a busy timeout
-and every transaction starts with ``BEGIN IMMEDIATE`` (plain transactions lost updates or raised
-"database is locked": ``docs/facts.md#sqlite-with-several-writer-processes``). PostgreSQL
+SQLAlchemy 2 with Alembic migrations (``mentalsim/factory/migrations``). SQLite is the embedded
+default: several worker processes write to it, so every connection runs in WAL mode with a busy
+timeout and every transaction starts with ``BEGIN IMMEDIATE`` (plain transactions lost updates or
+raised "database is locked": ``docs/facts.md#sqlite-with-several-writer-processes``). PostgreSQL
 (psycopg 3) serves a cluster. Engines must be created after a fork, never before.
 
 The jobs table is the source of truth for the state of the work; the broker only carries job
@@ -202,7 +202,7 @@ class Worker(Base):
 class WorkerState(Base):
     """One state change of a worker (the workers' history, issue 17): what it became and when,
     by the database's clock. Written by the worker only when its state changes
-    (:func:`mentalsim.factory.record_worker`), never per heartbeat."""
+    (:func:`mentalsim.factory.jobs.record_worker`), never per heartbeat."""
 
     __tablename__ = "worker_states"
     __table_args__ = (Index("ix_worker_states_worker_at", "worker", "at"),)
@@ -234,7 +234,7 @@ class Model(Base):
         ),
     )
     version: Mapped[int] = mapped_column(primary_key=True)
-    object_set: Mapped[str] = mapped_column(String(400), index=True)  # training.object_set_key
+    object_set: Mapped[str] = mapped_column(String(400), index=True)  # scene.object_set_key
     campaign_id: Mapped[int | None] = mapped_column(ForeignKey("campaigns.id"), index=True)
     status: Mapped[str] = mapped_column(String(10), index=True)  # champion | rejected | retired
     reason: Mapped[str] = mapped_column(Text, default="")
@@ -406,7 +406,7 @@ def _migration_lock(engine: Engine):
 def migrate(url: str, *, shipped_champions: bool = True) -> None:
     """Bring the database at ``url`` to the newest schema (Alembic ``upgrade head``).
 
-    A database created here starts with the shipped champions (:mod:`mentalsim.shipped`)
+    A database created here starts with the shipped champions (:mod:`mentalsim.factory.shipped`)
     unless ``shipped_champions`` is false (an experiment that must start from no model).
     """
     from alembic import command
@@ -423,7 +423,7 @@ def migrate(url: str, *, shipped_champions: bool = True) -> None:
             config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
             command.upgrade(config, "head")
         if new and shipped_champions:
-            from mentalsim import shipped
+            from mentalsim.factory import shipped
 
             try:
                 with make_sessions(engine).begin() as session:

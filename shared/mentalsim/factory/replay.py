@@ -16,15 +16,15 @@ from scipy.spatial import ConvexHull
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from mentalsim.campaigns import CampaignError, find_campaign
 from mentalsim.catalogue import Shape
+from mentalsim.factory.campaigns import CampaignError, find_campaign
+from mentalsim.factory.storage import Model, Variant
+from mentalsim.factory.storage import Scene as SceneRow
 from mentalsim.ranking import RPCRanker
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import Scene, parse_scene
 from mentalsim.sequencing import Champions
 from mentalsim.simulation import GRIPPER_HALF
-from mentalsim.storage import Model, Variant
-from mentalsim.storage import Scene as SceneRow
 from mentalsim.whatif import simulate
 
 
@@ -90,7 +90,8 @@ def drawable_geometry(scene: Scene) -> dict[str, Any]:
 
 def stored_scene(session: Session, campaign_name: str, scene_index: int) -> Scene:
     """Base scene ``scene_index`` of a campaign as its variant 0 (what the preference panel
-    draws). Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign or scene."""
+    draws). Raises :class:`mentalsim.factory.campaigns.CampaignError` for an unknown campaign or
+    scene."""
     campaign = find_campaign(session, campaign_name)
     data = session.scalar(
         select(Variant.scene_json)

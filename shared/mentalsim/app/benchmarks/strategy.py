@@ -19,7 +19,7 @@ could not remove per run, means over the scenes of the per-scene means, and the 
 ``model`` to ``planner`` and to ``nearest_first`` and of ``auto`` to ``planner``.
 
 The champions are JSON models (:meth:`mentalsim.ranking.RPCRanker.load`) of each scenario's
-object set, the shipped champions by default (``mentalsim.shipped.DIRECTORY/<object set
+object set, the shipped champions by default (``mentalsim.factory.shipped.DIRECTORY/<object set
 key>.json``). Scenes are processed two at a time
 in forked processes; the robust plans (the planner's, and ``auto``'s where it falls back) run
 in one thread of their scene's process within their time budget, so their answers also depend
@@ -36,16 +36,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mentalsim import shipped
 from mentalsim.damage import BASELINES, execute_many
 from mentalsim.errors import MentalsimError, SceneError
+from mentalsim.factory import shipped
 from mentalsim.generation import generate_scenes
 from mentalsim.noise import Noise, NoiseDraw
 from mentalsim.ranking import RPCRanker
 from mentalsim.robust import DEFAULT_BUDGET, plan_robust
 from mentalsim.scenarios import BUILTIN_SCENARIOS
+from mentalsim.scene import object_set_key
 from mentalsim.sequencing import decide
-from mentalsim.training import object_set_key
 
 SCENARIOS = ("logistics", "supermarket")
 STRATEGIES = ("model", "auto", "planner", *BASELINES)

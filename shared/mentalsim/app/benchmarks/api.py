@@ -38,11 +38,11 @@ from urllib.parse import urlsplit
 import httpx
 import numpy as np
 
-from mentalsim.factory import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
+from mentalsim.factory.storage import make_engine, make_sessions, migrate
+from mentalsim.factory.training import retrain, scene_split
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.storage import make_engine, make_sessions, migrate
-from mentalsim.training import retrain, scene_split
 
 _SCENES = 8  # distinct request bodies
 
@@ -145,7 +145,7 @@ def _served(workers: int, **env_extra: str):
             MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS=str(workers),
             MENTALSIM_API_KEY="bench-key-0123456789", **env_extra,
         )  # fmt: skip
-        from mentalsim.embedded import api_command
+        from mentalsim.app.embedded import api_command
 
         server = subprocess.Popen(
             api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

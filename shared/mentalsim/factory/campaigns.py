@@ -3,13 +3,13 @@
 A trained campaign plans ``initial`` base scenes first (batch 0, paper: 10), then batches of
 ``batch`` scenes up to ``max_scenes`` (paper: 80), each with ``variants`` variants (5) planned
 ``repetitions`` times (100); every base scene is a training or a test scene, 2:1
-(:func:`mentalsim.training.scene_split`). The trainer calls :func:`tick` periodically:
+(:func:`mentalsim.factory.training.scene_split`). The trainer calls :func:`tick` periodically:
 
 - **feed**: when no job of the campaign is left queued (the workers have taken them all), the
   next batch is generated and enqueued, so the workers never run dry (lines 9-12);
 - **update**: when every job of the lowest batch not evaluated yet is done or failed, the
   classifier is retrained on the batches up to it, evaluated and gated (lines 6-8,
-  :func:`mentalsim.training.retrain`); batches are evaluated in order.
+  :func:`mentalsim.factory.training.retrain`); batches are evaluated in order.
 
 Everything the loop needs is in the database (which batches exist, which jobs are finished,
 which batches have an evaluation), so a restarted trainer resumes where it stopped.
@@ -27,14 +27,20 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError
-from mentalsim.factory import CampaignSpec, enqueue_scenes, new_campaign, send_queued
-from mentalsim.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
-from mentalsim.training import SHIPPED_MIN_TEST_SCENES, Outcome, Policy, retrain, scene_split
+from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, new_campaign, send_queued
+from mentalsim.factory.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
+from mentalsim.factory.training import (
+    SHIPPED_MIN_TEST_SCENES,
+    Outcome,
+    Policy,
+    retrain,
+    scene_split,
+)
 
 log = logging.getLogger("mentalsim.trainer")
 
-#: Sends job ids to the broker and returns those sent (:func:`mentalsim.queue.send_jobs`
-#: bound to a producer); may raise :class:`mentalsim.queue.BrokerUnavailable`.
+#: Sends job ids to the broker and returns those sent (:func:`mentalsim.factory.queue.send_jobs`
+#: bound to a producer); may raise :class:`mentalsim.factory.queue.BrokerUnavailable`.
 Send = Callable[[list[int]], list[int]]
 
 
@@ -257,9 +263,9 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
     ``retrained`` says whether the evaluated model was fitted after that batch; it is False
     when the training set was the champion's (the champion was scored again) or no model could
     be fitted. ``champion_version`` is the champion the model was compared with, and
-    ``champion_shipped`` whether that was a shipped champion (:mod:`mentalsim.shipped`), not a
-    campaign's model. ``policy`` is the campaign's training policy
-    (:class:`mentalsim.training.Policy`). ``against_shipped`` says whether the campaign's
+    ``champion_shipped`` whether that was a shipped champion (:mod:`mentalsim.factory.shipped`),
+    not a campaign's model. ``policy`` is the campaign's training policy
+    (:class:`mentalsim.factory.training.Policy`). ``against_shipped`` says whether the campaign's
     models have beaten the shipped champion they were compared with (None if none was).
     """
     campaign = find_campaign(session, campaign_name)

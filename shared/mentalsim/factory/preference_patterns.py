@@ -17,18 +17,18 @@ from scipy.spatial import ConvexHull
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from mentalsim.campaigns import CampaignError, find_campaign
+from mentalsim.factory.campaigns import CampaignError, find_campaign
+from mentalsim.factory.storage import Sample, Variant
+from mentalsim.factory.storage import Scene as SceneRow
 from mentalsim.metrics import kendall_tau, order_to_ranks, preference_weights, weighted_kendall_tau
 from mentalsim.scene import Scene, parse_scene
-from mentalsim.storage import Sample, Variant
-from mentalsim.storage import Scene as SceneRow
 
 
 def first_ranked(orders: Sequence[Sequence[int]]) -> list[tuple[tuple[int, ...], int]]:
     """Distinct orders of label indices with their counts, most frequent first.
 
     Ties go to the lexicographically smallest order, the rule of
-    :func:`mentalsim.training.reference_rankings`.
+    :func:`mentalsim.factory.training.reference_rankings`.
     """
     counts = Counter(map(tuple, orders))
     return [(s, counts[s]) for s in sorted(counts, key=lambda s: (-counts[s], s))]

@@ -19,10 +19,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from mentalsim.api_benchmark import _free_port, _percentiles
+from mentalsim.app.benchmarks.api import _free_port, _percentiles
+from mentalsim.factory.storage import migrate
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.storage import migrate
 
 _SCENES = 6  # per scenario
 
@@ -62,7 +62,7 @@ def run_benchmark(*, requests: int = 60, seed: int = 0) -> dict:
             MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS="1",
             MENTALSIM_API_KEY="bench-key-0123456789",
         )  # fmt: skip
-        from mentalsim.embedded import api_command
+        from mentalsim.app.embedded import api_command
 
         core = min(os.sched_getaffinity(0))
         server = subprocess.Popen(

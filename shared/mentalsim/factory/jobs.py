@@ -32,9 +32,7 @@ from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError, SceneError
-from mentalsim.scene import Scene as SceneModel
-from mentalsim.scene import parse_scene
-from mentalsim.storage import (
+from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
     Features,
@@ -48,8 +46,10 @@ from mentalsim.storage import (
     database_now,
     db_utcnow,
 )
+from mentalsim.scene import Scene as SceneModel
+from mentalsim.scene import parse_scene
 
-log = logging.getLogger("mentalsim.factory")
+log = logging.getLogger("mentalsim.factory.jobs")
 
 #: What a job's work function returns: sample rows and, optionally, the variant's features.
 WorkResult = tuple[list[dict[str, Any]], dict[str, Any] | None]
@@ -74,7 +74,7 @@ class CampaignSpec:
     batch: int = 5
     max_scenes: int = 80
     types: list[str] | None = None
-    #: The training policy (:class:`mentalsim.training.Policy`); None: its default.
+    #: The training policy (:class:`mentalsim.factory.training.Policy`); None: its default.
     rejected_samples: str | None = None
     pair_weights: str | None = None
 
@@ -90,8 +90,8 @@ def new_campaign(session: Session, spec: CampaignSpec) -> Campaign:
     """Add the campaign ``spec`` describes; its variants' features are computed in the feature
     encoding that is the default now, and a trained campaign's policy options left None get
     the defaults of now. A name taken meanwhile raises ``IntegrityError`` at the flush."""
+    from mentalsim.factory.training import Policy
     from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
-    from mentalsim.training import Policy
 
     campaign = Campaign(
         name=spec.name,
@@ -490,7 +490,7 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
     Samples of a batch the gate has judged already (a job that finished late) follow its
     verdict: under the discard policy a rejected batch's samples are stored rejected, as its
     others were marked (Algorithm 4, line 8), so they never reach a later training set."""
-    from mentalsim.training import Policy
+    from mentalsim.factory.training import Policy
 
     with sessions.begin() as session:
         finished = session.execute(
@@ -537,10 +537,10 @@ def send_queued(sessions: sessionmaker, send: Callable[[list[int]], list[int]],
                 job_ids: list[int]) -> bool:  # fmt: skip
     """Send ``job_ids`` chunk by chunk (:data:`SEND_CHUNK`), recording each chunk as sent
     (:func:`mark_sent`); returns whether all were sent. A broker that is down
-    (:class:`mentalsim.queue.BrokerUnavailable`) leaves the rest queued without a message,
+    (:class:`mentalsim.factory.queue.BrokerUnavailable`) leaves the rest queued without a message,
     and a worker's :func:`dispatch` sends them later. ``send`` is
-    :func:`mentalsim.queue.send_jobs` bound to a producer."""
-    from mentalsim.queue import BrokerUnavailable
+    :func:`mentalsim.factory.queue.send_jobs` bound to a producer."""
+    from mentalsim.factory.queue import BrokerUnavailable
 
     for start in range(0, len(job_ids), SEND_CHUNK):
         before = _database_now(sessions)
@@ -672,7 +672,7 @@ def record_worker(
     """Store worker ``name``'s heartbeat: its state, CPU and host, by the database's clock.
 
     A state that differs from the one stored last (or a worker seen for the first time) is
-    also appended to its history (:class:`mentalsim.storage.WorkerState`); a heartbeat that
+    also appended to its history (:class:`mentalsim.factory.storage.WorkerState`); a heartbeat that
     changes nothing adds no row. Returns whether a change was recorded. The worker's consumer
     step calls it at every beat and when it stops (``services/worker``).
     """

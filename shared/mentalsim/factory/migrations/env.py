@@ -1,8 +1,9 @@
-"""Alembic environment: migrations run against the URL set by ``mentalsim.storage.migrate``."""
+"""Alembic environment: migrations run against the URL set by
+``mentalsim.factory.storage.migrate``."""
 
 from alembic import context
 
-from mentalsim.storage import Base, make_engine
+from mentalsim.factory.storage import Base, make_engine
 
 config = context.config
 

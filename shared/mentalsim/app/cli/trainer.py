@@ -12,8 +12,8 @@ from pathlib import Path
 
 
 def _sessions():
-    from mentalsim.settings import load_settings
-    from mentalsim.storage import make_engine, make_sessions, migrate
+    from mentalsim.factory.settings import load_settings
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
     settings = load_settings()
     migrate(settings.database_url)
@@ -23,9 +23,9 @@ def _sessions():
 def _cmd_campaign_create(args) -> int:
     from functools import partial
 
-    from mentalsim.campaigns import create_campaign
-    from mentalsim.factory import CampaignSpec
-    from mentalsim.queue import producer, send_jobs
+    from mentalsim.factory.campaigns import create_campaign
+    from mentalsim.factory.jobs import CampaignSpec
+    from mentalsim.factory.queue import producer, send_jobs
     from mentalsim.scenarios import load_scenario
 
     settings, sessions = _sessions()
@@ -58,7 +58,7 @@ def _cmd_campaign_create(args) -> int:
 
 
 def _cmd_campaign_show(args) -> int:
-    from mentalsim.campaigns import learning_curve
+    from mentalsim.factory.campaigns import learning_curve
 
     _, sessions = _sessions()
     with sessions() as session:
@@ -108,7 +108,7 @@ def _number(value) -> str:
 
 
 def _cmd_trainer(args) -> int:
-    from mentalsim.embedded import trainer_command
+    from mentalsim.app.embedded import trainer_command
 
     command = trainer_command()
     os.execv(command[0], command)  # becomes the trainer service: signals go straight to it
@@ -116,7 +116,7 @@ def _cmd_trainer(args) -> int:
 
 
 def _cmd_model_list(args) -> int:
-    from mentalsim.training import list_models
+    from mentalsim.factory.training import list_models
 
     _, sessions = _sessions()
     with sessions() as session:
@@ -141,7 +141,7 @@ def _actor() -> str:
 
 
 def _cmd_model_rollback(args) -> int:
-    from mentalsim.training import rollback
+    from mentalsim.factory.training import rollback
 
     _, sessions = _sessions()
     with sessions.begin() as session:
@@ -152,7 +152,7 @@ def _cmd_model_rollback(args) -> int:
 
 
 def _cmd_model_unpin(args) -> int:
-    from mentalsim.training import unpin
+    from mentalsim.factory.training import unpin
 
     _, sessions = _sessions()
     with sessions.begin() as session:
@@ -162,7 +162,7 @@ def _cmd_model_unpin(args) -> int:
 
 
 def _cmd_model_install_shipped(args) -> int:
-    from mentalsim import shipped
+    from mentalsim.factory import shipped
 
     _, sessions = _sessions()
     with sessions.begin() as session:
@@ -175,7 +175,7 @@ def _cmd_model_install_shipped(args) -> int:
 
 
 def _cmd_dataset_export(args) -> int:
-    from mentalsim.datasets import export_campaign, write_dataset
+    from mentalsim.app.datasets import export_campaign, write_dataset
 
     _, sessions = _sessions()
     with sessions() as session:
@@ -191,7 +191,7 @@ def _cmd_dataset_export(args) -> int:
 
 
 def _cmd_dataset_replay(args) -> int:
-    from mentalsim.datasets import read_dataset, replay
+    from mentalsim.app.datasets import read_dataset, replay
 
     dataset = read_dataset(args.file)
     with tempfile.TemporaryDirectory(prefix="mentalsim-ship-") as scratch:
@@ -246,10 +246,10 @@ def _cmd_dataset_replay(args) -> int:
 
 
 def _ship(args, dataset, result, model_path) -> Path:
-    """Ship the replay's final champion (``mentalsim.shipped.ship``) with what made it."""
-    from mentalsim import shipped
+    """Ship the replay's final champion (``mentalsim.factory.shipped.ship``) with what made it."""
     from mentalsim.errors import MentalsimError
-    from mentalsim.training import object_set_key
+    from mentalsim.factory import shipped
+    from mentalsim.scene import object_set_key
 
     final, policy, info = result["final"], result["policy"], dataset["campaign"]
     if final["model_version"] is None:
@@ -281,9 +281,10 @@ def _ship(args, dataset, result, model_path) -> Path:
 
 
 def _cmd_dataset_fit(args) -> int:
-    from mentalsim import shipped
-    from mentalsim.datasets import fit, read_dataset
-    from mentalsim.training import FOLDS, object_set_key
+    from mentalsim.app.datasets import fit, read_dataset
+    from mentalsim.factory import shipped
+    from mentalsim.factory.training import FOLDS
+    from mentalsim.scene import object_set_key
 
     datasets = [read_dataset(path) for path in args.files]
     with tempfile.TemporaryDirectory(prefix="mentalsim-ship-") as scratch:
@@ -332,7 +333,7 @@ def _cmd_dataset_fit(args) -> int:
 
 
 def _cmd_bench_trainer(args) -> int:
-    from mentalsim.training_benchmark import run_benchmark
+    from mentalsim.app.benchmarks.training import run_benchmark
 
     report = run_benchmark(
         scenes=args.scenes, variants=args.variants, repetitions=args.repetitions, seed=args.seed
@@ -377,12 +378,13 @@ def add_commands(commands, *, positive, scale) -> None:
     create.add_argument(
         "--rejected-samples", metavar="discard|keep",
         help="samples of a batch whose model the gate rejects: discard them from later trainings "
-        "(Algorithm 4 line 8) or keep them (default: mentalsim.training.DEFAULT_REJECTED_SAMPLES)",
+        "(Algorithm 4 line 8) or keep them (default: "
+        "mentalsim.factory.training.DEFAULT_REJECTED_SAMPLES)",
     )  # fmt: skip
     create.add_argument(
         "--pair-weights", metavar="none|regret",
         help="weigh every pairwise example alike, or by the planner's regret of its inversion "
-        "(default: mentalsim.training.DEFAULT_PAIR_WEIGHTS)",
+        "(default: mentalsim.factory.training.DEFAULT_PAIR_WEIGHTS)",
     )  # fmt: skip
     create.set_defaults(func=_cmd_campaign_create)
     show = actions.add_parser("show", help="a campaign's learning curve (tau_w per batch)")

@@ -30,18 +30,18 @@ from sqlalchemy.exc import SQLAlchemyError
 from tqdm import tqdm
 
 from mentalsim.errors import MentalsimError
-from mentalsim.factory import (
+from mentalsim.factory.jobs import (
     CampaignSpec,
     enqueue_scenes,
     get_or_create_campaign,
     plan_variant,
     send_queued,
 )
+from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.settings import load_settings, redacted
+from mentalsim.factory.storage import Job, Worker, database_now, make_engine, make_sessions
 from mentalsim.generation import generate_scenes
-from mentalsim.queue import producer, send_jobs
 from mentalsim.scenarios import BUILTIN_SCENARIOS
-from mentalsim.settings import load_settings, redacted
-from mentalsim.storage import Job, Worker, database_now, make_engine, make_sessions
 
 _POLL = 0.05  # seconds
 
@@ -131,7 +131,7 @@ def run_external(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, workers
 
 
 def run_benchmark(*, jobs: int = 8, repetitions: int = 10, seed: int = 0, progress=True) -> dict:
-    from mentalsim.embedded import Factory
+    from mentalsim.app.embedded import Factory
 
     scenes = generate_scenes(BUILTIN_SCENARIOS["logistics"], jobs, seed=seed, variants=1)
     params = {"repetitions": repetitions, "noise": 1.0, "seed": seed}

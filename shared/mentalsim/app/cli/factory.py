@@ -13,9 +13,9 @@ from mentalsim.errors import MentalsimError
 
 
 def _cmd_up(args) -> int:
-    from mentalsim.embedded import run_up
+    from mentalsim.app.embedded import run_up
+    from mentalsim.factory.settings import load_settings
     from mentalsim.repetitions import default_processes
-    from mentalsim.settings import load_settings
 
     settings = load_settings()
     return run_up(
@@ -36,11 +36,11 @@ def _enqueue_demo() -> None:
     9 scenes in batches of 3, so the learning curve gets three points within minutes."""
     from functools import partial
 
-    from mentalsim.campaigns import create_campaign
-    from mentalsim.factory import CampaignSpec
-    from mentalsim.queue import producer, send_jobs
-    from mentalsim.settings import load_settings
-    from mentalsim.storage import Campaign, make_engine, make_sessions
+    from mentalsim.factory.campaigns import create_campaign
+    from mentalsim.factory.jobs import CampaignSpec
+    from mentalsim.factory.queue import producer, send_jobs
+    from mentalsim.factory.settings import load_settings
+    from mentalsim.factory.storage import Campaign, make_engine, make_sessions
 
     settings = load_settings()
     engine = make_engine(settings.database_url)
@@ -58,8 +58,8 @@ def _enqueue_demo() -> None:
 
 
 def _cmd_api(args) -> int:
-    from mentalsim.embedded import api_command
-    from mentalsim.settings import missing_api_key
+    from mentalsim.app.embedded import api_command
+    from mentalsim.factory.settings import missing_api_key
 
     if problem := missing_api_key():  # one line here, not a traceback per uvicorn worker
         raise MentalsimError(problem)
@@ -69,7 +69,7 @@ def _cmd_api(args) -> int:
 
 
 def _cmd_dashboard(args) -> int:
-    from mentalsim.embedded import dashboard_command
+    from mentalsim.app.embedded import dashboard_command
 
     command = dashboard_command()
     os.execv(command[0], command)  # becomes the uvicorn server
@@ -77,10 +77,10 @@ def _cmd_dashboard(args) -> int:
 
 
 def _cmd_worker(args) -> int:
-    from mentalsim.embedded import worker_command
+    from mentalsim.app.embedded import worker_command
+    from mentalsim.factory.settings import load_settings
+    from mentalsim.factory.storage import migrate
     from mentalsim.repetitions import default_processes
-    from mentalsim.settings import load_settings
-    from mentalsim.storage import migrate
 
     migrate(load_settings().database_url)
     command = worker_command(args.concurrency or default_processes())
@@ -91,8 +91,8 @@ def _cmd_worker(args) -> int:
 def _cmd_migrate(args) -> int:
     from sqlalchemy.exc import OperationalError
 
-    from mentalsim.settings import load_settings, redacted
-    from mentalsim.storage import migrate
+    from mentalsim.factory.settings import load_settings, redacted
+    from mentalsim.factory.storage import migrate
 
     settings = load_settings()
     deadline = time.monotonic() + args.wait
@@ -148,19 +148,19 @@ def enqueue_campaign(
     from sqlalchemy.exc import IntegrityError
 
     from mentalsim.errors import ConflictError
-    from mentalsim.factory import (
+    from mentalsim.factory.jobs import (
         CampaignSpec,
         enqueue_scenes,
         get_or_create_campaign,
         next_scene_index,
         send_queued,
     )
+    from mentalsim.factory.queue import producer, send_jobs
+    from mentalsim.factory.settings import load_settings
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
     from mentalsim.generation import generate_scenes
-    from mentalsim.queue import producer, send_jobs
     from mentalsim.scenarios import load_scenario
     from mentalsim.scene import load_scene
-    from mentalsim.settings import load_settings
-    from mentalsim.storage import make_engine, make_sessions, migrate
 
     settings = load_settings()
     migrate(settings.database_url)
@@ -202,14 +202,14 @@ def enqueue_campaign(
 
 
 def _cmd_status(args) -> int:
-    from mentalsim.settings import load_settings
+    from mentalsim.factory.settings import load_settings
 
     settings = load_settings()
     if args.check_worker:
         return _check_worker(settings.database_url, settings.stale_after)
 
-    from mentalsim.factory import status_summary
-    from mentalsim.storage import make_engine, make_sessions, migrate
+    from mentalsim.factory.jobs import status_summary
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
     migrate(settings.database_url)
     with make_sessions(make_engine(settings.database_url))() as session:
@@ -228,10 +228,10 @@ def _cmd_status(args) -> int:
 
 
 def _cmd_jobs_requeue(args) -> int:
-    from mentalsim.campaigns import find_campaign
-    from mentalsim.factory import requeue_failed
-    from mentalsim.settings import load_settings
-    from mentalsim.storage import make_engine, make_sessions, migrate
+    from mentalsim.factory.campaigns import find_campaign
+    from mentalsim.factory.jobs import requeue_failed
+    from mentalsim.factory.settings import load_settings
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
     if not args.failed:
         raise MentalsimError("say which jobs: --failed (the only kind that is requeued by hand)")
@@ -254,7 +254,7 @@ def _check_worker(database_url: str, stale_after: float) -> int:
     else: no migration, no domain imports (0.5 s of CPU instead of 3 s)."""
     from sqlalchemy import select
 
-    from mentalsim.storage import Worker, database_now, make_engine, make_sessions
+    from mentalsim.factory.storage import Worker, database_now, make_engine, make_sessions
 
     host = socket.gethostname()
     engine = make_engine(database_url)
@@ -279,7 +279,7 @@ def _check_worker(database_url: str, stale_after: float) -> int:
 
 
 def _cmd_soak(args) -> int:
-    from mentalsim.soak import run_command
+    from mentalsim.app.soak import run_command
 
     return run_command(args.minutes, args.seed, args.out, as_json=args.json)
 

@@ -5,7 +5,7 @@ is not. :func:`export_campaign` writes what a campaign's workers planned (its pa
 per base scene, its split and batch and per variant the scene, the features, the nominal pair
 regrets and every planning repetition) as gzip-compressed JSON, no pickle. :func:`replay`
 loads such a file into a fresh SQLite database and runs the trainer's own
-:func:`mentalsim.training.retrain` batch by batch, as the trainer service does after each
+:func:`mentalsim.factory.training.retrain` batch by batch, as the trainer service does after each
 planned batch (initial batch, then batches, each gated), under a training policy that may
 differ from the recorded one: what the gate does with rejected samples, the pair weights, the
 feature encoding (features are then computed again from the stored scenes) and the batch
@@ -32,8 +32,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
 
 from mentalsim.errors import MentalsimError
+from mentalsim.factory.storage import Campaign, Features, Job, Sample, Scene, Variant
 from mentalsim.planner import PRUNE_CATEGORIES
-from mentalsim.storage import Campaign, Features, Job, Sample, Scene, Variant
 
 FORMAT = "mentalsim.dataset"
 FORMAT_VERSION = 1
@@ -66,7 +66,7 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
     and of a trained campaign every batch from the first such one on, so a campaign still
     being planned exports as a **partial** data set of its first batches
     (``dataset["partial"]``), which ``mentalsim reproduce --dataset`` continues."""
-    from mentalsim.campaigns import find_campaign
+    from mentalsim.factory.campaigns import find_campaign
 
     campaign = find_campaign(session, name)
     rows = session.execute(
@@ -218,7 +218,7 @@ def load_dataset(
     not the recorded encoding or the file has none, and the scenes are put in the batches of
     ``params`` (``initial``, ``batch``, ``max_scenes``).
     """
-    from mentalsim.campaigns import batch_count, batch_range
+    from mentalsim.factory.campaigns import batch_count, batch_range
 
     params = params or dataset["campaign"]["params"]
     names = dataset.get("feature_names")
@@ -316,17 +316,12 @@ def replay(
     scenes); ``splits`` random 2:1 splits give the Fig. 13 point (0: none); ``model_out``
     receives the final champion's model JSON.
     """
-    from mentalsim.campaigns import batch_range
+    from mentalsim.factory.campaigns import batch_range
+    from mentalsim.factory.overview import best_fit_line
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
+    from mentalsim.factory.training import Policy, champion_row, load_campaign_data, retrain
     from mentalsim.features import check_encoding
-    from mentalsim.overview import best_fit_line
-    from mentalsim.storage import make_engine, make_sessions, migrate
-    from mentalsim.training import (
-        Policy,
-        champion_row,
-        load_campaign_data,
-        object_set_key,
-        retrain,
-    )
+    from mentalsim.scene import object_set_key
 
     recorded = dataset["campaign"]["params"]
     if "initial" not in recorded:
@@ -426,8 +421,8 @@ def _final(row, data, model_out) -> dict[str, Any]:
     do at least on their variants (``training.regret_bounds``): the mean and the share of at
     least ``cost.LOST_COST`` (as bad as losing an object)."""
     from mentalsim.cost import LOST_COST
+    from mentalsim.factory.training import reference_rankings, regret_bounds, score
     from mentalsim.ranking import RPCRanker
-    from mentalsim.training import reference_rankings, regret_bounds, score
 
     if row is None:
         return {"model_version": None, "training_scenes": None}
@@ -447,8 +442,8 @@ def _final(row, data, model_out) -> dict[str, Any]:
 
 def _fig13(data, samples: int, splits: int, pair_weights: str) -> dict[str, Any] | None:
     """Median tau_w (soft voting, no preference weights) at the full data set over ``splits``
-    random 2:1 splits (:func:`mentalsim.reproduction.fig13_rows`)."""
-    from mentalsim.reproduction import fig13_rows
+    random 2:1 splits (:func:`mentalsim.app.reproduction.fig13_rows`)."""
+    from mentalsim.app.reproduction import fig13_rows
 
     if not splits:
         return None
@@ -478,7 +473,7 @@ def fit(
     model_out: str | Path | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """The deployment model: one RPC fit (:func:`mentalsim.training.fit_ranker`, scored by
+    """The deployment model: one RPC fit (:func:`mentalsim.factory.training.fit_ranker`, scored by
     cross-validation grouped by base scene) on **every** scene of ``datasets`` and every
     sample they hold, their test scenes included.
 
@@ -492,8 +487,7 @@ def fit(
     """
     from dataclasses import replace
 
-    from mentalsim.features import DEFAULT_ENCODING, check_encoding
-    from mentalsim.training import (
+    from mentalsim.factory.training import (
         BASES,
         DEFAULT_DEPLOYMENT_BASE,
         CampaignData,
@@ -501,6 +495,7 @@ def fit(
         PolicyError,
         fit_ranker,
     )
+    from mentalsim.features import DEFAULT_ENCODING, check_encoding
 
     if not datasets:
         raise DatasetError("fitting needs at least one data set")
@@ -556,8 +551,8 @@ def fit(
 def _campaign_data(dataset, encoding: str, path: Path, progress: bool):
     """Every sample of ``dataset`` (features in ``encoding``), loaded through a database at
     ``path`` as the trainer loads a campaign (``training.load_campaign_data``)."""
-    from mentalsim.storage import make_engine, make_sessions, migrate
-    from mentalsim.training import load_campaign_data
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
+    from mentalsim.factory.training import load_campaign_data
 
     url = f"sqlite:///{path}"
     migrate(url, shipped_champions=False)

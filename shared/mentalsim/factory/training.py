@@ -43,10 +43,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError
-from mentalsim.features import slot_names
-from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
-from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
-from mentalsim.storage import (
+from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
     Features,
@@ -58,6 +55,10 @@ from mentalsim.storage import (
     Variant,
     utcnow,
 )
+from mentalsim.features import slot_names
+from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
+from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
+from mentalsim.scene import object_set_key
 
 #: The 2:1 training/testing split (Algorithm 4 line 3): every block of three consecutive base
 #: scenes holds two training scenes and one test scene, shuffled per block by the seed.
@@ -145,11 +146,6 @@ class Policy:
 
 class PolicyError(MentalsimError):
     """A training policy has an unknown value."""
-
-
-def object_set_key(types: Iterable[str]) -> str:
-    """The registry key of an object set: its type names, sorted, comma-separated."""
-    return ",".join(sorted(types))
 
 
 def scene_split(seed: int, index: int) -> str:

@@ -186,10 +186,10 @@ def _cmd_simulate(args) -> int:
 
 def _registry_champions():
     """Object set key -> (version, model) of its champion in the configured database."""
+    from mentalsim.factory.settings import load_settings
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
+    from mentalsim.factory.training import champion_row
     from mentalsim.ranking import RPCRanker
-    from mentalsim.settings import load_settings
-    from mentalsim.storage import make_engine, make_sessions, migrate
-    from mentalsim.training import champion_row
 
     url = load_settings().database_url
     migrate(url)  # a new embedded database starts with the shipped champions
@@ -283,8 +283,8 @@ def _print_report(report: dict, as_json: bool) -> int:
 
 
 def _cmd_bench_features(args) -> int:
+    from mentalsim.app.benchmarks.features import run_benchmark
     from mentalsim.features import DEFAULT_ENCODING
-    from mentalsim.features_benchmark import run_benchmark
 
     report = run_benchmark(
         scenes_per_scenario=args.scenes, seed=args.seed, repeats=args.repeats,
@@ -294,7 +294,7 @@ def _cmd_bench_features(args) -> int:
 
 
 def _cmd_bench_factory(args) -> int:
-    from mentalsim.factory_benchmark import run_benchmark, run_external
+    from mentalsim.app.benchmarks.factory import run_benchmark, run_external
 
     if args.external:
         report = run_external(jobs=args.jobs, repetitions=args.repetitions, workers=args.workers)
@@ -304,13 +304,13 @@ def _cmd_bench_factory(args) -> int:
 
 
 def _cmd_bench_ranking(args) -> int:
-    from mentalsim import ranking_benchmark
+    from mentalsim.app.benchmarks import ranking as ranking_benchmark
 
     return ranking_benchmark.run(args)
 
 
 def _cmd_bench_api(args) -> int:
-    from mentalsim.api_benchmark import run_benchmark, run_fleet
+    from mentalsim.app.benchmarks.api import run_benchmark, run_fleet
 
     if args.fleet:
         report = run_fleet(rate=args.rate, seconds=args.seconds, requests=args.requests)
@@ -320,7 +320,7 @@ def _cmd_bench_api(args) -> int:
 
 
 def _cmd_bench_simulate(args) -> int:
-    from mentalsim.whatif_benchmark import run_benchmark, summary
+    from mentalsim.app.benchmarks.whatif import run_benchmark, summary
 
     result = run_benchmark(requests=args.requests, seed=args.seed)
     print(json.dumps(result) if args.json else summary(result))
@@ -328,7 +328,7 @@ def _cmd_bench_simulate(args) -> int:
 
 
 def _cmd_bench_planner(args) -> int:
-    from mentalsim.planner_benchmark import PARTS, run_benchmark
+    from mentalsim.app.benchmarks.planner import PARTS, run_benchmark
 
     parts = args.parts.split(",")
     unknown = [p for p in parts if p not in PARTS]
@@ -348,8 +348,8 @@ def _cmd_bench_planner(args) -> int:
 
 
 def _cmd_bench_strategy(args) -> int:
+    from mentalsim.app.benchmarks.strategy import SCENARIOS, SEED, champion_paths, run_benchmark
     from mentalsim.robust import DEFAULT_BUDGET
-    from mentalsim.strategy_benchmark import SCENARIOS, SEED, champion_paths, run_benchmark
 
     models = champion_paths(args.model, (args.scenario,) if args.scenario else SCENARIOS)
     report = run_benchmark(
@@ -361,8 +361,8 @@ def _cmd_bench_strategy(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from mentalsim.report import write_report
-    from mentalsim.reproduction import FULL, QUICK, SCENARIOS, Config, live_factory, run
+    from mentalsim.app.report import write_report
+    from mentalsim.app.reproduction import FULL, QUICK, SCENARIOS, Config, live_factory, run
 
     out = Path(args.out)
     if args.report_only:  # draw again from DIR/results.json (e.g. after writing discussion.md)
@@ -379,8 +379,8 @@ def _cmd_reproduce(args) -> int:
     scenarios = (args.scenario,) if args.scenario else None
     batch, seed, datasets = args.batch, args.seed, None
     if args.dataset:  # the plans come from the files: their sizes, seed and batches
-        from mentalsim.datasets import read_dataset
-        from mentalsim.reproduction import dataset_config
+        from mentalsim.app.datasets import read_dataset
+        from mentalsim.app.reproduction import dataset_config
 
         datasets = [read_dataset(path) for path in args.dataset]
         scenarios, planned = dataset_config(datasets)
@@ -397,13 +397,13 @@ def _cmd_reproduce(args) -> int:
     config.check()
     database_url, send = None, None
     if os.environ.get("DATABASE_URL"):
-        from mentalsim.settings import load_settings
+        from mentalsim.factory.settings import load_settings
 
         settings = load_settings()
         if live_factory(settings.database_url):
             from functools import partial
 
-            from mentalsim.queue import producer, send_jobs
+            from mentalsim.factory.queue import producer, send_jobs
 
             database_url, send = settings.database_url, partial(send_jobs, producer(settings))
     if datasets and database_url:
@@ -509,10 +509,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     r.set_defaults(func=_cmd_reproduce)
 
-    from mentalsim import factory_cli
+    from mentalsim.app.cli import factory as factory_cli
 
     factory_cli.add_commands(commands, positive=_positive, scale=_scale)
-    from mentalsim import trainer_cli
+    from mentalsim.app.cli import trainer as trainer_cli
 
     trainer_cli.add_commands(commands, positive=_positive, scale=_scale)
 

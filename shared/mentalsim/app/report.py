@@ -1,6 +1,6 @@
 """The report of ``mentalsim reproduce``: Markdown beside PNG figures (matplotlib, Agg backend).
 
-Draws the results of :func:`mentalsim.reproduction.run` as the paper shows them: Table 2
+Draws the results of :func:`mentalsim.app.reproduction.run` as the paper shows them: Table 2
 (Section 6.2.3) beside the paper's values, Figs. 11-12 (first-ranked sequences, tau and tau_w,
 preference weights; Sections 6.2.3-6.2.5), Fig. 13 (tau_w over random 2:1 splits, Section
 6.2.6), Fig. 14 (the self-supervised loop, Section 6.2.7) and the damage of the learned strategy
@@ -19,9 +19,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mentalsim.overview import best_fit_line  # noqa: E402
+from mentalsim.app.reproduction import RUN_CAP, summarise_damage  # noqa: E402
+from mentalsim.factory.overview import best_fit_line  # noqa: E402
 from mentalsim.planner import PRUNE_CATEGORIES  # noqa: E402
-from mentalsim.reproduction import RUN_CAP, summarise_damage  # noqa: E402
 
 _PRUNE_TITLES = {
     "total": "pruned",
@@ -77,7 +77,7 @@ def table2_markdown(table2: dict[str, Any], scenario: str) -> str:
 
 def draw_scene(ax_top, ax_front, entry: dict[str, Any], letters: dict[str, str]) -> None:
     """Top (x, y) and front (y, z) outlines of a scene's objects (``entry["views"]`` of
-    :func:`mentalsim.preference_patterns.campaign_patterns`)."""
+    :func:`mentalsim.factory.preference_patterns.campaign_patterns`)."""
     for ax, view, title in ((ax_top, "top", "top (x, y)"), (ax_front, "front", "front (y, z)")):
         everything = []
         for k, (object_id, views) in enumerate(entry["views"].items()):

@@ -37,8 +37,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim import errors
 from mentalsim.errors import MentalsimError
-from mentalsim.factory import CampaignSpec
-from mentalsim.storage import (
+from mentalsim.factory.jobs import CampaignSpec
+from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
     Features,
@@ -348,8 +348,8 @@ class SoakFactory:
         self.sessions: sessionmaker | None = None
 
     def start(self) -> SoakFactory:
-        from mentalsim.broker import RedisServer
-        from mentalsim.storage import make_engine, make_sessions, migrate
+        from mentalsim.factory.broker import RedisServer
+        from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
         self.logs.mkdir(parents=True)
         self.postgres = Postgres(self.out / "postgres")
@@ -360,7 +360,7 @@ class SoakFactory:
         self.proxy = Proxy(port)
         self.env = _env(self.postgres.url, self.redis.url, self.out / "var", self.timing)
         proxied = dict(self.env, REDIS_URL=f"redis://127.0.0.1:{self.proxy.port}/0")
-        cli = [sys.executable, "-m", "mentalsim.cli"]
+        cli = [sys.executable, "-m", "mentalsim.app.cli.main"]
         for number in range(2):
             env = proxied if number == PROXIED else self.env
             command = [*cli, "worker", "--concurrency", "1"]
@@ -384,9 +384,9 @@ class SoakFactory:
     def create_campaign(self, spec: CampaignSpec) -> None:
         from functools import partial
 
-        from mentalsim.campaigns import create_campaign
-        from mentalsim.queue import producer, send_jobs
-        from mentalsim.settings import load_settings
+        from mentalsim.factory.campaigns import create_campaign
+        from mentalsim.factory.queue import producer, send_jobs
+        from mentalsim.factory.settings import load_settings
 
         create_campaign(self.sessions, spec, send=partial(send_jobs, producer(load_settings(
             self.env))))  # fmt: skip
@@ -567,7 +567,7 @@ class Injector:
 def _progress(sessions: sessionmaker) -> tuple[bool, tuple[int, ...]] | None:
     """Whether every job is terminal and every batch evaluated, and what changes while the
     factory makes progress (jobs by state, evaluations); None: the database does not answer."""
-    from mentalsim.campaigns import pending_work
+    from mentalsim.factory.campaigns import pending_work
 
     try:
         with sessions() as session:
@@ -621,7 +621,7 @@ class Invariant:
 
 def check_invariants(sessions: sessionmaker, campaign_name: str) -> list[Invariant]:
     """The factory's promises after a soak, read from the database."""
-    from mentalsim.campaigns import find_campaign
+    from mentalsim.factory.campaigns import find_campaign
 
     with sessions() as session:
         campaign = find_campaign(session, campaign_name)
@@ -709,7 +709,7 @@ def _jobs_terminal(session: Session, campaign: Campaign) -> Invariant:
 
 
 def _one_champion(session: Session, campaign: Campaign) -> Invariant:
-    from mentalsim.training import object_set_key
+    from mentalsim.scene import object_set_key
 
     keys = set(session.scalars(select(Model.object_set).distinct()))
     keys.add(object_set_key(campaign.object_set))
@@ -734,7 +734,7 @@ def _rejected_left_out(session: Session, campaign: Campaign) -> Invariant:
     training set of every later model (its ``training_set`` digest) is reproduced without
     them: the loader is run again, in a transaction rolled back, with exactly the batches
     rejected before that model's batch marked."""
-    from mentalsim.training import Policy
+    from mentalsim.factory.training import Policy
 
     name = "no sample of a rejected batch in a later training set"
     policy = Policy.of(campaign.params)
@@ -782,7 +782,7 @@ def _rejected_trained_on(session: Session, campaign: Campaign, model: Model,
     """Which of the batches rejected ``before`` the model's batch its training set holds:
     none (it is reproduced without them), one of them, or all; None if it is not reproduced
     by any of these."""
-    from mentalsim.training import Policy
+    from mentalsim.factory.training import Policy
 
     batch, recorded = model.metrics["batch"], model.metrics.get("training_set")
     policy = Policy.of(campaign.params)
@@ -797,7 +797,7 @@ def _training_set(session: Session, campaign: Campaign, batch: int, rejected: li
                   policy) -> str:  # fmt: skip
     """The digest of the training set of ``batch`` with exactly ``rejected``'s samples
     marked; the marks are rolled back."""
-    from mentalsim.training import load_campaign_data, training_set_key
+    from mentalsim.factory.training import load_campaign_data, training_set_key
 
     upto = _variants_of(campaign).where(Scene.batch <= batch)
     try:
@@ -811,7 +811,7 @@ def _training_set(session: Session, campaign: Campaign, batch: int, rejected: li
 
 
 def _curve_complete(session: Session, campaign: Campaign) -> Invariant:
-    from mentalsim.campaigns import batch_count, learning_curve
+    from mentalsim.factory.campaigns import batch_count, learning_curve
 
     total = batch_count(campaign.params)
     batches = [e["batch"] for e in learning_curve(session, campaign.name)["evaluations"]]

@@ -7,8 +7,8 @@ The learned strategy is what the system exists for (Section 4): a fresh install 
 with what each was trained on and how (the command that re-derives it without planning again).
 
 :func:`install` puts them into a registry as the champions of object sets that have no model
-yet; :func:`mentalsim.storage.migrate` does so when it creates a database. A campaign's model
-then replaces a shipped champion only through the gate (Algorithm 4), on the campaign's own
+yet; :func:`mentalsim.factory.storage.migrate` does so when it creates a database. A campaign's
+model then replaces a shipped champion only through the gate (Algorithm 4), on the campaign's own
 test scenes, like any other champion.
 """
 
@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from mentalsim.errors import MentalsimError
 
-DIRECTORY = Path(__file__).parent / "data" / "champions"
+DIRECTORY = Path(__file__).parents[1] / "data" / "champions"  # mentalsim/data
 INDEX = "index.json"
 
 
@@ -62,9 +62,9 @@ def ship(
 def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
     """Make each shipped champion the champion of its object set, where the registry has no
     model of that object set yet; returns the new versions. Call inside a transaction."""
+    from mentalsim.factory.storage import Model
+    from mentalsim.factory.training import record_event
     from mentalsim.ranking import RPCRanker
-    from mentalsim.storage import Model
-    from mentalsim.training import record_event
 
     versions = []
     for entry in entries(directory):

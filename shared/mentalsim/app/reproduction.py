@@ -1,29 +1,30 @@
 """``mentalsim reproduce``: the paper's experiments (Section 6.2) run through the data factory.
 
-One trained campaign per scenario (Algorithm 4, :mod:`mentalsim.campaigns`) plans ``scenes``
+One trained campaign per scenario (Algorithm 4, :mod:`mentalsim.factory.campaigns`) plans ``scenes``
 base scenes of ``variants`` variants, ``repetitions`` times each, in batches of ``batch``
-scenes after ``initial`` ones; after every batch the trainer's own :func:`~mentalsim.campaigns.tick`
-retrains, evaluates and gates the model. When a factory with live workers runs on the
-configured ``DATABASE_URL``, the campaigns go to it and its workers and trainer do the work;
-otherwise a fresh SQLite database under the output directory is used and a local pool of forked
-processes (one per core) runs :func:`mentalsim.factory.execute_job` exactly as a worker does,
-while this process ticks the loop as the trainer service does. Everything below is then read
-back from the database:
+scenes after ``initial`` ones; after every batch the trainer's own
+:func:`~mentalsim.factory.campaigns.tick` retrains, evaluates and gates the model. When a factory
+with live workers runs on the configured ``DATABASE_URL``, the campaigns go to it and its workers
+and trainer do the work; otherwise a fresh SQLite database under the output directory is used and a
+local pool of forked processes (one per core) runs :func:`mentalsim.factory.jobs.execute_job`
+exactly as a worker does, while this process ticks the loop as the trainer service does. Everything
+below is then read back from the database:
 
-- **Table 2** (Section 6.2.3): :func:`mentalsim.simulation_statistics.campaign_table2`;
+- **Table 2** (Section 6.2.3): :func:`mentalsim.factory.simulation_statistics.campaign_table2`;
 - **Figs. 11-12** (Sections 6.2.3-6.2.5): for two base scenes per scenario,
-  :func:`mentalsim.preference_patterns.campaign_patterns`: the first-ranked sequences over all
-  their samples, tau and tau_w of each against the most frequent one, the preference weights
+  :func:`mentalsim.factory.preference_patterns.campaign_patterns`: the first-ranked sequences over
+  all their samples, tau and tau_w of each against the most frequent one, the preference weights
   w_ij (Eq. 4.5) and the scene's outlines;
 - **Fig. 13** (Section 6.2.6): tau_w on the test scenes of random 2:1 splits of the first N
   scenes, for soft/binary voting with/without preference weights and two sample counts;
-- **Fig. 14** (Section 6.2.7): the gate's evaluations (:func:`mentalsim.campaigns.learning_curve`);
+- **Fig. 14** (Section 6.2.7): the gate's evaluations
+(:func:`mentalsim.factory.campaigns.learning_curve`);
 - **damage**: the mean sequence cost of orders carried out with fresh noise
   (:func:`mentalsim.damage.execute`) on the test scenes: the learned strategy (the final
   champion's prediction from the features), the planner's first-ranked sequence and the
   baselines of :data:`mentalsim.damage.BASELINES`.
 
-The result is a JSON-serialisable dict (``results.json``); :mod:`mentalsim.report` draws it.
+The result is a JSON-serialisable dict (``results.json``); :mod:`mentalsim.app.report` draws it.
 All randomness comes from ``numpy.random.SeedSequence`` streams of ``seed``.
 """
 
@@ -46,8 +47,8 @@ from sqlalchemy import func, select
 from tqdm import tqdm
 
 from mentalsim.errors import MentalsimError
+from mentalsim.factory.settings import redacted
 from mentalsim.repetitions import default_processes
-from mentalsim.settings import redacted
 
 SCENARIOS = ("logistics", "supermarket")
 STRATEGIES = ("learned", "planner", "random", "highest_first", "nearest_first")
@@ -144,15 +145,15 @@ def _init_child(url: str) -> None:
 
 def _child_sessions():
     if "sessions" not in _CHILD:  # created after the fork, never inherited
-        from mentalsim.storage import make_engine, make_sessions
+        from mentalsim.factory.storage import make_engine, make_sessions
 
         _CHILD["sessions"] = make_sessions(make_engine(_CHILD["url"]))
     return _CHILD["sessions"]
 
 
 def _execute(job_id: int) -> str:
-    from mentalsim.factory import execute_job
-    from mentalsim.settings import load_settings
+    from mentalsim.factory.jobs import execute_job
+    from mentalsim.factory.settings import load_settings
 
     settings = load_settings()
     return execute_job(
@@ -193,7 +194,7 @@ def calibrate(pool, seed: int, scenes: int = _CALIBRATION_SCENES) -> dict[str, f
 
 def live_factory(url: str) -> bool:
     """Whether workers of a running factory have reported to the database at ``url`` lately."""
-    from mentalsim.storage import Worker, db_utcnow, make_engine
+    from mentalsim.factory.storage import Worker, db_utcnow, make_engine
 
     engine = make_engine(url)
     try:
@@ -213,7 +214,7 @@ def live_factory(url: str) -> bool:
 
 def dataset_config(datasets: list[dict[str, Any]]) -> tuple[list[str], dict[str, int]]:
     """The scenarios and the sizes, seed and batch of a run whose plans come from
-    ``datasets`` (:mod:`mentalsim.datasets`), one per scenario, all of one size."""
+    ``datasets`` (:mod:`mentalsim.app.datasets`), one per scenario, all of one size."""
     scenarios, sizes = [], set()
     for dataset in datasets:
         info = dataset["campaign"]
@@ -238,10 +239,10 @@ def _load_datasets(sessions, config: Config, datasets: list[dict[str, Any]]) -> 
     """Store each data set as its scenario's campaign, unless an interrupted run did already,
     with today's default training policy and feature encoding; its batches are then trained
     by the loop as if they had just been planned."""
-    from mentalsim.datasets import load_dataset
+    from mentalsim.app.datasets import load_dataset
+    from mentalsim.factory.storage import Campaign
+    from mentalsim.factory.training import Policy
     from mentalsim.features import DEFAULT_ENCODING
-    from mentalsim.storage import Campaign
-    from mentalsim.training import Policy
 
     for dataset in datasets:
         info = dataset["campaign"]
@@ -269,9 +270,9 @@ def _mode(local: bool, datasets: list[dict[str, Any]] | None) -> str:
 
 
 def _create_campaigns(sessions, config: Config, send) -> dict[str, int]:
-    from mentalsim.campaigns import create_campaign
-    from mentalsim.factory import CampaignSpec
-    from mentalsim.storage import Campaign
+    from mentalsim.factory.campaigns import create_campaign
+    from mentalsim.factory.jobs import CampaignSpec
+    from mentalsim.factory.storage import Campaign
 
     ids = {}
     for scenario in config.scenarios:
@@ -296,7 +297,7 @@ def _create_campaigns(sessions, config: Config, send) -> dict[str, int]:
 
 
 def _job_counts(sessions, campaign_ids: list[int]) -> dict[str, int]:
-    from mentalsim.storage import Job
+    from mentalsim.factory.storage import Job
 
     with sessions() as session:
         rows = session.execute(
@@ -308,8 +309,8 @@ def _job_counts(sessions, campaign_ids: list[int]) -> dict[str, int]:
 
 
 def _finished(sessions, campaign_ids: list[int]) -> bool:
-    from mentalsim.campaigns import campaign_state
-    from mentalsim.storage import Campaign
+    from mentalsim.factory.campaigns import campaign_state
+    from mentalsim.factory.storage import Campaign
 
     with sessions() as session:
         return all(
@@ -345,8 +346,8 @@ class _Progress:
 
 def _run_local(pool, sessions, campaign_ids: list[int], bar) -> list[str]:
     """Execute the campaigns' jobs in ``pool`` and tick the loop here, as the trainer does."""
-    from mentalsim.campaigns import tick
-    from mentalsim.storage import Job
+    from mentalsim.factory.campaigns import tick
+    from mentalsim.factory.storage import Job
 
     outstanding: dict[int, Any] = {}
     events: list[str] = []
@@ -379,7 +380,12 @@ def _wait_for_factory(sessions, campaign_ids: list[int], bar) -> None:
 
 
 def _table2(sessions, campaign_ids: dict[str, int], names: dict[str, str]) -> dict[str, Any]:
-    from mentalsim.simulation_statistics import PAPER_TABLE2, campaign_table2, stored_plans, table2
+    from mentalsim.factory.simulation_statistics import (
+        PAPER_TABLE2,
+        campaign_table2,
+        stored_plans,
+        table2,
+    )
 
     out: dict[str, Any] = {"paper": PAPER_TABLE2, "scenarios": {}}
     with sessions() as session:
@@ -393,9 +399,10 @@ def _table2(sessions, campaign_ids: dict[str, int], names: dict[str, str]) -> di
 
 
 def _showcase(sessions, name: str, scenes: int) -> list[dict[str, Any]]:
-    """Figs. 11-12 of base scenes 0 and 1: :func:`mentalsim.preference_patterns.campaign_patterns`
-    (all samples of the scene's variants, the drawing of variant 0)."""
-    from mentalsim.preference_patterns import campaign_patterns
+    """Figs. 11-12 of base scenes 0 and 1:
+    :func:`mentalsim.factory.preference_patterns.campaign_patterns` (all samples of the scene's
+    variants, the drawing of variant 0)."""
+    from mentalsim.factory.preference_patterns import campaign_patterns
 
     with sessions() as session:
         return [campaign_patterns(session, name, index) for index in range(min(2, scenes))]
@@ -405,7 +412,7 @@ def tendencies(sessions, campaign_id: int, *, apart: float = _APART) -> dict[str
     """Section 6.2.4's patterns over all samples of a campaign: of the object pairs that lie
     more than ``apart`` metres apart along z, y or x, the share in which the higher, the right
     (-y, the PR2's arm side) or the front (-x, nearer the robot) object is removed first."""
-    from mentalsim.storage import Sample, Scene, Variant
+    from mentalsim.factory.storage import Sample, Scene, Variant
 
     counts = {"higher": [0, 0], "right": [0, 0], "front": [0, 0]}
     axes = {"higher": (2, 1.0), "right": (1, -1.0), "front": (0, -1.0)}
@@ -435,8 +442,8 @@ def tendencies(sessions, campaign_id: int, *, apart: float = _APART) -> dict[str
 def _fig13_task(task) -> list[dict[str, Any]]:
     """Fig. 13 for one scenario, number of scenes and samples per variant (:func:`fig13_rows`
     on the campaign's data, trained with its pair weights)."""
-    from mentalsim.storage import Campaign
-    from mentalsim.training import Policy, load_campaign_data
+    from mentalsim.factory.storage import Campaign
+    from mentalsim.factory.training import Policy, load_campaign_data
 
     campaign_id, size, samples, splits, seed = task
     key = ("fig13", campaign_id)
@@ -457,8 +464,9 @@ def fig13_rows(
     the first ``size`` scenes with samples, ``splits`` random 2:1 splits of them, one fit each
     on ``samples`` samples per training variant, scored (median tau_w over the test scenes) with
     the four voting/weight configurations; one row per split and configuration, with the mean
-    of the test variants' :func:`~mentalsim.training.regret_bounds` (None without regrets)."""
-    from mentalsim.training import fit_ranker, reference_rankings, regret_bounds, score
+    of the test variants' :func:`~mentalsim.factory.training.regret_bounds` (None without
+    regrets)."""
+    from mentalsim.factory.training import fit_ranker, reference_rankings, regret_bounds, score
 
     usable = [s for s in data.scenes if s.sequences][:size]
     out = []
@@ -544,9 +552,9 @@ def _damage_task(task) -> dict[str, Any]:
 
 def _damage_tasks(sessions, number: int, campaign_id: int, config: Config) -> list[tuple]:
     """Per test scene (variant 0): the learned order, the planner's order and the baselines."""
+    from mentalsim.factory.storage import Campaign, Features, Sample, Scene, Variant
+    from mentalsim.factory.training import current_champion
     from mentalsim.metrics import ranks_to_order
-    from mentalsim.storage import Campaign, Features, Sample, Scene, Variant
-    from mentalsim.training import current_champion
 
     tasks = []
     with sessions() as session:
@@ -642,7 +650,7 @@ def estimate_seconds(config: Config, seconds_per_plan: dict[str, float]) -> floa
 
 def _plan_seconds_in_run(sessions, campaign_ids: dict[str, int]) -> dict[str, float]:
     """Seconds per plan this run's jobs took (planning and features, on a worker's core)."""
-    from mentalsim.storage import Job, Sample
+    from mentalsim.factory.storage import Job, Sample
 
     out = {}
     with sessions() as session:
@@ -685,11 +693,11 @@ def run(
     ``database_url`` and ``send``: a running factory's database and a sender of job ids to its
     broker (its workers and trainer do the planning and training); by default a SQLite
     database ``out/reproduce.db`` and local processes. ``datasets``: planned data sets
-    (:func:`mentalsim.datasets.read_dataset`, see :func:`dataset_config`) whose plans are
+    (:func:`mentalsim.app.datasets.read_dataset`, see :func:`dataset_config`) whose plans are
     used instead of planning, trained under today's defaults (local runs only).
     """
-    from mentalsim.factory import reap_stale_jobs
-    from mentalsim.storage import Job, make_engine, make_sessions, migrate
+    from mentalsim.factory.jobs import reap_stale_jobs
+    from mentalsim.factory.storage import Job, make_engine, make_sessions, migrate
 
     config.check()
     out.mkdir(parents=True, exist_ok=True)
@@ -765,7 +773,7 @@ def run(
                 bar.update()
         phases["fig13"] = time.perf_counter() - t
 
-        from mentalsim.campaigns import learning_curve
+        from mentalsim.factory.campaigns import learning_curve
 
         jobs = {s: _job_counts(sessions, [c]) for s, c in campaign_ids.items()}
         with sessions() as session:

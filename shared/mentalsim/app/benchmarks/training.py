@@ -7,8 +7,8 @@ features per variant (23n + 17p for n = 4) drawn at random but deterministically
 seed, and sequences from a noisy rule: label scores are a fixed random linear function of the
 features, and each repetition removes the labels in the order of their scores plus Gumbel
 noise (a Plackett-Luce draw), so repetitions disagree as real plans do. The timed part is
-exactly what the trainer does after a batch: :func:`mentalsim.training.retrain` (load from the
-database, fit RPC, evaluate the new model and the champion on the test scenes, record).
+exactly what the trainer does after a batch: :func:`mentalsim.factory.training.retrain` (load from
+the database, fit RPC, evaluate the new model and the champion on the test scenes, record).
 """
 
 from __future__ import annotations
@@ -22,10 +22,18 @@ import numpy as np
 from sqlalchemy import insert
 from sqlalchemy.orm import sessionmaker
 
-from mentalsim.campaigns import batch_count, batch_range
-from mentalsim.factory import CampaignSpec, get_or_create_campaign
-from mentalsim.storage import Features, Job, Sample, Scene, Variant, make_engine, make_sessions
-from mentalsim.training import scene_split
+from mentalsim.factory.campaigns import batch_count, batch_range
+from mentalsim.factory.jobs import CampaignSpec, get_or_create_campaign
+from mentalsim.factory.storage import (
+    Features,
+    Job,
+    Sample,
+    Scene,
+    Variant,
+    make_engine,
+    make_sessions,
+)
+from mentalsim.factory.training import scene_split
 
 LABELS = ("dhl_box_0", "dhl_box_1", "detergent_bottle", "barrel")
 OBJECT_SET = ["barrel", "detergent_bottle", "dhl_box", "dhl_box"]
@@ -114,8 +122,8 @@ def run_benchmark(
     *, scenes: int = 80, variants: int = 5, repetitions: int = 100, seed: int = 0
 ) -> dict[str, Any]:
     """Time one retrain + evaluation (with a champion to compare against) on synthetic rows."""
-    from mentalsim.storage import migrate
-    from mentalsim.training import (
+    from mentalsim.factory.storage import migrate
+    from mentalsim.factory.training import (
         fit_ranker,
         load_campaign_data,
         reference_rankings,

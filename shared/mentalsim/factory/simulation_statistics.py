@@ -18,9 +18,9 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from mentalsim.campaigns import find_campaign
+from mentalsim.factory.campaigns import find_campaign
+from mentalsim.factory.storage import Sample, Scene, Variant
 from mentalsim.planner import PRUNE_CATEGORIES
-from mentalsim.storage import Sample, Scene, Variant
 
 # Table 2 of the paper: scenes 1-4 and the total (costs: mean, std; shares: fractions).
 PAPER_TABLE2: dict[str, dict[str, Any]] = {
@@ -101,7 +101,7 @@ def campaign_table2(session: Session, campaign_name: str) -> dict[str, Any]:
     """Table 2 of a campaign from its stored samples: one entry per scene (the paper's columns,
     the dashboard's rows) and the total.
 
-    Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign.
+    Raises :class:`mentalsim.factory.campaigns.CampaignError` for an unknown campaign.
     """
     by_scene = stored_plans(session, find_campaign(session, campaign_name).id)
     everything = [p for plans in by_scene.values() for p in plans]

@@ -7,10 +7,10 @@
   offer;
 - :func:`registry`: the models with the name of the campaign that trained them;
 - :func:`factory_overview`: jobs, throughput, workers and host CPU
-  (:func:`mentalsim.factory.status_summary`) plus the broker's queue depth, with workers
+  (:func:`mentalsim.factory.jobs.status_summary`) plus the broker's queue depth, with workers
   stopped or lost for longer than :data:`FOLD_STOPPED_AFTER` marked ``folded``;
 - :func:`night_history`: the recent history in 10-minute buckets (plans and jobs finished,
-  workers in each state from :class:`mentalsim.storage.WorkerState`), the latest state
+  workers in each state from :class:`mentalsim.factory.storage.WorkerState`), the latest state
   changes, and the failed jobs with their reasons and scenes (issue 17, item 3).
 
 Everything here only reads: data flows from the database to the dashboard, never back.
@@ -26,10 +26,10 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from mentalsim.campaigns import find_campaign, learning_curve
-from mentalsim.factory import status_summary
-from mentalsim.queue import QUEUE
-from mentalsim.storage import (
+from mentalsim.factory.campaigns import find_campaign, learning_curve
+from mentalsim.factory.jobs import status_summary
+from mentalsim.factory.queue import QUEUE
+from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
     Job,
@@ -40,7 +40,7 @@ from mentalsim.storage import (
     WorkerState,
     database_now,
 )
-from mentalsim.training import list_models
+from mentalsim.factory.training import list_models
 
 _BROKER_TIMEOUT = 1.0  # seconds: a dashboard refresh must not hang on a dead broker
 #: Seconds after its last heartbeat that a stopped or lost worker is folded away in the
@@ -89,9 +89,9 @@ def best_fit_line(xs: Sequence[float], ys: Sequence[float | None]) -> dict[str, 
 
 
 def learning_curve_fit(session: Session, campaign_name: str) -> dict[str, Any]:
-    """:func:`mentalsim.campaigns.learning_curve` with its least-squares line under ``fit``.
+    """:func:`mentalsim.factory.campaigns.learning_curve` with its least-squares line under ``fit``.
 
-    Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign.
+    Raises :class:`mentalsim.factory.campaigns.CampaignError` for an unknown campaign.
     """
     curve = learning_curve(session, campaign_name)
     points = curve["evaluations"]
@@ -127,7 +127,7 @@ def campaign_list(session: Session) -> list[dict[str, Any]]:
 def campaign_scenes(session: Session, campaign_name: str) -> list[dict[str, Any]]:
     """A campaign's base scenes in index order: split, batch, variants and stored samples.
 
-    Raises :class:`mentalsim.campaigns.CampaignError` for an unknown campaign.
+    Raises :class:`mentalsim.factory.campaigns.CampaignError` for an unknown campaign.
     """
     campaign = find_campaign(session, campaign_name)
     samples = dict(
@@ -163,7 +163,8 @@ def campaign_scenes(session: Session, campaign_name: str) -> list[dict[str, Any]
 
 
 def registry(session: Session) -> list[dict[str, Any]]:
-    """:func:`mentalsim.training.list_models` (newest first) with each model's campaign name."""
+    """:func:`mentalsim.factory.training.list_models` (newest first) with each model's campaign
+    name."""
     names = dict(session.execute(select(Campaign.id, Campaign.name)).all())
     return [{**m, "campaign": names.get(m["campaign_id"])} for m in list_models(session)]
 
@@ -172,7 +173,7 @@ def queue_depth(redis_url: str) -> int | None:
     """Messages waiting in the broker's plan queue; ``None`` when the broker does not answer.
 
     Celery's Redis transport keeps a queue as a Redis list named after it
-    (:data:`mentalsim.queue.QUEUE`); taken but unacknowledged messages are not in it.
+    (:data:`mentalsim.factory.queue.QUEUE`); taken but unacknowledged messages are not in it.
     """
     import redis
 
@@ -191,7 +192,7 @@ def queue_depth(redis_url: str) -> int | None:
 def factory_overview(
     session: Session, redis_url: str, *, stale_after: float, window: float = 600.0
 ) -> dict:
-    """:func:`mentalsim.factory.status_summary` plus ``queue_depth`` and the jobs of each
+    """:func:`mentalsim.factory.jobs.status_summary` plus ``queue_depth`` and the jobs of each
     campaign by state."""
     summary = status_summary(session, stale_after=stale_after, window=window)
     for worker in summary["workers"]:
@@ -236,7 +237,7 @@ def night_history(
     - ``workers``: per state of :data:`HISTORY_STATES`, the mean number of workers in that state
       over the bucket (time-weighted: a worker paused for 5 of 10 minutes counts 0.5; the
       bucket holding ``now``: over its time so far). A worker
-      is in the state of its last change (:class:`mentalsim.storage.WorkerState`) until its
+      is in the state of its last change (:class:`mentalsim.factory.storage.WorkerState`) until its
       next; after its last heartbeat plus ``stale_after`` it counts as ``lost`` unless stopped.
 
     Also ``changes``: the latest :data:`HISTORY_ROWS` state changes in the range, newest first;

@@ -1,0 +1,1 @@
+"""``mentalsim bench ...``: one module per benchmark, each recorded in docs/benchmarks.md."""

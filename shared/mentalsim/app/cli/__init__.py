@@ -1,0 +1,3 @@
+"""The ``mentalsim`` command (:func:`mentalsim.app.cli.main.main`): the domain's commands in
+``main``, the factory's (``up``, ``campaign``, ``worker``, ...) in ``factory``, the trainer's and
+the registry's in ``trainer``."""
