@@ -671,13 +671,15 @@ def test_racing_promotions_and_scene_posts_on_postgresql_get_success_or_409_neve
         engine.dispose()
 
 
-def test_the_generated_key_is_stored_with_mode_0600_and_reused(tmp_path, monkeypatch):
+def test_the_generated_key_is_stored_with_mode_0600_and_reused(tmp_path):
     from mentalsim_api.security import load_or_create_key
 
-    monkeypatch.delenv("MENTALSIM_API_KEY", raising=False)
-    key = load_or_create_key(tmp_path)
+    from mentalsim.factory.settings import load_settings
+
+    settings = load_settings({"MENTALSIM_VAR": str(tmp_path)})  # no MENTALSIM_API_KEY
+    key = load_or_create_key(settings)
     assert oct(os.stat(tmp_path / "api-key").st_mode & 0o777) == "0o600"
-    assert load_or_create_key(tmp_path) == key
+    assert load_or_create_key(settings) == key
 
 
 @pytest.mark.parametrize(

@@ -26,6 +26,7 @@ from factory_support import (
 )
 from mentalsim.factory.jobs import sibling_cpu
 from mentalsim.factory.load_gate import CpuMeter, host_id, other_work
+from mentalsim.factory.settings import load_settings
 from mentalsim.factory.storage import Worker, database_now, make_engine, make_sessions
 from test_factory import _enqueue
 
@@ -73,11 +74,10 @@ def _workers(sessions) -> dict[str, Worker]:
         return {w.name: w for w in session.scalars(select(Worker))}
 
 
-def test_the_host_id_is_mentalsim_host_id_else_the_kernels_boot_id(monkeypatch):
-    monkeypatch.delenv("MENTALSIM_HOST_ID", raising=False)
-    assert host_id() == Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    monkeypatch.setenv("MENTALSIM_HOST_ID", "rack-7")
-    assert host_id() == "rack-7"
+def test_the_host_id_is_mentalsim_host_id_else_the_kernels_boot_id():
+    unset = load_settings({}).host_id
+    assert host_id(unset) == Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    assert host_id(load_settings({"MENTALSIM_HOST_ID": " rack-7 "}).host_id) == "rack-7"
 
 
 def test_two_busy_workers_on_one_host_count_each_other_as_own_work(tmp_path, monkeypatch):

@@ -147,3 +147,20 @@ def test_the_licence_is_the_mit_licence_that_pyproject_declares():
     assert project["license"] == "MIT"
     assert licence.startswith("MIT License\n\nCopyright (c) 2026 the mentalsim authors\n")
     assert 'THE SOFTWARE IS PROVIDED "AS IS", WITHOUT WARRANTY OF ANY KIND' in licence
+
+
+def test_every_mentalsim_variable_the_code_reads_is_in_the_settings_table():
+    """One place tells a user every variable: mentalsim.factory.settings' table."""
+    table = (ROOT / "shared/mentalsim/factory/settings.py").read_text().split('"""')[1]
+    documented = set(re.findall(r"MENTALSIM_[A-Z_]*[A-Z]", table))
+    for stem, _, last in re.findall(
+        r"``(MENTALSIM_[A-Z]+)_([A-Z_]+)``, ``\.\.\._([A-Z_]+)``", table
+    ):
+        documented.add(f"{stem}_{last}")  # ``MENTALSIM_API_HOST``, ``..._PORT``
+    read = {
+        name
+        for root in ("shared", "services")
+        for path in (ROOT / root).rglob("*.py")
+        for name in re.findall(r"MENTALSIM_[A-Z_]*[A-Z]", path.read_text())
+    }
+    assert sorted(read - documented) == []

@@ -1,4 +1,9 @@
-"""Errors a user can cause. Each message names the problem and the field or file involved."""
+"""Errors a user can cause. Each message names the problem and the field or file involved.
+
+The CLI prints any of them as one line. A service answers by the error's role
+(:mod:`mentalsim.app.http`): :class:`NotFoundError` 404, :class:`ConflictError` 409,
+:class:`BusyError` 429, :class:`UnavailableError` 503, any other 422 (invalid input).
+"""
 
 
 class MentalsimError(Exception):
@@ -32,3 +37,17 @@ class UnavailableError(MentalsimError):
 
 class StoppedError(MentalsimError):
     """The caller stopped the work before its answer (a server's client disconnected)."""
+
+
+class NotFoundError(MentalsimError):
+    """What the request names does not exist: a campaign, a scene of one, a model version
+    (the services: 404)."""
+
+
+class BusyError(MentalsimError):
+    """As much of this work runs as the machine allows; retrying after ``retry_after`` seconds
+    may succeed (the services: 429 with ``Retry-After``)."""
+
+    def __init__(self, message: str, retry_after: int):
+        super().__init__(message)
+        self.retry_after = retry_after

@@ -24,12 +24,13 @@ import time
 from collections.abc import Callable
 from contextlib import AbstractContextManager, ExitStack
 from dataclasses import asdict, dataclass, field
+from functools import partial
 
 import numpy as np
 
 from mentalsim.clustering import MAX_CLUSTER, clusters
 from mentalsim.damage import Execution, execute
-from mentalsim.errors import MentalsimError, StoppedError, UnavailableError
+from mentalsim.errors import MentalsimError, NotFoundError, StoppedError, UnavailableError
 from mentalsim.features import encoding_of, scene_features
 from mentalsim.metrics import ranks_to_order
 from mentalsim.noise import NOISELESS, NoiseDraw
@@ -54,7 +55,7 @@ VERIFY_BUDGET = 0.3
 Champions = Callable[[str], tuple[int, RPCRanker] | None]
 
 
-class NoModelError(MentalsimError):
+class NoModelError(NotFoundError):
     """``mode=model`` and no champion exists for an object set."""
 
 
@@ -237,30 +238,15 @@ def decide(
     objects_left = len(scene.objects)
     current = scene
     decisions: list[ClusterDecision] = []
-    missing: list[str] = []
-    rejected: list[str] = []
-    unreachable: list[str] = []
+    missing, rejected, unreachable = [], [], []  # object sets, rejected orders, registry errors
     with ExitStack() as held:
-        slot: list = []
-
-        def reserve() -> None:  # the planning slot, from the first planned cluster to the end
-            if admit is not None and not slot:
-                slot.append(held.enter_context(admit(max(deadline - time.perf_counter(), 0.0))))
-
+        reserve = partial(_reserve, admit, held, deadline, [])
         for group in groups:
             share = max(deadline - time.perf_counter(), 0.0) * len(group) / objects_left
             objects_left -= len(group)
             sub = scene.with_objects(scene.object(i) for i in group)
             key = object_set_key(o.type.name for o in sub.objects)
-            try:
-                champion = None if mode == "plan" else champions(key)
-            except UnavailableError as error:  # planning needs no registry: auto plans
-                if mode == "model":
-                    raise
-                champion = None
-                unreachable.append(str(error))
-            if champion is None and mode == "model":
-                raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
+            champion = _champion(champions, key, mode, unreachable)
             if champion is None:
                 if mode == "auto" and not unreachable:
                     missing.append(key)
@@ -277,24 +263,57 @@ def decide(
                 if reason is not None:
                     rejected.append(reason)
             decisions.append(decision)
-            removed = set(group)
-            left = [o for o in current.objects if o.id not in removed]
-            if left:
-                current = current.with_objects(
-                    o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o
-                    for o in left
-                )
-    methods = {d.method for d in decisions}
+            current = _after(current, group, final)
     reasons = [
         f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental simulation"
     ] if missing else []  # fmt: skip
     reasons += [f"{problem}: planned by mental simulation" for problem in sorted(set(unreachable))]
+    return _combined(decisions, "; ".join(reasons + rejected) or None, time.perf_counter() - start)
+
+
+def _reserve(admit, held: ExitStack, deadline: float, slot: list) -> None:
+    """Enter the planning slot (``admit``) once, when the first cluster is planned; ``held``
+    keeps it until the scene's end."""
+    if admit is not None and not slot:
+        slot.append(held.enter_context(admit(max(deadline - time.perf_counter(), 0.0))))
+
+
+def _champion(champions: Champions, key: str, mode: str, unreachable: list[str]):
+    """The champion of object set ``key`` for ``mode`` (None: plan). A registry that does not
+    answer is noted in ``unreachable`` in auto mode (planning needs no registry)."""
+    try:
+        champion = None if mode == "plan" else champions(key)
+    except UnavailableError as error:
+        if mode == "model":
+            raise
+        unreachable.append(str(error))
+        return None
+    if champion is None and mode == "model":
+        raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
+    return champion
+
+
+def _after(current: Scene, group: list[str], final: dict) -> Scene:
+    """The scene left once ``group`` is removed, its objects at their ``final`` poses: the
+    next cluster starts where this one's sequence left the others (Section 6.1.3)."""
+    removed = set(group)
+    left = [o for o in current.objects if o.id not in removed]
+    if not left:
+        return current
+    return current.with_objects(
+        o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o for o in left
+    )
+
+
+def _combined(decisions: list[ClusterDecision], fallback: str | None, seconds: float) -> Decision:
+    """The scene's decision from its clusters' in turn."""
+    methods = {d.method for d in decisions}
     checks = [d.verified for d in decisions if d.verified is not None]
     return Decision(
         sequence=[i for d in decisions for i in d.sequence],
         method=methods.pop() if len(methods) == 1 else "mixed",
         clusters=decisions,
-        fallback="; ".join(reasons + rejected) or None,
-        seconds=time.perf_counter() - start,
+        fallback=fallback,
+        seconds=seconds,
         verified=all(checks) if checks else None,
     )

@@ -611,35 +611,7 @@ class Physics:
                 watched=self._stack(watched),
             )  # fmt: skip
 
-        # grasp and extract T2: lift, then pull out through the open front towards the robot
-        gripper_pose = client.getBasePositionAndOrientation(self._gripper)
-        inverse = client.invertTransform(*gripper_pose)
-        relative = client.multiplyTransforms(*inverse, after[:3], after[3:])
-        grasp_constraint = client.createConstraint(
-            self._gripper,
-            -1,
-            active_body,
-            -1,
-            pybullet.JOINT_FIXED,
-            [0, 0, 0],
-            relative[0],
-            [0, 0, 0],
-            relative[1],
-            [0, 0, 0, 1],
-        )
-        client.changeConstraint(grasp_constraint, maxForce=_GRIPPER_FORCE)
-        tip = np.asarray(gripper_pose[0])
-        lifted = tip + np.array([0.0, 0.0, _LIFT])
-        self._move_gripper(lifted, orientation, _EXTRACT_SPEED, record)
-        exit_point = lifted.copy()
-        exit_point[0] = min(lifted[0], self.scenario.front_x) - _EXIT_MARGIN
-        self._move_gripper(
-            exit_point,
-            orientation,
-            _EXTRACT_SPEED,
-            record,
-            until=lambda: self._extraction_clear(active_body, passive, exit_point[0]),
-        )
+        grasp_constraint = self._extract(active_body, after, orientation, record, passive)
 
         # release: the object leaves the scene; the gripper returns to its start
         client.removeConstraint(grasp_constraint)
@@ -653,6 +625,29 @@ class Physics:
             active, self._stack(trajectories), False, out, self.timer.steps - steps_before,
             watched=self._stack(watched),
         )  # fmt: skip
+
+    def _extract(self, active_body: int, pose, orientation, record, passive: list[str]) -> int:
+        """Grasp and extract (T2): hold the active object at ``pose`` to the gripper, lift it,
+        then pull it out through the open front towards the robot. Returns the grasp's
+        constraint, for the release."""
+        client = self._client
+        gripper_pose = client.getBasePositionAndOrientation(self._gripper)
+        inverse = client.invertTransform(*gripper_pose)
+        relative = client.multiplyTransforms(*inverse, pose[:3], pose[3:])
+        grasp_constraint = client.createConstraint(
+            self._gripper, -1, active_body, -1, pybullet.JOINT_FIXED,
+            [0, 0, 0], relative[0], [0, 0, 0], relative[1], [0, 0, 0, 1],
+        )  # fmt: skip
+        client.changeConstraint(grasp_constraint, maxForce=_GRIPPER_FORCE)
+        lifted = np.asarray(gripper_pose[0]) + np.array([0.0, 0.0, _LIFT])
+        self._move_gripper(lifted, orientation, _EXTRACT_SPEED, record)
+        exit_point = lifted.copy()
+        exit_point[0] = min(lifted[0], self.scenario.front_x) - _EXIT_MARGIN
+        self._move_gripper(
+            exit_point, orientation, _EXTRACT_SPEED, record,
+            until=lambda: self._extraction_clear(active_body, passive, exit_point[0]),
+        )  # fmt: skip
+        return grasp_constraint
 
     def _extraction_clear(self, active_body: int, passive: list[str], exit_x: float) -> bool:
         """Whether the rest of the extraction path touches nothing: then it can be skipped."""

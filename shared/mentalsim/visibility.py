@@ -579,8 +579,11 @@ def calibrate(
 
 
 def default_cache_dir() -> Path:
-    """``$MENTALSIM_CACHE/visibility``, by default ``var/visibility``."""
-    return Path(os.environ.get(CACHE_ENV, "var")) / "visibility"
+    """``$MENTALSIM_CACHE/visibility``, by default ``$MENTALSIM_VAR/visibility`` (``var/``):
+    the services and workers of one machine share their calibrations."""
+    return (
+        Path(os.environ.get(CACHE_ENV) or os.environ.get("MENTALSIM_VAR") or "var") / "visibility"
+    )
 
 
 def cache_path(scenario: Scenario, cache_dir: str | Path | None = None) -> Path:

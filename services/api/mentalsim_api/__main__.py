@@ -33,19 +33,17 @@ def prepare_multiprocess(var_dir: Path) -> Path:
 def main() -> None:
     settings = load_settings()
     try:  # before any worker starts: a bad key is one line, and every worker reads one file
-        load_or_create_key(settings.var_dir)
+        load_or_create_key(settings)
     except MentalsimError as error:
         print(f"mentalsim api: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     prepare_multiprocess(settings.var_dir)  # /metrics adds up every worker's counters
-    host = os.environ.get("MENTALSIM_API_HOST", "127.0.0.1")  # only this machine unless set
-    port = int(os.environ.get("MENTALSIM_API_PORT", "8000"))
     uvicorn.run(
         "mentalsim_api.main:create_app",
         factory=True,
-        host=host,
-        port=port,
-        workers=int(os.environ.get("MENTALSIM_API_WORKERS", "1")),
+        host=settings.api_host,
+        port=settings.api_port,
+        workers=settings.api_workers,
         log_level="info",
         timeout_graceful_shutdown=SHUTDOWN_GRACE,
     )

@@ -17,6 +17,7 @@ from typing import TypeVar
 from fastapi import Request, Response
 from starlette.concurrency import run_in_threadpool
 
+from mentalsim.errors import BusyError
 from mentalsim.robust import Stop
 
 DISCONNECT_POLL = 0.1  # seconds between looks at whether a planning request's client is there
@@ -24,15 +25,15 @@ CLIENT_CLOSED = 499  # the status of an answer nobody reads (nginx's "client clo
 T = TypeVar("T")
 
 
-class PlanningBusy(Exception):
+class PlanningBusy(BusyError):
     """Every planning slot is taken; ``retry_after``: whole seconds until the first one frees."""
 
     def __init__(self, limit: int, retry_after: int):
         super().__init__(
             f"planning is at its limit of {limit} concurrent request(s) (MENTALSIM_API_MAX_PLANS);"
-            f" retry after {retry_after} s, or use mode=model"
+            f" retry after {retry_after} s, or use mode=model",
+            retry_after,
         )
-        self.retry_after = retry_after
 
 
 class Admission:

@@ -24,6 +24,7 @@ from pydantic import (
 from mentalsim.cost import LOST_COST
 from mentalsim.damage import BASELINES
 from mentalsim.factory.training import PAIR_WEIGHTS, REJECTED_SAMPLES
+from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
 from mentalsim.whatif import REPLAY_FPS, STRATEGIES
 
@@ -46,6 +47,7 @@ Vector3 = Annotated[list[Number], Field(min_length=3, max_length=3)]
 Quaternion = Annotated[list[Number], Field(min_length=4, max_length=4)]
 Name = Annotated[str, Field(min_length=1, max_length=200)]
 Strategy = Literal[STRATEGIES]
+ScenarioName = Literal[tuple(BUILTIN_SCENARIOS)]  # the scenario registry's names
 
 
 class ObjectIn(BaseModel):
@@ -66,7 +68,7 @@ class ObjectIn(BaseModel):
 class SceneIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    scenario: Literal["logistics", "supermarket"]
+    scenario: ScenarioName
     objects: Annotated[list[ObjectIn], Field(min_length=1, max_length=MAX_OBJECTS)]
 
     def to_scene_json(self) -> dict:
@@ -146,7 +148,7 @@ class CampaignCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[\w.-]+$")]
-    scenario: Literal["logistics", "supermarket"]
+    scenario: ScenarioName
     initial: Annotated[StrictInt, Field(ge=3, le=1000)] = 10
     batch: Annotated[StrictInt, Field(ge=1, le=1000)] = 5
     max_scenes: Annotated[StrictInt, Field(ge=3, le=10000)] = 80

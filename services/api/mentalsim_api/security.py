@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from mentalsim.errors import MentalsimError
-from mentalsim.factory.settings import missing_api_key
+from mentalsim.factory.settings import Settings, missing_api_key
 
 KEY_FILE = "api-key"
 MIN_KEY_LENGTH = 16
@@ -23,7 +23,7 @@ class ApiKeyError(MentalsimError):
     """The configured API key is unusable."""
 
 
-def load_or_create_key(var_dir: Path) -> str:
+def load_or_create_key(settings: Settings) -> str:
     """The key: the environment's, the key file's, or a new one written to the key file.
 
     Raises
@@ -32,12 +32,11 @@ def load_or_create_key(var_dir: Path) -> str:
         Naming the variable or file whose key is shorter than :data:`MIN_KEY_LENGTH`, or
         the key is required and not set.
     """
-    if problem := missing_api_key():
+    if problem := missing_api_key(settings):
         raise ApiKeyError(problem)
-    key = os.environ.get("MENTALSIM_API_KEY", "").strip()
-    if key:
-        return _usable(key, "MENTALSIM_API_KEY")
-    path = var_dir / KEY_FILE
+    if settings.api_key:
+        return _usable(settings.api_key, "MENTALSIM_API_KEY")
+    path = settings.var_dir / KEY_FILE
     if not path.exists():
         _create(path)
     return _usable(path.read_text().strip(), str(path))

@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
-import os
+import sys
 
 import uvicorn
 
+from mentalsim.errors import MentalsimError
+from mentalsim.factory.settings import load_settings
+
 
 def main() -> None:
-    host = os.environ.get("MENTALSIM_DASHBOARD_HOST", "127.0.0.1")  # only this machine unless set
-    port = int(os.environ.get("MENTALSIM_DASHBOARD_PORT", "8001"))
+    try:
+        settings = load_settings()
+    except MentalsimError as error:  # a malformed variable: one line, not a traceback
+        print(f"mentalsim dashboard: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
     uvicorn.run(
         "mentalsim_dashboard.main:create_app",
         factory=True,
-        host=host,
-        port=port,
+        host=settings.dashboard_host,  # only this machine unless set
+        port=settings.dashboard_port,
         log_level="info",
     )
 

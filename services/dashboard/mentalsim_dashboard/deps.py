@@ -13,11 +13,12 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 
+from mentalsim.errors import BusyError
 from mentalsim.factory.settings import Settings
 from mentalsim.repetitions import default_processes
 
 
-class ReplayBusy(Exception):
+class ReplayBusy(BusyError):
     """As many replays as cores are being simulated: the dashboard answers 429."""
 
 
@@ -38,7 +39,7 @@ class State:
         """One of the replays simulated at once (one per core); :class:`ReplayBusy` beyond."""
         if not self._replays.acquire(blocking=False):
             raise ReplayBusy(
-                f"{default_processes()} replays are being simulated already; retry in a moment"
+                f"{default_processes()} replays are being simulated already; retry in a moment", 1
             )
         try:
             yield

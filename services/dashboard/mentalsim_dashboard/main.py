@@ -7,27 +7,25 @@ here writes to the database but the schema migration every service runs at start
 
 from __future__ import annotations
 
+import logging
 import math
-import os
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
+from fastapi import FastAPI
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from mentalsim import __version__
-from mentalsim.errors import MentalsimError
-from mentalsim.factory.campaigns import CampaignError
-from mentalsim.factory.settings import load_settings
+from mentalsim.app.http import install_error_handlers
+from mentalsim.factory.settings import Settings, load_settings
 from mentalsim.factory.storage import make_engine, make_sessions, migrate
-from mentalsim.sequencing import NoModelError
-from mentalsim_dashboard.deps import ReplayBusy, State
+from mentalsim_dashboard.deps import State
 from mentalsim_dashboard.routes import campaigns, factory, replay
 
 STATIC = Path(__file__).parent / "static"
+log = logging.getLogger("mentalsim.dashboard")
 
 
 def _finite(value: Any) -> Any:
@@ -46,8 +44,9 @@ class FiniteJSONResponse(JSONResponse):
         return super().render(_finite(content))
 
 
-def create_app() -> FastAPI:
-    settings = load_settings()
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The dashboard on ``settings`` (default: read from the environment)."""
+    settings = settings or load_settings()
     migrate(settings.database_url)
 
     @asynccontextmanager
@@ -66,7 +65,7 @@ def create_app() -> FastAPI:
     app.state.mentalsim = State(
         settings=settings,
         sessions=make_sessions(make_engine(settings.database_url)),
-        refresh=float(os.environ.get("MENTALSIM_DASHBOARD_REFRESH", "3")),
+        refresh=settings.dashboard_refresh,
     )
     app.include_router(campaigns.router)
     app.include_router(factory.router)
@@ -77,31 +76,5 @@ def create_app() -> FastAPI:
     def index() -> FileResponse:
         return FileResponse(STATIC / "index.html")
 
-    @app.exception_handler(CampaignError)
-    @app.exception_handler(NoModelError)
-    async def _unknown(request: Request, error: MentalsimError):
-        return JSONResponse({"detail": str(error)}, status_code=404)
-
-    @app.exception_handler(MentalsimError)
-    async def _invalid_scene(request: Request, error: MentalsimError):
-        return JSONResponse({"detail": str(error)}, status_code=422)
-
-    @app.exception_handler(RequestValidationError)
-    async def _invalid(request: Request, error: RequestValidationError):
-        # never echo the input: it may hold a NaN, which is not JSON
-        broken = [e for e in error.errors() if e["type"] == "json_invalid"]
-        if broken:
-            reason = broken[0].get("ctx", {}).get("error", "cannot be parsed")
-            return JSONResponse({"detail": f"malformed JSON body: {reason}"}, status_code=400)
-        problems = [
-            f"{'.'.join(str(p) for p in e['loc'] if p != 'body') or 'body'}: "
-            + str(e.get("ctx", {}).get("error", e["msg"]))
-            for e in error.errors()
-        ]
-        return JSONResponse({"detail": "; ".join(problems)}, status_code=422)
-
-    @app.exception_handler(ReplayBusy)
-    async def _busy(request: Request, error: ReplayBusy):
-        return JSONResponse({"detail": str(error)}, status_code=429, headers={"Retry-After": "1"})
-
+    install_error_handlers(app, log)
     return app

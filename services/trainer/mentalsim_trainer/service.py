@@ -16,7 +16,6 @@ import os
 import signal
 import threading
 from functools import partial
-from pathlib import Path
 
 from mentalsim.errors import MentalsimError
 from mentalsim.factory.campaigns import tick
@@ -31,8 +30,7 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     settings = load_settings()
-    pause = float(os.environ.get("MENTALSIM_TRAIN_PAUSE") or 0)
-    alive = os.environ.get("MENTALSIM_ALIVE_FILE")
+    pause, alive = settings.train_pause, settings.alive_file
     migrate(settings.database_url)
     engine = make_engine(settings.database_url)
     sessions = make_sessions(engine)
@@ -55,7 +53,7 @@ def main() -> int:
         except Exception:  # a database hiccup must not end the loop
             log.exception("trainer step failed; retrying")
         if alive:
-            Path(alive).touch()
+            alive.touch()
         stop.wait(settings.heartbeat)
     log.info("trainer %d: stopped", os.getpid())
     engine.dispose()

@@ -19,7 +19,6 @@ import os
 import threading
 from datetime import datetime
 from functools import partial
-from pathlib import Path
 
 import redis
 from celery import bootsteps
@@ -57,7 +56,7 @@ class FactoryStep(bootsteps.StartStopStep):
         self.sessions = make_sessions(self.engine)
         self.gate = LoadGate(settings.load_threshold, settings.window)
         self.meter = CpuMeter(os.getpid())
-        self.host = host_id()
+        self.host = host_id(settings.host_id)
         self.state = "working"
         self.stopping.clear()
         self.thread = threading.Thread(target=self._loop, daemon=True, name="mentalsim-step")
@@ -103,9 +102,9 @@ class FactoryStep(bootsteps.StartStopStep):
             log.info("worker %s: %s -> %s (other CPU %.0f%%)", self.name, self.state, state, other)
             self.state = state
         self._record(state, host, other, own)
-        if alive := os.environ.get("MENTALSIM_ALIVE_FILE"):
-            Path(alive).parent.mkdir(parents=True, exist_ok=True)
-            Path(alive).touch()
+        if alive := self.settings.alive_file:
+            alive.parent.mkdir(parents=True, exist_ok=True)
+            alive.touch()
         self._reap()
 
     def _record(

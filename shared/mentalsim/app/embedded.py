@@ -52,11 +52,10 @@ def dashboard_command() -> list[str]:
     return [sys.executable, "-m", "mentalsim_dashboard"]
 
 
-def dashboard_url() -> str:
+def dashboard_url(settings: Settings) -> str:
     """Where the dashboard answers (``MENTALSIM_DASHBOARD_HOST`` / ``_PORT``)."""
-    host = os.environ.get("MENTALSIM_DASHBOARD_HOST", "127.0.0.1")
-    port = os.environ.get("MENTALSIM_DASHBOARD_PORT", "8001")
-    return f"http://{'127.0.0.1' if host == '0.0.0.0' else host}:{port}"
+    host = settings.dashboard_host
+    return f"http://{'127.0.0.1' if host == '0.0.0.0' else host}:{settings.dashboard_port}"
 
 
 def open_browser(url: str) -> bool:
@@ -190,10 +189,9 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
     print(f"mentalsim factory: database {redacted(settings.database_url)}")
     print(f"                   broker   {redacted(settings.redis_url)}")
     print(f"                   logs     {settings.var_dir / 'logs'}")
-    host = os.environ.get("MENTALSIM_API_HOST", "127.0.0.1")
-    port = os.environ.get("MENTALSIM_API_PORT", "8000")
-    print(f"                   API      http://{host}:{port} (docs /docs, key in var/api-key)")
-    dashboard = dashboard_url()
+    api = f"http://{settings.api_host}:{settings.api_port}"
+    print(f"                   API      {api} (docs /docs, key in var/api-key)")
+    dashboard = dashboard_url(settings)
     print(f"                   dashboard {dashboard}  <- open this in a browser")
     print(
         f"                   {workers} worker process(es) and the trainer; Ctrl-C stops everything"

@@ -26,7 +26,7 @@ from sqlalchemy import case, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from mentalsim.errors import ConflictError, MentalsimError
+from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
 from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, new_campaign, send_queued
 from mentalsim.factory.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
 from mentalsim.factory.training import (
@@ -50,6 +50,10 @@ class CampaignError(MentalsimError):
 
 class CampaignExistsError(CampaignError, ConflictError):
     """A campaign of that name exists already (HTTP 409)."""
+
+
+class UnknownCampaignError(CampaignError, NotFoundError):
+    """No campaign has that name, or it has no scene of that index (HTTP 404)."""
 
 
 def check_spec(spec: CampaignSpec) -> None:
@@ -250,10 +254,11 @@ def pending_work(session: Session) -> bool:
 
 
 def find_campaign(session: Session, campaign_name: str) -> Campaign:
-    """The campaign called ``campaign_name``; raises :class:`CampaignError` if there is none."""
+    """The campaign called ``campaign_name``; raises :class:`UnknownCampaignError` if there is
+    none."""
     campaign = session.scalar(select(Campaign).where(Campaign.name == campaign_name))
     if campaign is None:
-        raise CampaignError(f"no campaign {campaign_name!r}")
+        raise UnknownCampaignError(f"no campaign {campaign_name!r}")
     return campaign
 
 

@@ -14,7 +14,6 @@ its own CPU and the gate subtracts its siblings' from the host's (:func:`other_w
 
 from __future__ import annotations
 
-import os
 import socket
 from dataclasses import dataclass, field
 from datetime import datetime, time
@@ -27,10 +26,10 @@ CONSECUTIVE = 2  # samples in a row needed to change state
 BOOT_ID = Path("/proc/sys/kernel/random/boot_id")  # one per kernel: every container shares it
 
 
-def host_id() -> str:
-    """The machine this worker runs on: ``MENTALSIM_HOST_ID``, else the kernel's boot id (the
-    same in every container of one host), else the host name."""
-    if configured := os.environ.get("MENTALSIM_HOST_ID", "").strip():
+def host_id(configured: str | None = None) -> str:
+    """The machine this worker runs on: ``configured`` (``MENTALSIM_HOST_ID``), else the
+    kernel's boot id (the same in every container of one host), else the host name."""
+    if configured:
         return configured[:64]
     try:
         return BOOT_ID.read_text().strip()

@@ -17,7 +17,7 @@ from scipy.spatial import ConvexHull
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from mentalsim.factory.campaigns import CampaignError, find_campaign
+from mentalsim.factory.campaigns import UnknownCampaignError, find_campaign
 from mentalsim.factory.storage import Sample, Variant
 from mentalsim.factory.storage import Scene as SceneRow
 from mentalsim.metrics import kendall_tau, order_to_ranks, preference_weights, weighted_kendall_tau
@@ -87,7 +87,7 @@ def campaign_patterns(session: Session, campaign_name: str, scene_index: int) ->
     """The preference pattern of one base scene of a campaign, over all its variants' samples.
 
     Pooling the variants is how the trainer builds a test scene's reference ranking; the
-    drawing shows variant 0. Raises :class:`CampaignError` for an unknown campaign or scene.
+    drawing shows variant 0. Raises :class:`UnknownCampaignError` for an unknown campaign or scene.
     """
     campaign = find_campaign(session, campaign_name)
     variants = session.scalars(
@@ -97,7 +97,7 @@ def campaign_patterns(session: Session, campaign_name: str, scene_index: int) ->
         .order_by(Variant.variant)
     ).all()
     if not variants:
-        raise CampaignError(f"campaign {campaign_name!r} has no scene {scene_index}")
+        raise UnknownCampaignError(f"campaign {campaign_name!r} has no scene {scene_index}")
     scene = parse_scene(variants[0].scene_json)
     sequences = session.scalars(
         select(Sample.sequence)

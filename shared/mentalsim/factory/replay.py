@@ -17,7 +17,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from mentalsim.catalogue import Shape
-from mentalsim.factory.campaigns import CampaignError, find_campaign
+from mentalsim.factory.campaigns import UnknownCampaignError, find_campaign
 from mentalsim.factory.storage import Model, Variant
 from mentalsim.factory.storage import Scene as SceneRow
 from mentalsim.ranking import RPCRanker
@@ -90,8 +90,8 @@ def drawable_geometry(scene: Scene) -> dict[str, Any]:
 
 def stored_scene(session: Session, campaign_name: str, scene_index: int) -> Scene:
     """Base scene ``scene_index`` of a campaign as its variant 0 (what the preference panel
-    draws). Raises :class:`mentalsim.factory.campaigns.CampaignError` for an unknown campaign or
-    scene."""
+    draws). Raises :class:`~mentalsim.factory.campaigns.UnknownCampaignError` for an unknown
+    campaign or scene."""
     campaign = find_campaign(session, campaign_name)
     data = session.scalar(
         select(Variant.scene_json)
@@ -101,7 +101,7 @@ def stored_scene(session: Session, campaign_name: str, scene_index: int) -> Scen
         .limit(1)
     )
     if data is None:
-        raise CampaignError(f"campaign {campaign_name!r} has no scene {scene_index}")
+        raise UnknownCampaignError(f"campaign {campaign_name!r} has no scene {scene_index}")
     return parse_scene(data)
 
 

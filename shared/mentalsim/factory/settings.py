@@ -1,7 +1,9 @@
-"""Settings of the data factory, one instance read from the environment.
+"""Settings of the data factory and its services, one instance read from the environment.
 
-Every service reads the same variables, so a worker on another machine joins the pool by
-pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
+Every variable is read here, once, and the services get the :class:`Settings`
+(``create_app(settings)``); every service reads the same variables, so a worker on another
+machine joins the pool by pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database
+and broker.
 
 | variable | default | meaning |
 |---|---|---|
@@ -16,9 +18,17 @@ pointing ``DATABASE_URL`` and ``REDIS_URL`` at the shared database and broker.
 | ``MENTALSIM_WINDOW`` | (always) | daily window such as ``22:00-06:00``; outside it workers pause |
 | ``MENTALSIM_API_ALLOWED_HOSTS`` | ``127.0.0.1,localhost`` | Host names the API answers; else 400 |
 | ``MENTALSIM_API_MAX_PLANS`` | 1 per core | requests an API worker plans at once; more: 429 |
+| ``MENTALSIM_API_KEY`` | (the key file) | the API key; else ``$MENTALSIM_VAR/api-key``, made once |
 | ``MENTALSIM_API_KEY_REQUIRED`` | (no) | ``1``: the API refuses to start without a key |
+| ``MENTALSIM_API_HOST``, ``..._PORT`` | ``127.0.0.1``, 8000 | where the API listens |
+| ``MENTALSIM_API_WORKERS`` | 1 | uvicorn worker processes of the API |
+| ``MENTALSIM_DASHBOARD_HOST``, ``..._PORT`` | ``127.0.0.1``, 8001 | where the dashboard listens |
+| ``MENTALSIM_DASHBOARD_REFRESH`` | 3 s | how often the dashboard's page polls its live panels |
 | ``MENTALSIM_HOST_ID`` | kernel's boot id | the machine a worker counts as its host (load gate) |
-| ``MENTALSIM_ALIVE_FILE`` | (none) | a file the trainer touches every loop (its healthcheck) |
+| ``MENTALSIM_ALIVE_FILE`` | (none) | a file the trainer and workers touch (their healthcheck) |
+| ``MENTALSIM_TRAIN_PAUSE`` | 0 s | the trainer's pause between training steps (tests, demos) |
+| ``MENTALSIM_CACHE`` | ``$MENTALSIM_VAR`` | computed data; its ``visibility/`` holds calibrations |
+| ``MENTALSIM_LABEL_RANKING_DATA`` | (none) | the KEBI data of ``mentalsim bench ranking`` |
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ class SettingsError(MentalsimError):
     """A setting from the environment is malformed."""
 
 
-def _number(environ, name: str, default: float) -> float:
+def _number(environ, name: str, default: float, *, zero: bool = False) -> float:
     text = environ.get(name)
     if text is None or text == "":
         return default
@@ -44,8 +54,8 @@ def _number(environ, name: str, default: float) -> float:
         value = float(text)
     except ValueError:
         raise SettingsError(f"{name} must be a number, got {text!r}") from None
-    if value <= 0:
-        raise SettingsError(f"{name} must be positive, got {text!r}")
+    if value < 0 or (value == 0 and not zero):
+        raise SettingsError(f"{name} must be {'at least 0' if zero else 'positive'}, got {text!r}")
     return value
 
 
@@ -60,12 +70,10 @@ def parse_window(text: str | None) -> tuple[time, time] | None:
     return start, end
 
 
-def missing_api_key(environ: Mapping[str, str] = os.environ) -> str | None:
+def missing_api_key(settings: Settings) -> str | None:
     """Why the API must not start, or None: ``MENTALSIM_API_KEY_REQUIRED=1`` (as in
     docker-compose.yml) forbids generating a key nobody knows (issue 15)."""
-    if environ.get("MENTALSIM_API_KEY_REQUIRED", "").strip() != "1":
-        return None
-    if environ.get("MENTALSIM_API_KEY", "").strip():
+    if not settings.api_key_required or settings.api_key:
         return None
     return (
         "MENTALSIM_API_KEY is not set and MENTALSIM_API_KEY_REQUIRED=1: set it (in .env for "
@@ -109,6 +117,17 @@ class Settings:
     window: tuple[time, time] | None
     api_allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost")
     api_max_plans: int | None = None  # None: one per planning process
+    api_key: str | None = None  # None: the key file's
+    api_key_required: bool = False
+    api_host: str = "127.0.0.1"  # only this machine unless set
+    api_port: int = 8000
+    api_workers: int = 1
+    dashboard_host: str = "127.0.0.1"
+    dashboard_port: int = 8001
+    dashboard_refresh: float = 3.0
+    host_id: str | None = None  # None: the kernel's boot id (mentalsim.factory.load_gate)
+    alive_file: Path | None = None
+    train_pause: float = 0.0
 
     @property
     def visibility_timeout(self) -> float:
@@ -139,6 +158,17 @@ def load_settings(environ: Mapping[str, str] | None = None) -> Settings:
         window=parse_window(environ.get("MENTALSIM_WINDOW")),
         api_allowed_hosts=_hosts(environ.get("MENTALSIM_API_ALLOWED_HOSTS")),
         api_max_plans=_count(environ, "MENTALSIM_API_MAX_PLANS"),
+        api_key=environ.get("MENTALSIM_API_KEY", "").strip() or None,
+        api_key_required=environ.get("MENTALSIM_API_KEY_REQUIRED", "").strip() == "1",
+        api_host=environ.get("MENTALSIM_API_HOST") or "127.0.0.1",
+        api_port=_count(environ, "MENTALSIM_API_PORT") or 8000,
+        api_workers=_count(environ, "MENTALSIM_API_WORKERS") or 1,
+        dashboard_host=environ.get("MENTALSIM_DASHBOARD_HOST") or "127.0.0.1",
+        dashboard_port=_count(environ, "MENTALSIM_DASHBOARD_PORT") or 8001,
+        dashboard_refresh=_number(environ, "MENTALSIM_DASHBOARD_REFRESH", 3),
+        host_id=environ.get("MENTALSIM_HOST_ID", "").strip()[:64] or None,
+        alive_file=Path(alive) if (alive := environ.get("MENTALSIM_ALIVE_FILE")) else None,
+        train_pause=_number(environ, "MENTALSIM_TRAIN_PAUSE", 0, zero=True),
     )
 
 

@@ -42,7 +42,7 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from mentalsim.errors import ConflictError, MentalsimError
+from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
 from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
@@ -102,6 +102,10 @@ SHIPPED_MIN_TEST_SCENES = 20
 
 class ModelError(MentalsimError):
     """A model version does not exist or cannot take the requested status."""
+
+
+class UnknownModelError(ModelError, NotFoundError):
+    """No model has the requested version (the services: 404)."""
 
 
 class AlreadyChampionError(ModelError, ConflictError):
@@ -686,7 +690,7 @@ def rollback(session: Session, version: int, *, actor: str = "cli") -> Model:
     atomic."""
     row = session.get(Model, version, with_for_update=True)
     if row is None:
-        raise ModelError(f"no model version {version} (see mentalsim model list)")
+        raise UnknownModelError(f"no model version {version} (see mentalsim model list)")
     if row.status == "champion":  # e.g. the second of two requests for one promotion
         raise AlreadyChampionError(f"model v{version} is already the champion of {row.object_set}")
     current = champion_row(session, row.object_set, lock=True)
@@ -706,7 +710,7 @@ def unpin(session: Session, version: int, *, actor: str = "cli") -> Model:
     """Let the gate replace the pinned champion ``version`` again (logged)."""
     row = session.get(Model, version, with_for_update=True)
     if row is None:
-        raise ModelError(f"no model version {version} (see mentalsim model list)")
+        raise UnknownModelError(f"no model version {version} (see mentalsim model list)")
     if not row.pinned:
         raise NotPinnedError(f"model v{version} is not pinned")
     row.pinned = False

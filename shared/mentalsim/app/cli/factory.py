@@ -59,9 +59,11 @@ def _enqueue_demo() -> None:
 
 def _cmd_api(args) -> int:
     from mentalsim.app.embedded import api_command
-    from mentalsim.factory.settings import missing_api_key
+    from mentalsim.factory.settings import load_settings, missing_api_key
 
-    if problem := missing_api_key():  # one line here, not a traceback per uvicorn worker
+    if problem := missing_api_key(
+        load_settings()
+    ):  # one line here, not a traceback per uvicorn worker
         raise MentalsimError(problem)
     command = api_command()
     os.execv(command[0], command)  # becomes the uvicorn server
