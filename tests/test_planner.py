@@ -13,7 +13,7 @@ from conftest import make_scene
 from mentalsim.cost import LOST_COST
 from mentalsim.generation import generate_scenes
 from mentalsim.noise import Noise
-from mentalsim.planner import plan, tree_size
+from mentalsim.planner import PRUNE_RULES, plan, pruned_counts, tree_size
 from mentalsim.repetitions import plan_repetitions
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.scene import parse_scene
@@ -36,6 +36,14 @@ def test_pulling_the_bottom_box_disturbs_the_box_on_top(stacked_boxes):
     # removing "bottom" first drags "top" out of the container: that branch is infeasible
     assert result.pruned["out_of_workspace"] >= 1
     assert result.sequence[0] == "top"
+
+
+def test_pruned_nodes_are_counted_per_rule_in_the_order_of_the_table(stacked_boxes):
+    keys = [rule.key for rule in PRUNE_RULES]
+    assert list(plan(stacked_boxes).pruned) == keys
+    assert pruned_counts() == dict.fromkeys(keys, 0)
+    both = pruned_counts({"cost_exceeded": 2}, {"cost_exceeded": 1, "active_moved": 3})
+    assert list(both) == keys and list(both.values()) == [0, 3, 3, 0, 0]
 
 
 def test_object_in_front_is_removed_before_the_one_behind():

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from mentalsim.planner import PRUNE_CATEGORIES, PlanResult, plan
+from mentalsim.planner import PlanResult, plan, pruned_counts
 from mentalsim.scene import Scene
 
 MAX_CLUSTER = 4
@@ -81,7 +81,7 @@ def plan_scene(scene: Scene, **options) -> PlanResult:
         total_nodes=sum(p.total_nodes for p in parts),
         simulated_nodes=sum(p.simulated_nodes for p in parts),
         significant_nodes=sum(p.significant_nodes for p in parts),
-        pruned={k: sum(p.pruned[k] for p in parts) for k in PRUNE_CATEGORIES},
+        pruned=pruned_counts(*(p.pruned for p in parts)),
         seconds=sum(p.seconds for p in parts),
         physics_seconds=sum(p.physics_seconds for p in parts),
         final_poses={},

@@ -3,8 +3,8 @@
 The search tree holds every removal order of the active objects. Each node removes one object
 from the scene its parent left behind (the parent's final simulated state), and costs the
 maximum weighted swept convex volume of the passive objects (Eq. 3.1). A sequence costs the
-sum of its nodes; the cheapest sequence wins. The tree is traversed depth-first and pruned as
-in Section 6.1.4:
+sum of its nodes; the cheapest sequence wins. The tree is traversed depth-first and pruned by
+the rules of ``PRUNE_RULES`` (Section 6.1.4, the pruned columns of Table 2):
 
 - ``known_subtree``: the same remaining objects at the same poses (within a tolerance) were
   already searched: their result is reused without simulation;
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -45,17 +45,41 @@ from mentalsim.removal import removal_cost, remove_object, start_scene
 from mentalsim.scene import Scene
 from mentalsim.simulation import Physics
 
-PRUNE_CATEGORIES = (
-    "known_subtree",
-    "cost_exceeded",
-    "active_moved",
-    "out_of_workspace",
-    "planning_failure",
-)
 SIGNIFICANT_COST = 2.0  # a node costing more moved something significantly (Table 2)
 REGRET_CAP = NODE_COST_CAP + LOST_COST  # regret of a pair whose inversion no order survives
 KNOWN_TRANSLATION = 0.001  # metres: poses this close make a known subtree
 KNOWN_ROTATION = 0.01  # radians
+
+
+@dataclass(frozen=True)
+class PruneRule:
+    """A pruning rule of Section 6.1.4 and its column of Table 2 (Section 6.2.3)."""
+
+    key: str  # its count in ``PlanResult.pruned``
+    title: str  # its column title in the report and the dashboard
+    paper_shares: tuple[float, ...] | None = None  # Table 2: scenes 1-4, total; None: not there
+
+
+KNOWN_SUBTREE = PruneRule("known_subtree", "known subtree", (0.075, 0.026, 0.012, 0.0, 0.028))
+COST_EXCEEDED = PruneRule("cost_exceeded", "costs exceed", (0.165, 0.183, 0.193, 0.41, 0.238))
+ACTIVE_MOVED = PruneRule("active_moved", "active moved", (0.058, 0.252, 0.042, 0.081, 0.109))
+OUT_OF_WORKSPACE = PruneRule("out_of_workspace", "out of workspace", (0.0, 0.0, 0.319, 0.07, 0.096))
+PLANNING_FAILURE = PruneRule(
+    "planning_failure", "planning failure", (0.05, 0.043, 0.017, 0.058, 0.042)
+)
+#: Every pruning rule, in Table 2's column order: the one place a rule is defined.
+PRUNE_RULES = (KNOWN_SUBTREE, COST_EXCEEDED, ACTIVE_MOVED, OUT_OF_WORKSPACE, PLANNING_FAILURE)
+PRUNE_CATEGORIES = tuple(rule.key for rule in PRUNE_RULES)
+
+
+def pruned_counts(*counts: Mapping[str, int]) -> dict[str, int]:
+    """Pruned nodes per rule, summed over ``counts`` (a rule missing from one counts 0), in
+    ``PRUNE_RULES`` order; no ``counts``: all zero. The one way pruned nodes are added up."""
+    total = dict.fromkeys(PRUNE_CATEGORIES, 0)
+    for count in counts:
+        for key in total:
+            total[key] += count.get(key, 0)
+    return total
 
 
 def tree_size(n_active: int, extra_passive: bool = False) -> int:
@@ -81,7 +105,7 @@ class PlanResult:
     total_nodes: int
     simulated_nodes: int
     significant_nodes: int  # simulated nodes with cost > SIGNIFICANT_COST
-    pruned: dict[str, int]
+    pruned: dict[str, int]  # pruned nodes per rule, in ``PRUNE_RULES`` order (``pruned_counts``)
     seconds: float
     physics_seconds: float
     final_poses: dict[str, list[float]] = field(default_factory=dict)  # extra passive objects
@@ -145,7 +169,7 @@ class _Search:
         self.index = {object_id: k for k, object_id in enumerate(active)}
         # lower bounds on the damage of the cheapest sequence removing a before b
         self.pair_bound = np.full((len(active), len(active)), math.inf)
-        self.pruned = dict.fromkeys(PRUNE_CATEGORIES, 0)
+        self.pruned = pruned_counts()
         self.simulated = self.significant = self.regrasps = 0
         self.best = (math.inf, (), (), ())  # damage, order, node costs, lost objects
         self.second = (math.inf, (), (), ())
@@ -199,7 +223,7 @@ class _Search:
         if not self.exhaustive:
             known = self._lookup(remaining, poses)
             if known is not None and known.exact:
-                self.pruned["known_subtree"] += size
+                self.pruned[KNOWN_SUBTREE.key] += size
                 if math.isfinite(known.cost):
                     order = prefix + known.order + lost
                     self.offer(acc + known.cost, order, costs + known.node_costs, known.lost + lost)
@@ -219,7 +243,7 @@ class _Search:
                 break
             rest = tuple(r for r in remaining if r != active)
             if not self.exhaustive and acc + 1 + min_rest >= self.best[0]:
-                self.pruned["cost_exceeded"] += 1 + below
+                self.pruned[COST_EXCEEDED.key] += 1 + below
                 best.bound = min(best.bound, 1 + min_rest)
                 self.bound(prefix + (active,), acc + 1 + min_rest)
                 continue
@@ -227,22 +251,22 @@ class _Search:
             passive = [i for i in in_scene if i != active]
             removal = remove_object(physics, self.scene, active, passive, self.draw)
             if removal is None:
-                self.pruned["planning_failure"] += 1 + below
+                self.pruned[PLANNING_FAILURE.key] += 1 + below
                 continue
             self.regrasps += removal.regrasped
             if removal.active_moved:
-                self.pruned["active_moved"] += 1 + below
+                self.pruned[ACTIVE_MOVED.key] += 1 + below
                 continue
             fallen = tuple(removal.out_of_workspace)
             if fallen and (not self.relaxed or set(fallen) & set(self.extra)):
-                self.pruned["out_of_workspace"] += 1 + below
+                self.pruned[OUT_OF_WORKSPACE.key] += 1 + below
                 continue
             cost = removal_cost(physics, removal, self.weights)
             damage = cost + LOST_COST * len(fallen)
             self.simulated += 1
             self.significant += cost > SIGNIFICANT_COST
             if not self.exhaustive and acc + damage + min_rest >= self.best[0]:
-                self.pruned["cost_exceeded"] += below
+                self.pruned[COST_EXCEEDED.key] += below
                 best.bound = min(best.bound, damage + min_rest)
                 self.bound(prefix + (active,), acc + damage + min_rest)
                 continue
@@ -336,6 +360,13 @@ def plan(
                 break
         physics.discard(root)
         physics_seconds = physics.timer.seconds
+    return _plan_result(search, result, len(active), start, physics_seconds)
+
+
+def _plan_result(
+    search: _Search, result: _Subtree, n_active: int, start: float, physics_seconds: float
+) -> PlanResult:
+    """The :class:`PlanResult` of a finished search whose root subtree is ``result``."""
     best_damage, best_order, best_costs, lost = search.best
     second_damage, second_order, second_costs, _ = search.second
     found, second_found = math.isfinite(best_damage), math.isfinite(second_damage)
@@ -346,7 +377,7 @@ def plan(
         second_sequence=list(second_order) if second_found else None,
         second_cost=sum(second_costs) if second_found else math.inf,
         second_node_costs=list(second_costs),
-        total_nodes=tree_size(len(active), bool(search.extra)),
+        total_nodes=tree_size(n_active, bool(search.extra)),
         simulated_nodes=search.simulated,
         significant_nodes=search.significant,
         pruned=search.pruned,

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from mentalsim.errors import MentalsimError
 from mentalsim.factory.storage import Campaign, Features, Job, Sample, Scene, Variant
-from mentalsim.planner import PRUNE_CATEGORIES
+from mentalsim.planner import PRUNE_CATEGORIES, pruned_counts
 
 FORMAT = "mentalsim.dataset"
 FORMAT_VERSION = 1
@@ -156,7 +156,7 @@ def _sample_columns(samples: list[Sample], labels: list[str]) -> dict[str, list]
     columns["sequence"] = [_indices(s.sequence, position) for s in samples]
     columns["lost"] = [_indices(s.lost, position) for s in samples]
     columns["relaxed"] = [int(s.relaxed) for s in samples]
-    columns["pruned"] = [[s.pruned.get(k, 0) for k in PRUNE_CATEGORIES] for s in samples]
+    columns["pruned"] = [list(pruned_counts(s.pruned).values()) for s in samples]
     return columns
 
 

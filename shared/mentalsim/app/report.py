@@ -21,16 +21,11 @@ import numpy as np  # noqa: E402
 
 from mentalsim.app.reproduction import RUN_CAP, summarise_damage  # noqa: E402
 from mentalsim.factory.overview import best_fit_line  # noqa: E402
-from mentalsim.planner import PRUNE_CATEGORIES  # noqa: E402
+from mentalsim.planner import PRUNE_CATEGORIES, PRUNE_RULES  # noqa: E402
 
-_PRUNE_TITLES = {
-    "total": "pruned",
-    "known_subtree": "known subtree",
-    "cost_exceeded": "costs exceed",
-    "active_moved": "active moved",
-    "out_of_workspace": "out of workspace",
-    "planning_failure": "planning failure",
-}
+# Table 2's pruned columns: the total, then one per rule, titled as in ``PRUNE_RULES``
+_PRUNED_KEYS = ("total", *PRUNE_CATEGORIES)
+_PRUNED_TITLES = ("pruned", *(rule.title for rule in PRUNE_RULES))
 _PAPER_SCENES = {"logistics": ("1", "2"), "supermarket": ("3", "4")}
 _CONFIGS = (("soft", False), ("soft", True), ("binary", False), ("binary", True))
 _COLOURS = ("tab:blue", "tab:cyan", "tab:red", "tab:orange")
@@ -56,7 +51,8 @@ def _share(value: float | None) -> str:
 def _table2_row(name: str, column: dict[str, Any]) -> str:
     cells = [name, _mean_std(column["first_cost_per_node"]),
              _mean_std(column["second_cost_per_node"])]  # fmt: skip
-    cells += [_share(column["pruned"][k]) for k in ("total", *PRUNE_CATEGORIES)]
+    # .get: results.json written before a rule was added has no share for it ("-")
+    cells += [_share(column["pruned"].get(k)) for k in _PRUNED_KEYS]
     cells.append(_share(column["significant"]))
     return "| " + " | ".join(cells) + " |"
 
@@ -64,7 +60,7 @@ def _table2_row(name: str, column: dict[str, Any]) -> str:
 def table2_markdown(table2: dict[str, Any], scenario: str) -> str:
     """Table 2 transposed: one row per scene of ours, our total and the paper's columns."""
     head = ["scene", "first-ranked cost/node", "second-ranked cost/node"]
-    head += [_PRUNE_TITLES[k] for k in ("total", *PRUNE_CATEGORIES)] + ["significant (> 2.0)"]
+    head += [*_PRUNED_TITLES, "significant (> 2.0)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     ours = table2["scenarios"][scenario]
     for column in ours["scenes"]:
@@ -328,8 +324,8 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         lines += [f"### {scenario}", "", table2_markdown(table2, scenario), ""]
     lines += ["### both scenarios", "", "| | " + " | ".join(
         ["first-ranked cost/node", "second-ranked cost/node"]
-        + [_PRUNE_TITLES[k] for k in ("total", *PRUNE_CATEGORIES)] + ["significant"]) + " |",
-        "|" + "---|" * 10, _table2_row("**total (ours)**", table2["total"]),
+        + [*_PRUNED_TITLES, "significant"]) + " |",
+        "|" + "---|" * (4 + len(_PRUNED_TITLES)), _table2_row("**total (ours)**", table2["total"]),
         _table2_row("paper total", table2["paper"]["total"]), ""]  # fmt: skip
 
     lines += ["## Figs. 11-12: first-ranked sequences and preference weights (6.2.3-6.2.5)", "",

@@ -20,23 +20,27 @@ from sqlalchemy.orm import Session
 
 from mentalsim.factory.campaigns import find_campaign
 from mentalsim.factory.storage import Sample, Scene, Variant
-from mentalsim.planner import PRUNE_CATEGORIES
+from mentalsim.planner import PRUNE_CATEGORIES, PRUNE_RULES, pruned_counts
 
-# Table 2 of the paper: scenes 1-4 and the total (costs: mean, std; shares: fractions).
+# Table 2 of the paper: scenes 1-4 and the total (costs: mean, std; shares: fractions); each
+# rule's share from its ``PruneRule.paper_shares`` (None for a rule the paper has not).
 PAPER_TABLE2: dict[str, dict[str, Any]] = {
     column: {
         "first_cost_per_node": {"mean": first[0], "std": first[1]},
         "second_cost_per_node": {"mean": second[0], "std": second[1]},
-        "pruned": dict(zip(("total", *PRUNE_CATEGORIES), pruned, strict=True)),
+        "pruned": {"total": pruned_total} | {
+            rule.key: None if rule.paper_shares is None else rule.paper_shares[k]
+            for rule in PRUNE_RULES
+        },
         "significant": significant,
     }
-    for column, first, second, pruned, significant in (
-        ("1", (1.008, 0.008), (1.337, 0.868), (0.348, 0.075, 0.165, 0.058, 0.0, 0.05), 0.138),
-        ("2", (1.208, 0.074), (1.429, 0.326), (0.504, 0.026, 0.183, 0.252, 0.0, 0.043), 0.119),
-        ("3", (1.349, 0.359), (1.700, 1.728), (0.583, 0.012, 0.193, 0.042, 0.319, 0.017), 0.148),
-        ("4", (1.975, 0.321), (3.764, 7.393), (0.619, 0.0, 0.41, 0.081, 0.07, 0.058), 0.189),
-        ("total", (1.382, 0.435), (2.051, 3.878), (0.513, 0.028, 0.238, 0.109, 0.096, 0.042), 0.149),  # noqa: E501
-    )
+    for k, (column, first, second, pruned_total, significant) in enumerate((
+        ("1", (1.008, 0.008), (1.337, 0.868), 0.348, 0.138),
+        ("2", (1.208, 0.074), (1.429, 0.326), 0.504, 0.119),
+        ("3", (1.349, 0.359), (1.700, 1.728), 0.583, 0.148),
+        ("4", (1.975, 0.321), (3.764, 7.393), 0.619, 0.189),
+        ("total", (1.382, 0.435), (2.051, 3.878), 0.513, 0.149),
+    ))
 }  # fmt: skip
 
 
@@ -65,8 +69,8 @@ def table2(plans: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
         total = p["total_nodes"]
         if not total:
             continue
-        for key in PRUNE_CATEGORIES:
-            pruned[key].append(p["pruned"].get(key, 0) / total)
+        for key, nodes in pruned_counts(p["pruned"]).items():
+            pruned[key].append(nodes / total)
         pruned["total"].append(sum(p["pruned"].values()) / total)
         significant.append(p["significant_nodes"] / total)
     return {

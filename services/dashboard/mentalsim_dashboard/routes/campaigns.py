@@ -9,6 +9,7 @@ from fastapi import APIRouter
 from mentalsim.factory.overview import campaign_list, campaign_scenes, learning_curve_fit
 from mentalsim.factory.preference_patterns import campaign_patterns
 from mentalsim.factory.simulation_statistics import PAPER_TABLE2, campaign_table2
+from mentalsim.planner import PRUNE_RULES
 from mentalsim_dashboard.deps import SessionDep
 
 router = APIRouter(prefix="/api", tags=["campaigns"])
@@ -42,5 +43,9 @@ def get_patterns(name: str, index: int, session: SessionDep) -> dict[str, Any]:
 @router.get("/campaigns/{name}/table2", responses=NOT_FOUND)
 def get_table2(name: str, session: SessionDep) -> dict[str, Any]:
     """The mental simulation statistics of Table 2, per scene and in total, with the paper's
-    total beside them."""
-    return {**campaign_table2(session, name), "paper_total": PAPER_TABLE2["total"]}
+    total beside them and the pruning rules (key and title, in column order) to draw."""
+    return {
+        **campaign_table2(session, name),
+        "paper_total": PAPER_TABLE2["total"],
+        "prune_rules": [{"key": rule.key, "title": rule.title} for rule in PRUNE_RULES],
+    }

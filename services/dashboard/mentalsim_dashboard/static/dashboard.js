@@ -9,13 +9,6 @@
   const ACCENT = "#1f5f8b";
   const GOOD = "#2e7d32";
   const BAD = "#c62828";
-  const PRUNE = [
-    ["known_subtree", "known subtree"],
-    ["cost_exceeded", "cost exceeded"],
-    ["active_moved", "active object moved"],
-    ["out_of_workspace", "out of workspace"],
-    ["planning_failure", "planning failure"],
-  ];
   const WORKER_STATES = {
     working: "working",
     paused_load: "paused for load",
@@ -495,20 +488,21 @@
   // ---- Table 2 ---------------------------------------------------------------------------
 
   // Scenes as rows, TABLE2_PAGE per page, sorted by the clicked column; the campaign's total
-  // and the paper's total below every page.
+  // and the paper's total below every page. A pruned column per rule the server names
+  // (table.prune_rules: the planner's PRUNE_RULES, in Table 2's order).
   const cost = (c) => (c.mean == null ? "–" : `${fixed(c.mean)} ± ${fixed(c.std)}`);
-  const TABLE2_COLUMNS = [
+  const table2Columns = (table) => [
     ["scene", "scene", (c) => c.scene, (c) => (c.scene == null ? "" : c.scene)],
     ["repetitions", "repetitions", (c) => c.repetitions, (c) => (c.repetitions == null ? "" : c.repetitions)],
     ["first", "cost per node, first-ranked", (c) => c.first_cost_per_node.mean, (c) => cost(c.first_cost_per_node)],
     ["second", "cost per node, second-ranked", (c) => c.second_cost_per_node.mean, (c) => cost(c.second_cost_per_node)],
     ["pruned", "pruned, total", (c) => c.pruned.total, (c) => percent(c.pruned.total)],
-    ...PRUNE.map(([key, text]) => [key, text, (c) => c.pruned[key], (c) => percent(c.pruned[key])]),
+    ...table.prune_rules.map(({ key, title }) => [key, title, (c) => c.pruned[key], (c) => percent(c.pruned[key])]),
     ["significant", "significant movement", (c) => c.significant, (c) => percent(c.significant)],
   ];
 
-  function sortedScenes(t) {
-    const column = TABLE2_COLUMNS.find(([key]) => key === t.sort) || TABLE2_COLUMNS[0];
+  function sortedScenes(t, columns) {
+    const column = columns.find(([key]) => key === t.sort) || columns[0];
     const value = column[2];
     const sign = t.desc ? -1 : 1;
     return [...t.data.scenes].sort((a, b) => {
@@ -528,17 +522,18 @@
     }
     const pages = Math.ceil(table.scenes.length / TABLE2_PAGE);
     t.page = Math.max(0, Math.min(t.page, pages - 1));
-    const rows = sortedScenes(t).slice(t.page * TABLE2_PAGE, (t.page + 1) * TABLE2_PAGE);
+    const columns = table2Columns(table);
+    const rows = sortedScenes(t, columns).slice(t.page * TABLE2_PAGE, (t.page + 1) * TABLE2_PAGE);
     const head =
       "<thead><tr>" +
-      TABLE2_COLUMNS.map(([key, name]) => {
+      columns.map(([key, name]) => {
         const sorted = key === t.sort ? (t.desc ? " sorted-desc" : " sorted-asc") : "";
         return `<th class="sortable${sorted}" data-sort="${key}" title="sort by ${esc(name)}">${esc(name)}</th>`;
       }).join("") +
       "</tr></thead>";
     const line = (c, cls, first) =>
       `<tr class="${cls}"${cls === "scene" ? ` data-scene="${c.scene}"` : ""}>` +
-      TABLE2_COLUMNS.map(([, , , text], i) => `<td>${esc(i === 0 ? first(c) : text(c))}</td>`).join("") +
+      columns.map(([, , , text], i) => `<td>${esc(i === 0 ? first(c) : text(c))}</td>`).join("") +
       "</tr>";
     const body = "<tbody>" + rows.map((c) => line(c, "scene", (r) => r.scene)).join("") + "</tbody>";
     const foot =

@@ -31,7 +31,7 @@ from mentalsim.damage import BASELINES, execute, execute_many
 from mentalsim.errors import SceneError
 from mentalsim.generation import generate_scenes
 from mentalsim.noise import NOISELESS, Noise, NoiseDraw
-from mentalsim.planner import PRUNE_CATEGORIES, plan
+from mentalsim.planner import plan, pruned_counts
 from mentalsim.robust import DEFAULT_BUDGET, plan_robust
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 
@@ -274,7 +274,8 @@ def table2(scenes_per_scenario: int = 80, variants: int = 5, repetitions: int = 
     for name in SCENARIOS:
         mine = [r for r in rows if r is not None and r["scenario"] == name]
         total = sum(r["total"] for r in mine)
-        entry = {f"{k}_share": sum(r["pruned"][k] for r in mine) / total for k in PRUNE_CATEGORIES}
+        pruned = pruned_counts(*(r["pruned"] for r in mine))
+        entry = {f"{k}_share": n / total for k, n in pruned.items()}
         entry["plans"] = len(mine)
         entry["unstable_draws"] = sum(
             1 for r, t in zip(rows, tasks, strict=True) if r is None and t[0] == name
