@@ -24,7 +24,14 @@ from factory_support import (
     redis_server,
     wait_for,
 )
-from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, get_or_create_campaign, send_queued
+from mentalsim.catalogue import BUILTIN_TYPES
+from mentalsim.factory.jobs import (
+    CampaignSpec,
+    campaign_scenario,
+    enqueue_scenes,
+    get_or_create_campaign,
+    send_queued,
+)
 from mentalsim.factory.load_gate import LoadGate, in_window
 from mentalsim.factory.queue import producer, send_jobs
 from mentalsim.factory.settings import load_settings
@@ -37,7 +44,10 @@ from mentalsim.factory.storage import (
     make_engine,
     make_sessions,
 )
+from mentalsim.generation import generate_scenes
+from mentalsim.scenarios import load_scenario
 from mentalsim.scene import load_scene
+from mentalsim.visibility import load_calibration
 
 pytestmark = pytest.mark.integration  # Redis, databases and worker processes
 
@@ -365,3 +375,66 @@ def test_a_killed_worker_fails_the_healthcheck_and_shows_as_lost_in_status(broke
         assert "no heartbeat from a worker on" in after.stderr
         status = subprocess.run([*check[:-1], "--json"], env=env, capture_output=True, text=True)
         assert [w["state"] for w in json.loads(status.stdout)["workers"]] == ["lost"]
+
+
+TABLE = {  # a user scenario: a table, the default camera
+    "name": "table",
+    "workspace_lo": [0.5, -0.4, 0.7],
+    "workspace_hi": [1.1, 0.4, 1.3],
+    "gripper_start": [0.2, 0.0, 1.0],
+    "statics": [{"centre": [0.8, 0.0, 0.675], "half_extents": [0.3, 0.4, 0.025]}],
+    "object_set": ["can", "salt_box"],
+}
+
+
+def test_a_campaign_on_a_user_json_scenario_completes_through_a_worker_without_its_file(
+    broker, tmp_path, monkeypatch
+):
+    """The scenario travels by value with the campaign and its scenes: the worker, here or on
+    another machine, never reads the file (deleted before the worker starts)."""
+    path = tmp_path / "user" / "table.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps(TABLE))
+    scenario = load_scenario(str(path))
+    var = tmp_path / "var"  # the worker's MENTALSIM_VAR: its visibility cache is var/visibility
+    types = [BUILTIN_TYPES[name] for name in TABLE["object_set"]]
+    load_calibration(scenario, types, cache_dir=var / "visibility", placements=12)  # quick
+    scenes = generate_scenes(scenario, 2, seed=0, variants=1)
+    path.unlink()
+    monkeypatch.setenv("REDIS_URL", broker.url)
+    with fresh_database("sqlite", tmp_path) as database:
+        engine = make_engine(database)
+        sessions = make_sessions(engine)
+        spec = CampaignSpec(name="table", scenario=scenario, object_set=[], repetitions=2)
+        with sessions.begin() as session:
+            campaign = get_or_create_campaign(session, spec)
+            ids = enqueue_scenes(session, campaign, scenes)
+        assert campaign.scenario == "table" and campaign.params["scenario"]["name"] == "table"
+        send_queued(sessions, partial(send_jobs, producer(load_settings())), ids)
+        worker = WorkerProcess(factory_env(database, broker.url, var), tmp_path / "w.log")
+        try:
+            wait_for(lambda: all_finished(database), 240, "the table campaign's jobs to finish")
+        finally:
+            worker.stop()
+        assert {s for s, _, _ in job_states(database).values()} == {"done"}
+        with sessions() as session:
+            stored = session.scalars(select(Variant.scene_json)).all()
+            assert session.scalar(select(func.count()).select_from(Sample)) == 2 * len(ids)
+        engine.dispose()
+    assert all(s["scenario"]["name"] == "table" for s in stored)  # by value, not by name
+
+
+def test_the_trainer_regenerates_a_user_scenario_from_the_value_stored_with_its_campaign(
+    tmp_path,
+):
+    path = tmp_path / "table.json"
+    path.write_text(json.dumps(TABLE))
+    scenario = load_scenario(str(path))
+    with fresh_database("sqlite", tmp_path) as database:
+        engine = make_engine(database)
+        with make_sessions(engine).begin() as session:
+            spec = CampaignSpec(name="t", scenario=str(path), object_set=["can", "salt_box"])
+            campaign = get_or_create_campaign(session, spec)
+        path.unlink()  # the trainer's machine has no such file
+        assert campaign_scenario(campaign) == scenario
+        engine.dispose()

@@ -16,7 +16,8 @@ looking in, in the supermarket the PR2's high head camera tilted down onto board
 
 A user scenario is a JSON file with the same fields as :class:`Scenario`; its ``camera`` is
 ``{"position": [...], "target": [...], "fov": degrees, "width": px, "height": px}`` and defaults
-to :func:`default_camera`.
+to :func:`default_camera`. It travels by value (:func:`scenario_to_dict`): inside the JSON of
+its scenes and with its campaign, so a worker on another machine needs no file.
 """
 
 from __future__ import annotations
@@ -238,8 +239,17 @@ def scenario_from_dict(data: Any, where: str = "scenario") -> Scenario:
     if not np.all(np.array(fields["workspace_hi"]) > np.array(fields["workspace_lo"])):
         raise SceneError(f"{where}: workspace_hi must exceed workspace_lo on every axis")
     access = np.array(_triple(data, "access", where) if "access" in data else (-1.0, 0.0, 0.0))
-    if np.linalg.norm(access) < 1e-9:
+    length = float(np.linalg.norm(access))
+    if length < 1e-9:
         raise SceneError(f"{where}.access must be a non-zero vector")
+    if abs(length - 1.0) > 1e-12:  # a unit vector stays bit for bit: a round trip is exact
+        access = access / length
+    friction = data.get("static_friction", 100.0)
+    if isinstance(friction, bool) or not isinstance(friction, int | float) or friction <= 0:
+        raise SceneError(f"{where}.static_friction must be a positive number, got {friction!r}")
+    max_objects = data.get("max_objects", 12)
+    if isinstance(max_objects, bool) or not isinstance(max_objects, int) or max_objects < 1:
+        raise SceneError(f"{where}.max_objects must be a whole number of at least 1")
     reach = data.get("reach", 2.0)
     if not isinstance(reach, int | float) or not 0 < reach < 100:
         raise SceneError(f"{where}.reach must be a positive number of metres, got {reach!r}")
@@ -249,7 +259,7 @@ def scenario_from_dict(data: Any, where: str = "scenario") -> Scenario:
     return Scenario(
         name=name,
         statics=tuple(statics),
-        access=tuple((access / np.linalg.norm(access)).tolist()),
+        access=tuple(access.tolist()),
         shoulder=_triple(data, "shoulder", where)
         if "shoulder" in data
         else fields["gripper_start"],
@@ -257,10 +267,45 @@ def scenario_from_dict(data: Any, where: str = "scenario") -> Scenario:
         spawn_lo=_triple(data, "spawn_lo", where) if "spawn_lo" in data else fields["workspace_lo"],
         spawn_hi=_triple(data, "spawn_hi", where) if "spawn_hi" in data else fields["workspace_hi"],
         object_set=tuple(object_set),
+        static_friction=float(friction),
+        max_objects=max_objects,
         description=str(data.get("description", "")),
         camera=_camera_from_dict(data["camera"], f"{where}.camera") if "camera" in data else None,
         **fields,
     )
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The JSON form of ``scenario``, which :func:`scenario_from_dict` reads back equal."""
+    camera = scenario.camera
+    return {
+        "name": scenario.name,
+        "workspace_lo": list(scenario.workspace_lo),
+        "workspace_hi": list(scenario.workspace_hi),
+        "statics": [
+            {"centre": list(box.centre), "half_extents": list(box.half_extents)}
+            for box in scenario.statics
+        ],
+        "gripper_start": list(scenario.gripper_start),
+        "access": list(scenario.access),
+        "shoulder": list(scenario.shoulder),
+        "reach": scenario.reach,
+        "spawn_lo": list(scenario.spawn_lo),
+        "spawn_hi": list(scenario.spawn_hi),
+        "object_set": list(scenario.object_set),
+        "static_friction": scenario.static_friction,
+        "max_objects": scenario.max_objects,
+        "description": scenario.description,
+        "camera": {
+            "position": list(camera.position), "target": list(camera.target),
+            "fov": camera.fov, "width": camera.width, "height": camera.height,
+        },
+    }  # fmt: skip
+
+
+def is_builtin(scenario: Scenario) -> bool:
+    """Whether ``scenario`` is the built-in scenario of its name (then its name stands for it)."""
+    return BUILTIN_SCENARIOS.get(scenario.name) == scenario
 
 
 def load_scenario(name_or_path: str, base_dir: Path | None = None) -> Scenario:

@@ -24,7 +24,14 @@ import numpy as np
 
 from mentalsim.catalogue import BUILTIN_TYPES, ObjectType, parse_object_type
 from mentalsim.errors import SceneError
-from mentalsim.scenarios import BUILTIN_SCENARIOS, Scenario, load_scenario
+from mentalsim.scenarios import (
+    BUILTIN_SCENARIOS,
+    Scenario,
+    is_builtin,
+    load_scenario,
+    scenario_from_dict,
+    scenario_to_dict,
+)
 
 WORKSPACE_TOLERANCE = 0.01  # metres an object's bounding box may stick out of the workspace
 _MAX_COORDINATE = 100.0  # metres from the origin: anything further is a unit error
@@ -74,8 +81,9 @@ class Scene:
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (user-defined types are written inline with their shape and mass)."""
+        scenario = self.scenario
         return {
-            "scenario": self.scenario.name,
+            "scenario": scenario.name if is_builtin(scenario) else scenario_to_dict(scenario),
             "objects": [_object_to_dict(o) for o in self.objects],
         }
 
@@ -211,14 +219,7 @@ def parse_scene(data: Any, *, base_dir: Path | None = None, files: bool = True) 
     """
     if not isinstance(data, dict):
         raise SceneError("a scene must be a JSON object with 'scenario' and 'objects'")
-    scenario_name = data.get("scenario")
-    if not isinstance(scenario_name, str):
-        raise SceneError("scene.scenario must be a scenario name or a scenario .json file")
-    if not files and scenario_name not in BUILTIN_SCENARIOS:
-        raise SceneError(
-            f"scene.scenario must be one of {', '.join(BUILTIN_SCENARIOS)}, got {scenario_name!r}"
-        )
-    scenario = load_scenario(scenario_name, base_dir)
+    scenario = _parse_scenario(data.get("scenario"), base_dir, files)
     specs = data.get("objects")
     if not isinstance(specs, list) or not specs:
         raise SceneError("scene.objects must be a non-empty list")
@@ -244,6 +245,20 @@ def parse_scene(data: Any, *, base_dir: Path | None = None, files: bool = True) 
     for o in objects:
         check_in_workspace(scenario, o)
     return Scene(scenario, tuple(canonical_order(objects)))
+
+
+def _parse_scenario(value: Any, base_dir: Path | None, files: bool) -> Scenario:
+    """A scene's scenario: a built-in's name, a user scenario's file, or the scenario itself
+    (its JSON form, as a user scenario's scenes are stored)."""
+    if isinstance(value, dict):
+        return scenario_from_dict(value, "scene.scenario")
+    if not isinstance(value, str):
+        raise SceneError("scene.scenario must be a scenario name or a scenario .json file")
+    if not files and value not in BUILTIN_SCENARIOS:
+        raise SceneError(
+            f"scene.scenario must be one of {', '.join(BUILTIN_SCENARIOS)}, got {value!r}"
+        )
+    return load_scenario(value, base_dir)
 
 
 def load_scene(path: str | Path) -> Scene:

@@ -27,7 +27,14 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
-from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, new_campaign, send_queued
+from mentalsim.factory.jobs import (
+    CampaignSpec,
+    campaign_scenario,
+    enqueue_scenes,
+    new_campaign,
+    send_queued,
+    spec_scenario,
+)
 from mentalsim.factory.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
 from mentalsim.factory.training import (
     SHIPPED_MIN_TEST_SCENES,
@@ -36,6 +43,7 @@ from mentalsim.factory.training import (
     retrain,
     scene_split,
 )
+from mentalsim.scenarios import Scenario
 
 log = logging.getLogger("mentalsim.trainer")
 
@@ -97,7 +105,8 @@ def create_campaign(
     check_spec(spec)
     with sessions() as session:
         _check_name_free(session, spec.name)
-    groups, object_set = _generate(spec.scenario, spec, batch_range(_params(spec), 0), progress)
+    scenario = spec_scenario(spec)
+    groups, object_set = _generate(scenario, spec, batch_range(_params(spec), 0), progress)
     spec = replace(spec, object_set=object_set)
     try:
         with sessions.begin() as session:
@@ -119,13 +128,12 @@ def _params(spec: CampaignSpec) -> dict[str, Any]:
     return {"initial": spec.initial, "batch": spec.batch, "max_scenes": spec.max_scenes}
 
 
-def _generate(scenario_name, params, indices: range, progress: bool):
+def _generate(scenario: Scenario, params, indices: range, progress: bool):
     from mentalsim.generation import generate_scenes
-    from mentalsim.scenarios import load_scenario
 
     get = params.get if isinstance(params, dict) else lambda k: getattr(params, k)
     groups = generate_scenes(
-        load_scenario(scenario_name),
+        scenario,
         len(indices),
         seed=int(get("seed")),
         variants=int(get("variants")),
@@ -217,7 +225,7 @@ def tick(
 
 def _feed(sessions: sessionmaker, campaign: Campaign, batch: int, send: Send | None) -> str:
     indices = batch_range(campaign.params, batch)
-    groups, object_set = _generate(campaign.scenario, campaign.params, indices, False)
+    groups, object_set = _generate(campaign_scenario(campaign), campaign.params, indices, False)
     with sessions.begin() as session:
         fresh = session.get(Campaign, campaign.id)
         known = session.scalar(

@@ -46,6 +46,13 @@ from mentalsim.factory.storage import (
     database_now,
     db_utcnow,
 )
+from mentalsim.scenarios import (
+    Scenario,
+    is_builtin,
+    load_scenario,
+    scenario_from_dict,
+    scenario_to_dict,
+)
 from mentalsim.scene import Scene as SceneModel
 from mentalsim.scene import parse_scene
 
@@ -62,7 +69,9 @@ class JobError(MentalsimError):
 @dataclass(frozen=True)
 class CampaignSpec:
     name: str
-    scenario: str
+    #: A built-in scenario's name, a user scenario's file, or the scenario itself; a user
+    #: scenario is stored by value with the campaign (:func:`campaign_scenario`).
+    scenario: str | Scenario
     object_set: list[str]
     variants: int = 5
     repetitions: int = 100
@@ -93,11 +102,13 @@ def new_campaign(session: Session, spec: CampaignSpec) -> Campaign:
     from mentalsim.factory.training import Policy
     from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
 
+    scenario = spec_scenario(spec)
     campaign = Campaign(
         name=spec.name,
-        scenario=spec.scenario,
+        scenario=scenario.name,
         object_set=list(spec.object_set),
-        params={
+        params=({} if is_builtin(scenario) else {"scenario": scenario_to_dict(scenario)})
+        | {
             "variants": spec.variants,
             "repetitions": spec.repetitions,
             "seed": spec.seed,
@@ -119,6 +130,20 @@ def new_campaign(session: Session, spec: CampaignSpec) -> Campaign:
     session.add(campaign)
     session.flush()
     return campaign
+
+
+def spec_scenario(spec: CampaignSpec) -> Scenario:
+    """The scenario ``spec`` names (a file is read here, on the machine that creates it)."""
+    return spec.scenario if isinstance(spec.scenario, Scenario) else load_scenario(spec.scenario)
+
+
+def campaign_scenario(campaign: Campaign) -> Scenario:
+    """A campaign's scenario: a built-in by its name, a user scenario from the value stored
+    with the campaign, so that the trainer on any machine generates its scenes."""
+    stored = (campaign.params or {}).get("scenario")
+    if stored is None:
+        return load_scenario(campaign.scenario)
+    return scenario_from_dict(stored, f"campaign {campaign.name!r}.scenario")
 
 
 def next_scene_index(session: Session, campaign_name: str) -> int:

@@ -70,12 +70,12 @@ def run_benchmark(
 ) -> dict:
     check_encoding(encoding)
     scenes = []
-    for name in ("logistics", "supermarket"):
+    for name in BUILTIN_SCENARIOS:
         scenario = BUILTIN_SCENARIOS[name]
         groups = generate_scenes(scenario, scenes_per_scenario, seed=seed, variants=1)
         scenes += [(name, group[0]) for group in groups]
     calibrations = {}
-    for name in ("logistics", "supermarket"):
+    for name in BUILTIN_SCENARIOS:
         types = [o.type for n, scene in scenes if n == name for o in scene.objects]
         calibrations[name] = load_calibration(BUILTIN_SCENARIOS[name], types)
     with ThreadPoolExecutor(1, thread_name_prefix="mentalsim-features") as worker:

@@ -35,7 +35,7 @@ from mentalsim.planner import plan, pruned_counts
 from mentalsim.robust import DEFAULT_BUDGET, plan_robust
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 
-SCENARIOS = ("logistics", "supermarket")
+SCENARIOS = tuple(BUILTIN_SCENARIOS)  # the registry's scenarios, in its order
 PARTS = ("speed", "oracle", "noise", "table2")
 RUN_CAP = 50.0  # a run's cost is capped here in the noise comparison
 _THROUGHPUT_ROUNDS = 2  # times every scene is planned in the throughput measurement

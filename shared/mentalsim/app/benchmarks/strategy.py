@@ -47,7 +47,7 @@ from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.scene import object_set_key
 from mentalsim.sequencing import decide
 
-SCENARIOS = ("logistics", "supermarket")
+SCENARIOS = tuple(BUILTIN_SCENARIOS)  # the registry's scenarios, in its order
 STRATEGIES = ("model", "auto", "planner", *BASELINES)
 SEED = 1013  # held-out scenes: campaigns and reproductions generate from small seeds (0..7)
 RUN_CAP = 50.0  # a run's cost is capped here

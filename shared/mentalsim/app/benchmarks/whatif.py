@@ -30,7 +30,7 @@ _SCENES = 6  # per scenario
 def _bodies(seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
     bodies = []
-    for name in ("logistics", "supermarket"):
+    for name in BUILTIN_SCENARIOS:
         for group in generate_scenes(BUILTIN_SCENARIOS[name], _SCENES, seed=seed, variants=1):
             scene = group[0]
             order = [scene.ids[i] for i in rng.permutation(len(scene.ids))]

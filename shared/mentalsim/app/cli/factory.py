@@ -180,7 +180,7 @@ def enqueue_campaign(
                                      first=first, progress=sys.stderr.isatty())  # fmt: skip
         object_set = sorted(o.type.name for o in groups[0][0].objects)
         spec = CampaignSpec(
-            name=name, scenario=scenario.name, object_set=object_set, variants=variants,
+            name=name, scenario=scenario, object_set=object_set, variants=variants,
             repetitions=repetitions, seed=seed, noise=noise,
         )  # fmt: skip
         try:

@@ -29,10 +29,9 @@ def _cmd_campaign_create(args) -> int:
     from mentalsim.scenarios import load_scenario
 
     settings, sessions = _sessions()
-    scenario = load_scenario(args.scenario)
     spec = CampaignSpec(
         name=args.name,
-        scenario=scenario.name,
+        scenario=load_scenario(args.scenario),
         object_set=[],  # filled from the generated scenes
         variants=args.variants,
         repetitions=args.repetitions,
