@@ -39,9 +39,10 @@ from mentalsim.factory.jobs import (
     mark_sent,
     plan_variant,
     reap_stale_jobs,
+    send_and_mark,
     send_queued,
 )
-from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.queue import QUEUE, BrokerUnavailable, producer, send_jobs
 from mentalsim.factory.settings import load_settings
 from mentalsim.factory.storage import (
     Campaign,
@@ -388,6 +389,49 @@ def test_a_broker_that_refuses_writes_leaves_the_jobs_queued_to_send_later(
         assert send_queued(sessions, partial(send_jobs, app), [one_job]) is False
         broker.config_set("maxmemory", "0")
         assert dispatch(sessions, partial(send_jobs, app)) == 1  # a worker's tick, later
+
+
+class _FillsUp:
+    """A producer whose Redis refuses every write (out of memory) from its ``after``-th
+    message on."""
+
+    def __init__(self, app, broker: redis.Redis, after: int):
+        self.app, self.conf, self.broker, self.after, self.count = app, app.conf, broker, after, 0
+
+    def send_task(self, *args, **kwargs):
+        if self.count == self.after:
+            self.broker.config_set("maxmemory", "1")
+        self.count += 1
+        return self.app.send_task(*args, **kwargs)
+
+
+def test_jobs_handed_to_the_broker_are_marked_sent_and_the_rest_stay_queued_when_it_fails_midway(
+    sessions, tmp_path, monkeypatch
+):
+    """``send_and_mark``: chunks of two, the broker full after three messages (mid-chunk). The
+    three it took are marked sent, the fourth and fifth stay queued without a message, and the
+    next dispatch (a worker's reaper tick) sends those two once the broker takes writes again."""
+    scene = load_scene(str(EXAMPLES / "logistics_scene.json"))
+    spec = CampaignSpec(name="five", scenario="logistics", object_set=[], repetitions=1)
+    with sessions.begin() as session:
+        ids = enqueue_scenes(session, get_or_create_campaign(session, spec), [[scene]] * 5)
+    monkeypatch.setattr(jobs, "SEND_CHUNK", 2)
+    with redis_server(tmp_path / "redis") as server:
+        broker = redis.Redis.from_url(server.url)
+        broker.config_set("maxmemory-policy", "noeviction")
+        monkeypatch.setenv("REDIS_URL", server.url)
+        app = producer(load_settings())
+        with pytest.raises(BrokerUnavailable):
+            send_and_mark(sessions, partial(send_jobs, _FillsUp(app, broker, after=3)), ids)
+        with sessions() as session:
+            query = select(Job.status, Job.sent_at).where(Job.id.in_(ids)).order_by(Job.id)
+            rows = session.execute(query).all()
+        assert [status for status, _ in rows] == ["queued"] * 5
+        assert [sent is not None for _, sent in rows] == [True, True, True, False, False]
+        assert broker.llen(QUEUE) == 3
+        broker.config_set("maxmemory", "0")
+        assert dispatch(sessions, partial(send_jobs, app)) == 2
+        assert broker.llen(QUEUE) == 5
 
 
 def test_a_worker_shut_down_mid_job_requeues_it_without_counting_the_attempt(tmp_path):

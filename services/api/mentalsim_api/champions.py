@@ -16,14 +16,14 @@ from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.exc import SQLAlchemyError
 
 from mentalsim.errors import UnavailableError
-from mentalsim.factory.storage import Model
+from mentalsim.factory.storage import Model, ModelStatus
 from mentalsim.ranking import RPCRanker
 
 log = logging.getLogger("mentalsim.api")
 
 
 _VERSION = select(Model.version).where(
-    Model.object_set == bindparam("object_set"), Model.status == "champion"
+    Model.object_set == bindparam("object_set"), Model.status == ModelStatus.CHAMPION
 )
 _MODEL = select(Model.model).where(Model.version == bindparam("version"))
 

@@ -18,7 +18,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
 from mentalsim.factory.overview import factory_overview
-from mentalsim.factory.storage import Model
+from mentalsim.factory.storage import Model, ModelStatus, WorkerStatus
 
 log = logging.getLogger("mentalsim.api")
 MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"  # set by python -m mentalsim_api
@@ -40,7 +40,9 @@ class FactoryCollector:
                     session, settings.redis_url, stale_after=settings.stale_after, window=3600.0
                 )
                 champions = session.execute(
-                    select(Model.object_set, Model.metrics).where(Model.status == "champion")
+                    select(Model.object_set, Model.metrics).where(
+                        Model.status == ModelStatus.CHAMPION
+                    )
                 ).all()
         except SQLAlchemyError as error:
             log.warning("metrics: the database did not answer: %s", error)
@@ -59,8 +61,7 @@ class FactoryCollector:
                 value=overview["queue_depth"],
             )  # fmt: skip
         workers = GaugeMetricFamily("mentalsim_workers", "workers by state", labels=["state"])
-        states = ("working", "paused_load", "outside_window", "lost", "stopped")
-        for name in states:
+        for name in (s for s in WorkerStatus if s != WorkerStatus.STARTING):
             workers.add_metric([name], sum(w["state"] == name for w in overview["workers"]))
         yield workers
         yield GaugeMetricFamily(

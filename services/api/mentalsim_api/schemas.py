@@ -23,6 +23,7 @@ from pydantic import (
 
 from mentalsim.cost import LOST_COST
 from mentalsim.damage import BASELINES
+from mentalsim.factory.storage import JobStatus, ModelStatus
 from mentalsim.factory.training import PAIR_WEIGHTS, REJECTED_SAMPLES
 from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
 from mentalsim.whatif import REPLAY_FPS, STRATEGIES
@@ -265,7 +266,7 @@ class ScenesQueued(BaseModel):
 
 class JobPublic(BaseModel):
     id: int
-    status: Literal["queued", "running", "done", "failed"]
+    status: JobStatus
     attempts: int
     worker: str | None = Field(description="host:pid of the worker that ran it last")
     seconds: float | None = Field(description="planning time of the last attempt")
@@ -283,7 +284,7 @@ class ModelPublic(BaseModel):
     version: int
     object_set: str
     campaign_id: int | None = Field(description="null: a shipped champion")
-    status: Literal["champion", "rejected", "retired"]
+    status: ModelStatus
     reason: str
     parent_version: int | None = Field(description="the champion it challenged")
     training_scenes: int
@@ -296,7 +297,7 @@ class ModelPublic(BaseModel):
 class ModelChanged(BaseModel):
     version: int
     object_set: str
-    status: Literal["champion", "rejected", "retired"]
+    status: ModelStatus
     pinned: bool
 
 

@@ -29,7 +29,7 @@ from sqlalchemy import select
 from mentalsim.factory.jobs import dispatch, reap_stale_jobs, record_worker, requeue, sibling_cpu
 from mentalsim.factory.load_gate import CpuMeter, LoadGate, host_id, other_work
 from mentalsim.factory.queue import QUEUE, lease, send_jobs
-from mentalsim.factory.storage import Job, make_engine, make_sessions
+from mentalsim.factory.storage import Job, JobStatus, WorkerStatus, make_engine, make_sessions
 
 log = logging.getLogger("mentalsim.worker")
 _REAPER_LOCK = "mentalsim:reaper"
@@ -58,7 +58,7 @@ class FactoryStep(bootsteps.StartStopStep):
         self.gate = LoadGate(settings.load_threshold, settings.window)
         self.meter = CpuMeter(os.getpid())
         self.host = host_id()
-        self.state = "working"
+        self.state = WorkerStatus.WORKING
         self.stopping.clear()
         self.thread = threading.Thread(target=self._loop, daemon=True, name="mentalsim-step")
         self.thread.start()
@@ -67,7 +67,7 @@ class FactoryStep(bootsteps.StartStopStep):
         self.stopping.set()
         if self.thread is not None:
             self.thread.join(timeout=5)
-        self._record("stopped", None, None)
+        self._record(WorkerStatus.STOPPED, None, None)
         if worker_state.should_stop is not None or worker_state.should_terminate is not None:
             self._release()  # shutting down, not a consumer restart after a broker outage
 
@@ -77,7 +77,7 @@ class FactoryStep(bootsteps.StartStopStep):
         reaped as lost. A job that still finishes here stores as usual (done stays done)."""
         with self.sessions() as session:
             mine = list(session.scalars(select(Job.id).where(
-                Job.status == "running", Job.worker.like(f"{self.name}:%"))))  # fmt: skip
+                Job.status == JobStatus.RUNNING, Job.worker.like(f"{self.name}:%"))))  # fmt: skip
         requeue(self.sessions, mine, "its worker was shut down")
         for job_id in mine:
             log.warning("job %s: requeued, its worker shut down (attempt not counted)", job_id)
@@ -96,9 +96,9 @@ class FactoryStep(bootsteps.StartStopStep):
         other = other_work(host, own, siblings)
         state = self.gate.update(other, datetime.now())
         if state != self.state:
-            if state == "working":
+            if state == WorkerStatus.WORKING:
                 self.consumer.add_task_queue(self.queue)
-            elif self.state == "working":
+            elif self.state == WorkerStatus.WORKING:
                 self.consumer.cancel_task_queue(self.queue)
             log.info("worker %s: %s -> %s (other CPU %.0f%%)", self.name, self.state, state, other)
             self.state = state

@@ -32,7 +32,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
 
 from mentalsim.errors import MentalsimError
-from mentalsim.factory.storage import Campaign, Features, Job, Sample, Scene, Variant
+from mentalsim.factory.storage import Campaign, Features, Job, JobStatus, Sample, Scene, Variant
 from mentalsim.planner import PRUNE_CATEGORIES
 
 FORMAT = "mentalsim.dataset"
@@ -80,7 +80,10 @@ def export_campaign(session: Session, name: str, *, features: bool = True) -> di
         for (scene_id,) in session.execute(
             select(Variant.scene_id)
             .join(Job, Job.variant_id == Variant.id)
-            .where(Job.campaign_id == campaign.id, Job.status.in_(("queued", "running")))
+            .where(
+                Job.campaign_id == campaign.id,
+                Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)),
+            )
         )
     }
     if unfinished and "initial" in (campaign.params or {}):
@@ -251,7 +254,7 @@ def load_dataset(
                               scene_json=record["scene"])  # fmt: skip
             session.add(variant)
             session.flush()
-            status = "done" if columns["repetition"] else "failed"
+            status = JobStatus.DONE if columns["repetition"] else JobStatus.FAILED
             job = Job(variant_id=variant.id, campaign_id=campaign.id, status=status)
             session.add(job)
             session.flush()

@@ -20,7 +20,7 @@ from urllib.parse import urlparse
 
 from mentalsim.factory.broker import RedisServer
 from mentalsim.factory.settings import Settings, redacted
-from mentalsim.factory.storage import make_engine, make_sessions, migrate
+from mentalsim.factory.storage import JobStatus, WorkerStatus, make_engine, make_sessions, migrate
 
 _STOP_GRACE = 15.0  # seconds a worker gets to finish its shutdown before it is killed
 _LINE_EVERY = 10.0  # seconds between progress lines when stderr is not a terminal
@@ -220,15 +220,18 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
                     training = until_done and pending_work(session)
                 jobs = summary["jobs"]
                 total = sum(jobs.values())
-                states = ",".join(w["state"] for w in summary["workers"] if w["state"] != "stopped")
+                states = ",".join(
+                    w["state"] for w in summary["workers"] if w["state"] != WorkerStatus.STOPPED
+                )
+                done, failed = jobs[JobStatus.DONE], jobs[JobStatus.FAILED]
                 line = (
-                    f"done {jobs['done']}/{total} running {jobs['running']} failed {jobs['failed']}"
+                    f"done {done}/{total} running {jobs[JobStatus.RUNNING]} failed {failed}"
                     f" {summary['jobs_per_hour']:.0f}/h workers [{states}]"
                 )
                 if bar.disable and time.monotonic() - last_line >= _LINE_EVERY:
                     print(line, flush=True)
                     last_line = time.monotonic()
-                bar.total, bar.n = total, jobs["done"] + jobs["failed"]
+                bar.total, bar.n = total, done + failed
                 bar.set_postfix_str(line.split(" ", 2)[2])
                 if not factory.alive():
                     print(
@@ -236,7 +239,7 @@ def run_up(settings: Settings, *, workers: int, until_done: bool = False, on_sta
                         file=sys.stderr,
                     )
                     return 1
-                idle = jobs["queued"] == jobs["running"] == 0
+                idle = jobs[JobStatus.QUEUED] == jobs[JobStatus.RUNNING] == 0
                 if until_done and total and idle and not training:
                     print(line, flush=True)
                     break

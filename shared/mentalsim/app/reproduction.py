@@ -194,7 +194,7 @@ def calibrate(pool, seed: int, scenes: int = _CALIBRATION_SCENES) -> dict[str, f
 
 def live_factory(url: str) -> bool:
     """Whether workers of a running factory have reported to the database at ``url`` lately."""
-    from mentalsim.factory.storage import Worker, db_utcnow, make_engine
+    from mentalsim.factory.storage import Worker, WorkerStatus, db_utcnow, make_engine
 
     engine = make_engine(url)
     try:
@@ -203,7 +203,7 @@ def live_factory(url: str) -> bool:
             alive = connection.scalar(
                 select(func.count())
                 .select_from(Worker)
-                .where(Worker.heartbeat_at >= since, Worker.state != "stopped")
+                .where(Worker.heartbeat_at >= since, Worker.state != WorkerStatus.STOPPED)
             )
     except Exception:  # no database, no schema: no factory
         return False
@@ -347,14 +347,16 @@ class _Progress:
 def _run_local(pool, sessions, campaign_ids: list[int], bar) -> list[str]:
     """Execute the campaigns' jobs in ``pool`` and tick the loop here, as the trainer does."""
     from mentalsim.factory.campaigns import tick
-    from mentalsim.factory.storage import Job
+    from mentalsim.factory.storage import Job, JobStatus
 
     outstanding: dict[int, Any] = {}
     events: list[str] = []
     while True:
         with sessions() as session:
             queued = session.scalars(
-                select(Job.id).where(Job.campaign_id.in_(campaign_ids), Job.status == "queued")
+                select(Job.id).where(
+                    Job.campaign_id.in_(campaign_ids), Job.status == JobStatus.QUEUED
+                )
             ).all()
         for job_id in queued:
             if job_id not in outstanding:
@@ -363,16 +365,22 @@ def _run_local(pool, sessions, campaign_ids: list[int], bar) -> list[str]:
             outstanding.pop(job_id).get()  # a crash in a worker process surfaces here
         events += tick(sessions, send=None)
         counts = _job_counts(sessions, campaign_ids)
-        bar.show(counts.get("done", 0) + counts.get("failed", 0), sum(counts.values()))
+        bar.show(
+            counts.get(JobStatus.DONE, 0) + counts.get(JobStatus.FAILED, 0), sum(counts.values())
+        )
         if not outstanding and _finished(sessions, campaign_ids):
             return events
         time.sleep(_POLL)
 
 
 def _wait_for_factory(sessions, campaign_ids: list[int], bar) -> None:
+    from mentalsim.factory.storage import JobStatus
+
     while not _finished(sessions, campaign_ids):
         counts = _job_counts(sessions, campaign_ids)
-        bar.show(counts.get("done", 0) + counts.get("failed", 0), sum(counts.values()))
+        bar.show(
+            counts.get(JobStatus.DONE, 0) + counts.get(JobStatus.FAILED, 0), sum(counts.values())
+        )
         time.sleep(2.0)
 
 
@@ -650,14 +658,14 @@ def estimate_seconds(config: Config, seconds_per_plan: dict[str, float]) -> floa
 
 def _plan_seconds_in_run(sessions, campaign_ids: dict[str, int]) -> dict[str, float]:
     """Seconds per plan this run's jobs took (planning and features, on a worker's core)."""
-    from mentalsim.factory.storage import Job, Sample
+    from mentalsim.factory.storage import Job, JobStatus, Sample
 
     out = {}
     with sessions() as session:
         for scenario, campaign_id in campaign_ids.items():
             seconds = session.scalar(
                 select(func.sum(Job.seconds)).where(
-                    Job.campaign_id == campaign_id, Job.status == "done"
+                    Job.campaign_id == campaign_id, Job.status == JobStatus.DONE
                 )
             )
             plans = session.scalar(
@@ -697,7 +705,7 @@ def run(
     used instead of planning, trained under today's defaults (local runs only).
     """
     from mentalsim.factory.jobs import reap_stale_jobs
-    from mentalsim.factory.storage import Job, make_engine, make_sessions, migrate
+    from mentalsim.factory.storage import Job, JobStatus, make_engine, make_sessions, migrate
 
     config.check()
     out.mkdir(parents=True, exist_ok=True)
@@ -779,7 +787,7 @@ def run(
         with sessions() as session:
             failures = {
                 s: sorted(set(session.scalars(
-                    select(Job.error).where(Job.campaign_id == c, Job.status == "failed")
+                    select(Job.error).where(Job.campaign_id == c, Job.status == JobStatus.FAILED)
                 )))
                 for s, c in campaign_ids.items()
             }  # fmt: skip

@@ -43,10 +43,13 @@ from mentalsim.factory.storage import (
     Evaluation,
     Features,
     Job,
+    JobStatus,
     Model,
+    ModelStatus,
     Sample,
     Scene,
     Training,
+    TrainingStatus,
     Variant,
 )
 
@@ -550,7 +553,7 @@ class Injector:
 
     def _running_jobs(self, pid: int) -> int | None:
         return self._query(select(func.count()).where(
-            Job.status == "running", Job.worker.like(f"worker-{pid}@%")))  # fmt: skip
+            Job.status == JobStatus.RUNNING, Job.worker.like(f"worker-{pid}@%")))  # fmt: skip
 
     def _training(self, pid: int) -> int | None:
         """The batch the trainer process ``pid`` is training now, if any: a ``running`` row of
@@ -560,7 +563,8 @@ class Injector:
             Evaluation.campaign_id == Training.campaign_id, Evaluation.batch == Training.batch
         )
         return self._query(select(Training.batch).where(
-            Training.status == "running", Training.trainer.like(f"%:{pid}"), ~evaluated.exists()
+            Training.status == TrainingStatus.RUNNING, Training.trainer.like(f"%:{pid}"),
+            ~evaluated.exists()
         ).limit(1))  # fmt: skip
 
 
@@ -575,11 +579,12 @@ def _progress(sessions: sessionmaker) -> tuple[bool, tuple[int, ...]] | None:
                 session.execute(select(Job.status, func.count()).group_by(Job.status)).all()
             )
             evaluations = session.scalar(select(func.count()).select_from(Evaluation))
-            unfinished = states.get("queued", 0) + states.get("running", 0)
+            unfinished = states.get(JobStatus.QUEUED, 0) + states.get(JobStatus.RUNNING, 0)
             finished = unfinished == 0 and not pending_work(session)
     except SQLAlchemyError:
         return None
-    return finished, (*(states.get(k, 0) for k in ("queued", "running", "done")), evaluations)
+    counted = (JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.DONE)
+    return finished, (*(states.get(k, 0) for k in counted), evaluations)
 
 
 def _drain(injector: Injector, sessions: sessionmaker, bound: float, stall: float) -> str:
@@ -658,8 +663,8 @@ def _stored_once(session: Session, campaign: Campaign) -> Invariant:
         mine, (Sample.repetition < 0) | (Sample.repetition >= repetitions)))  # fmt: skip
     stray = session.scalar(select(func.count()).select_from(Sample).join(
         Job, Job.variant_id == Sample.variant_id).where(
-        mine, (Job.status != "done") | (Job.id != Sample.job_id)))  # fmt: skip
-    done = [Job.campaign_id == campaign.id, Job.status == "done"]
+        mine, (Job.status != JobStatus.DONE) | (Job.id != Sample.job_id)))  # fmt: skip
+    done = [Job.campaign_id == campaign.id, Job.status == JobStatus.DONE]
     jobs = session.scalar(select(func.count()).where(*done))
     no_samples = session.scalar(select(func.count()).where(
         *done, ~select(Sample.id).where(Sample.variant_id == Job.variant_id).exists()))  # fmt: skip
@@ -694,9 +699,11 @@ def _jobs_terminal(session: Session, campaign: Campaign) -> Invariant:
     rows = session.execute(select(Job.id, Job.status, Job.error).where(
         Job.campaign_id == campaign.id).order_by(Job.id)).all()  # fmt: skip
     states = Counter(r.status for r in rows)
-    open_ = sum(n for s, n in states.items() if s not in ("done", "failed"))
+    open_ = sum(n for s, n in states.items() if s not in (JobStatus.DONE, JobStatus.FAILED))
     scene = _scene_errors()
-    lost = [r for r in rows if r.status == "failed" and not (r.error or "").startswith(scene)]
+    lost = [
+        r for r in rows if r.status == JobStatus.FAILED and not (r.error or "").startswith(scene)
+    ]
     detail = f"{len(rows) - open_} of {len(rows)} jobs terminal: " + ", ".join(
         f"{n} {s}" for s, n in sorted(states.items())
     )
@@ -716,7 +723,9 @@ def _one_champion(session: Session, campaign: Campaign) -> Invariant:
     found = {
         key: list(
             session.scalars(
-                select(Model.version).where(Model.object_set == key, Model.status == "champion")
+                select(Model.version).where(
+                    Model.object_set == key, Model.status == ModelStatus.CHAMPION
+                )
             )
         )  # fmt: skip
         for key in sorted(keys)
@@ -878,7 +887,8 @@ def run_soak(minutes: float, seed: int, out: str | None, *, progress: bool) -> d
             if time.monotonic() - jobs["polled"] >= 5:  # the database, every 5 s
                 states = _job_counts(factory.sessions)
                 jobs["polled"] = time.monotonic()
-                jobs["text"] = f", jobs done {states.get('done', 0)}/{sum(states.values())}"
+                done = states.get(JobStatus.DONE, 0)
+                jobs["text"] = f", jobs done {done}/{sum(states.values())}"
             bar.n = round(min(injector.elapsed() / 60, minutes), 2)
             bar.set_postfix_str(f"faults {sum(counts.values())}/{len(faults)}{jobs['text']}")
 
@@ -898,7 +908,9 @@ def run_soak(minutes: float, seed: int, out: str | None, *, progress: bool) -> d
         factory.stop_services()
         invariants = check_invariants(factory.sessions, CAMPAIGN)
         with factory.sessions() as session:  # every process is stopped: none is training
-            left = session.scalars(select(Training.batch).where(Training.status == "running"))
+            left = session.scalars(
+                select(Training.batch).where(Training.status == TrainingStatus.RUNNING)
+            )
             left_running = sorted(left)
     report = {
         "minutes": minutes,

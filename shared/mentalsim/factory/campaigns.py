@@ -28,7 +28,17 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import ConflictError, MentalsimError
 from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, new_campaign, send_queued
-from mentalsim.factory.storage import Campaign, Evaluation, Job, Model, Scene, Training, Variant
+from mentalsim.factory.storage import (
+    Campaign,
+    Evaluation,
+    Job,
+    JobStatus,
+    Model,
+    Scene,
+    Training,
+    TrainingStatus,
+    Variant,
+)
 from mentalsim.factory.training import (
     SHIPPED_MIN_TEST_SCENES,
     Outcome,
@@ -151,8 +161,8 @@ def trained_campaigns(session: Session) -> list[Campaign]:
 
 def campaign_state(session: Session, campaign: Campaign) -> dict[str, Any]:
     """Per batch: its jobs by state and whether it is evaluated; the campaign's progress."""
-    unfinished = case((Job.status.in_(("queued", "running")), 1), else_=0)
-    queued = case((Job.status == "queued", 1), else_=0)
+    unfinished = case((Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)), 1), else_=0)
+    queued = case((Job.status == JobStatus.QUEUED, 1), else_=0)
     rows = session.execute(
         select(Scene.batch, func.count(Job.id), func.sum(unfinished), func.sum(queued))
         .join(Variant, Variant.scene_id == Scene.id)
@@ -294,7 +304,7 @@ def learning_curve(session: Session, campaign_name: str) -> dict[str, Any]:
     )
     running = session.scalars(
         select(Training.batch).where(
-            Training.campaign_id == campaign.id, Training.status == "running"
+            Training.campaign_id == campaign.id, Training.status == TrainingStatus.RUNNING
         )
     ).all()
     evaluations = [

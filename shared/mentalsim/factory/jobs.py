@@ -37,12 +37,14 @@ from mentalsim.factory.storage import (
     Evaluation,
     Features,
     Job,
+    JobStatus,
     Sample,
     Scene,
     ScenePost,
     Variant,
     Worker,
     WorkerState,
+    WorkerStatus,
     database_now,
     db_utcnow,
 )
@@ -308,8 +310,8 @@ class _Claim:
 
     @property
     def fence(self) -> tuple:
-        return (Job.id == self.job_id, Job.status == "running", Job.attempts == self.attempt,
-                Job.worker == self.worker)  # fmt: skip
+        return (Job.id == self.job_id, Job.status == JobStatus.RUNNING,
+                Job.attempts == self.attempt, Job.worker == self.worker)  # fmt: skip
 
 
 def _fail(sessions: sessionmaker, claim: _Claim, reason: str) -> str:
@@ -317,9 +319,9 @@ def _fail(sessions: sessionmaker, claim: _Claim, reason: str) -> str:
         changed = session.execute(
             update(Job)
             .where(*claim.fence)
-            .values(status="failed", error=reason[:2000], finished_at=db_utcnow())
+            .values(status=JobStatus.FAILED, error=reason[:2000], finished_at=db_utcnow())
         ).rowcount
-    return "failed" if changed else "superseded"
+    return JobStatus.FAILED if changed else "superseded"
 
 
 def execute_job(
@@ -371,23 +373,23 @@ def _claim(sessions, job_id, worker, max_attempts, stale_after):
         job = session.get(Job, job_id, with_for_update=True)
         if job is None:
             return "missing"
-        if job.status in ("done", "failed"):
+        if job.status in (JobStatus.DONE, JobStatus.FAILED):
             return job.status
         now = database_now(session)  # every host's liveness by one clock (R5)
         if (
-            job.status == "running"
+            job.status == JobStatus.RUNNING
             and job.heartbeat_at
             and job.heartbeat_at > now - timedelta(seconds=stale_after)
         ):
             return "busy"  # a duplicate delivery while another worker is on it
         if job.attempts >= max_attempts:
-            job.status, job.finished_at = "failed", now
+            job.status, job.finished_at = JobStatus.FAILED, now
             job.error = f"gave up after {job.attempts} attempts: the worker was lost each time" + (
                 f" (last error: {job.error})" if job.error else ""
             )
-            return "failed"
+            return JobStatus.FAILED
         job.attempts += 1
-        job.status, job.worker = "running", worker
+        job.status, job.worker = JobStatus.RUNNING, worker
         job.started_at = job.heartbeat_at = now
         variant = session.get(Variant, job.variant_id)
         scene = session.get(Scene, variant.scene_id)
@@ -417,7 +419,7 @@ def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entro
                 update(Job)
                 .where(*claim.fence)
                 .values(
-                    status="queued",
+                    status=JobStatus.QUEUED,
                     worker=None,
                     sent_at=None,
                     error=f"{type(error).__name__}: {error}",
@@ -450,9 +452,9 @@ def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *, fence=()
         with sessions.begin() as session:
             session.execute(
                 update(Job)
-                .where(Job.id.in_(job_ids), Job.status == "running", *fence)
+                .where(Job.id.in_(job_ids), Job.status == JobStatus.RUNNING, *fence)
                 .values(
-                    status="queued",
+                    status=JobStatus.QUEUED,
                     worker=None,
                     sent_at=None,
                     error=f"requeued: {reason}",
@@ -465,14 +467,14 @@ def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *, fence=()
 def requeue_failed(session: Session, campaign: Campaign | None = None) -> int:
     """Queue failed jobs again with fresh attempts (``mentalsim jobs requeue --failed``), of
     one campaign or all; returns how many. Their earlier reason stays in ``error``."""
-    where = [Job.status == "failed"]
+    where = [Job.status == JobStatus.FAILED]
     if campaign is not None:
         where.append(Job.campaign_id == campaign.id)
     result = session.execute(
         update(Job)
         .where(*where)
         .values(
-            status="queued",
+            status=JobStatus.QUEUED,
             attempts=0,
             worker=None,
             sent_at=None,
@@ -496,7 +498,7 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
         finished = session.execute(
             update(Job)
             .where(*claim.fence)
-            .values(status="done", finished_at=db_utcnow(), seconds=seconds, error=None)
+            .values(status=JobStatus.DONE, finished_at=db_utcnow(), seconds=seconds, error=None)
         ).rowcount
         if not finished:
             return "superseded"  # the other attempt stores the same samples (same entropy)
@@ -522,7 +524,7 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
                 )
         if features is not None and session.get(Features, variant_id) is None:
             session.add(Features(variant_id=variant_id, **features))
-    return "done"
+    return JobStatus.DONE
 
 
 #: Job ids per send and per ``sent_at`` update: far below PostgreSQL's 65,535 bound
@@ -533,24 +535,44 @@ SEND_CHUNK = 1000
 DISPATCH_LIMIT = 10_000
 
 
-def send_queued(sessions: sessionmaker, send: Callable[[list[int]], list[int]],
-                job_ids: list[int]) -> bool:  # fmt: skip
-    """Send ``job_ids`` chunk by chunk (:data:`SEND_CHUNK`), recording each chunk as sent
-    (:func:`mark_sent`); returns whether all were sent. A broker that is down
-    (:class:`mentalsim.factory.queue.BrokerUnavailable`) leaves the rest queued without a message,
-    and a worker's :func:`dispatch` sends them later. ``send`` is
-    :func:`mentalsim.factory.queue.send_jobs` bound to a producer."""
-    from mentalsim.factory.queue import BrokerUnavailable
+def send_and_mark(
+    sessions: sessionmaker, send: Callable[[list[int]], list[int]], job_ids: list[int]
+) -> list[int]:
+    """Hand ``job_ids`` to the broker chunk by chunk (:data:`SEND_CHUNK`) and mark each chunk
+    sent (:func:`mark_sent`); returns the ids sent. Every send of job ids goes through it
+    (:func:`send_queued`, :func:`dispatch`).
 
+    The guarantee: a job whose message the broker took is marked sent (unless a worker took the
+    job meanwhile, :func:`mark_sent`). When the broker fails midway, the ids it took before are
+    marked and its error is raised; the rest stay queued and unsent, so the next
+    :func:`dispatch` (a worker's reaper tick) sends them. ``send`` is
+    :func:`mentalsim.factory.queue.send_jobs` bound to a Celery app: its error carries the ids
+    it sent before (``sent``)."""
+    handed: list[int] = []
     for start in range(0, len(job_ids), SEND_CHUNK):
         before = _database_now(sessions)
         try:
             sent = send(job_ids[start : start + SEND_CHUNK])
-        except BrokerUnavailable as error:
-            mark_sent(sessions, error.sent, before)
-            log.warning("%s; the jobs stay queued and the workers send them", error)
-            return False
+        except MentalsimError as error:
+            mark_sent(sessions, getattr(error, "sent", []), before)
+            raise
         mark_sent(sessions, sent, before)
+        handed += sent
+    return handed
+
+
+def send_queued(sessions: sessionmaker, send: Callable[[list[int]], list[int]],
+                job_ids: list[int]) -> bool:  # fmt: skip
+    """:func:`send_and_mark` for a producer (the API, the trainer, the CLI): returns whether
+    all were sent. A broker that is down (:class:`mentalsim.factory.queue.BrokerUnavailable`)
+    is logged, not raised: the rest stay queued and a worker's :func:`dispatch` sends them."""
+    from mentalsim.factory.queue import BrokerUnavailable
+
+    try:
+        send_and_mark(sessions, send, job_ids)
+    except BrokerUnavailable as error:
+        log.warning("%s; the jobs stay queued and the workers send them", error)
+        return False
     return True
 
 
@@ -567,27 +589,17 @@ def dispatch(
     A job has no message when it was enqueued while the broker was down or was requeued. With
     ``queue_empty`` (the broker's queue holds nothing), a job still queued ``resend_after``
     seconds after its message was sent lost that message (a broker restart while a worker was
-    taking it): it is sent again; a duplicate would be harmless. Sent in chunks, each recorded
-    as sent at once (:func:`send_queued`); a broker error is raised after the chunks before it
-    are recorded.
+    taking it): it is sent again; a duplicate would be harmless. Sent by :func:`send_and_mark`:
+    a broker error is raised after the jobs sent before it are marked.
     """
     with sessions() as session:
         lost = Job.sent_at < database_now(session) - timedelta(seconds=resend_after)
         waiting = or_(Job.sent_at.is_(None), lost) if queue_empty else Job.sent_at.is_(None)
         unsent = list(session.scalars(
-            select(Job.id).where(Job.status == "queued", waiting).order_by(Job.id).limit(limit)
+            select(Job.id).where(Job.status == JobStatus.QUEUED, waiting).order_by(Job.id)
+            .limit(limit)
         ))  # fmt: skip
-    count = 0
-    for start in range(0, len(unsent), SEND_CHUNK):
-        chunk, before = unsent[start : start + SEND_CHUNK], _database_now(sessions)
-        try:
-            sent = send(chunk)
-        except MentalsimError as error:
-            mark_sent(sessions, getattr(error, "sent", []), before)
-            raise
-        mark_sent(sessions, sent, before)
-        count += len(sent)
-    return count
+    return len(send_and_mark(sessions, send, unsent))
 
 
 def _discarded(session: Session, campaign_id: int, batch: int) -> bool:
@@ -623,7 +635,7 @@ def mark_sent(sessions: sessionmaker, job_ids: list[int], before) -> None:
                 update(Job)
                 .where(
                     Job.id.in_(job_ids[start : start + SEND_CHUNK]),
-                    Job.status == "queued",
+                    Job.status == JobStatus.QUEUED,
                     or_(Job.started_at.is_(None), Job.started_at < before),
                 )
                 .values(sent_at=before)
@@ -637,8 +649,8 @@ def reap_stale_jobs(sessions: sessionmaker, *, stale_after: float) -> list[int]:
         limit = database_now(session) - timedelta(seconds=stale_after)  # one clock for all (R5)
         return list(session.scalars(
             update(Job)
-            .where(Job.status == "running", Job.heartbeat_at < limit)
-            .values(status="queued", worker=None, sent_at=None,
+            .where(Job.status == JobStatus.RUNNING, Job.heartbeat_at < limit)
+            .values(status=JobStatus.QUEUED, worker=None, sent_at=None,
                     error="requeued: heartbeat went stale")
             .returning(Job.id)
             .execution_options(synchronize_session=False)
@@ -651,7 +663,7 @@ def sibling_cpu(session: Session, name: str, host: str, fresh_after: float) -> f
     since = database_now(session) - timedelta(seconds=fresh_after)
     total = session.scalar(
         select(func.sum(Worker.own_cpu)).where(
-            Worker.host_id == host, Worker.name != name, Worker.state != "stopped",
+            Worker.host_id == host, Worker.name != name, Worker.state != WorkerStatus.STOPPED,
             Worker.heartbeat_at >= since,
         )
     )  # fmt: skip
@@ -700,18 +712,20 @@ def status_summary(
     A worker that has not reported for ``stale_after`` seconds (killed, frozen, cut off) is
     ``lost``, whatever it last wrote; a stopped one stays ``stopped``.
     """
-    counts = dict.fromkeys(("queued", "running", "done", "failed"), 0)
+    counts = dict.fromkeys(JobStatus, 0)
     for state, n in session.execute(select(Job.status, func.count()).group_by(Job.status)):
         counts[state] = n
     now = database_now(session)
     since = now - timedelta(seconds=window)
     recent = session.scalar(
-        select(func.count()).where(Job.status == "done", Job.finished_at >= since)
+        select(func.count()).where(Job.status == JobStatus.DONE, Job.finished_at >= since)
     )
     workers = [
         {
             "name": w.name,
-            "state": "lost" if w.state != "stopped" and age > stale_after else w.state,
+            "state": WorkerStatus.LOST
+            if w.state != WorkerStatus.STOPPED and age > stale_after
+            else w.state,
             "heartbeat_age": age,
             "host_cpu": w.host_cpu,
             "other_cpu": w.other_cpu,

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import psutil
 
+from mentalsim.factory.storage import WorkerStatus
+
 HYSTERESIS = 15.0  # percentage points between the pause and the resume threshold
 CONSECUTIVE = 2  # samples in a row needed to change state
 BOOT_ID = Path("/proc/sys/kernel/random/boot_id")  # one per kernel: every container shares it
@@ -60,7 +62,7 @@ class LoadGate:
     paused_for_load: bool = False
     _streak: int = field(default=0, repr=False)
 
-    def update(self, other_cpu: float, now: datetime) -> str:
+    def update(self, other_cpu: float, now: datetime) -> WorkerStatus:
         """Feed one sample; returns ``working``, ``paused_load`` or ``outside_window``."""
         crossing = (
             other_cpu < self.threshold - HYSTERESIS
@@ -72,8 +74,8 @@ class LoadGate:
             self.paused_for_load = not self.paused_for_load
             self._streak = 0
         if not in_window(now.time(), self.window):
-            return "outside_window"
-        return "paused_load" if self.paused_for_load else "working"
+            return WorkerStatus.OUTSIDE_WINDOW
+        return WorkerStatus.PAUSED_LOAD if self.paused_for_load else WorkerStatus.WORKING
 
 
 class CpuMeter:

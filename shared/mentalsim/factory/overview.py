@@ -33,11 +33,13 @@ from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
     Job,
+    JobStatus,
     Sample,
     Scene,
     Variant,
     Worker,
     WorkerState,
+    WorkerStatus,
     database_now,
 )
 from mentalsim.factory.training import list_models
@@ -51,7 +53,13 @@ HISTORY_BUCKET = 600
 HISTORY_HOURS = 24
 #: The states drawn in the workers' history: a worker is in one of them between two changes;
 #: ``lost`` is derived (no heartbeat for ``stale_after`` seconds), never stored.
-HISTORY_STATES = ("working", "paused_load", "outside_window", "starting", "lost")
+HISTORY_STATES = (
+    WorkerStatus.WORKING,
+    WorkerStatus.PAUSED_LOAD,
+    WorkerStatus.OUTSIDE_WINDOW,
+    WorkerStatus.STARTING,
+    WorkerStatus.LOST,
+)
 #: The most state changes and failed jobs the history lists (newest first).
 HISTORY_ROWS = 200
 
@@ -197,7 +205,8 @@ def factory_overview(
     summary = status_summary(session, stale_after=stale_after, window=window)
     for worker in summary["workers"]:
         worker["folded"] = (
-            worker["state"] in ("stopped", "lost") and worker["heartbeat_age"] > FOLD_STOPPED_AFTER
+            worker["state"] in (WorkerStatus.STOPPED, WorkerStatus.LOST)
+            and worker["heartbeat_age"] > FOLD_STOPPED_AFTER
         )
     per_campaign: dict[str, dict[str, int]] = {}
     for name, state, n in session.execute(
@@ -254,14 +263,14 @@ def night_history(
     for status, finished, samples in session.execute(
         select(Job.status, Job.finished_at, func.count(Sample.id))
         .outerjoin(Sample, Sample.job_id == Job.id)
-        .where(Job.status.in_(("done", "failed")), Job.finished_at >= start)
+        .where(Job.status.in_((JobStatus.DONE, JobStatus.FAILED)), Job.finished_at >= start)
         .group_by(Job.id, Job.status, Job.finished_at)
     ):
         i = _bucket_of(finished, start, bucket)
         if not 0 <= i < count:
             continue
-        (done if status == "done" else failed)[i] += 1
-        plans[i] += samples if status == "done" else 0
+        (done if status == JobStatus.DONE else failed)[i] += 1
+        plans[i] += samples if status == JobStatus.DONE else 0
     workers = {state: [0.0] * count for state in HISTORY_STATES}
     end = last + timedelta(seconds=bucket)
     elapsed = max((now - last).total_seconds(), 1e-6)  # of the bucket holding now, so far
@@ -297,9 +306,9 @@ def night_history(
                 spend(state, at, nxt[0])
                 continue
             silent = heartbeats[name] + timedelta(seconds=stale_after)
-            if state != "stopped" and silent < now:
+            if state != WorkerStatus.STOPPED and silent < now:
                 spend(state, at, silent)
-                spend("lost", max(at, silent), now)
+                spend(WorkerStatus.LOST, max(at, silent), now)
             else:
                 spend(state, at, now)
     changes = [
@@ -334,7 +343,7 @@ def night_history(
             .join(Campaign, Campaign.id == Job.campaign_id)
             .join(Variant, Variant.id == Job.variant_id)
             .join(Scene, Scene.id == Variant.scene_id)
-            .where(Job.status == "failed")
+            .where(Job.status == JobStatus.FAILED)
             .order_by(Job.finished_at.desc(), Job.id.desc())
             .limit(HISTORY_ROWS)
         )
@@ -348,6 +357,6 @@ def night_history(
         "changes": changes,
         "failed": failed_jobs,
         "failed_total": session.scalar(
-            select(func.count()).select_from(Job).where(Job.status == "failed")
+            select(func.count()).select_from(Job).where(Job.status == JobStatus.FAILED)
         ),
     }

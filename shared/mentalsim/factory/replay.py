@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from mentalsim.catalogue import Shape
 from mentalsim.factory.campaigns import CampaignError, find_campaign
-from mentalsim.factory.storage import Model, Variant
+from mentalsim.factory.storage import Model, ModelStatus, Variant
 from mentalsim.factory.storage import Scene as SceneRow
 from mentalsim.ranking import RPCRanker
 from mentalsim.robust import DEFAULT_BUDGET
@@ -116,7 +116,7 @@ def registry_champions(session: Session, cache: dict | None = None) -> Champions
     def champions(key: str):
         version = session.scalar(
             select(Model.version)
-            .where(Model.object_set == key, Model.status == "champion")
+            .where(Model.object_set == key, Model.status == ModelStatus.CHAMPION)
             .order_by(Model.version.desc())
             .limit(1)
         )

@@ -62,7 +62,7 @@ def ship(
 def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
     """Make each shipped champion the champion of its object set, where the registry has no
     model of that object set yet; returns the new versions. Call inside a transaction."""
-    from mentalsim.factory.storage import Model
+    from mentalsim.factory.storage import Model, ModelStatus
     from mentalsim.factory.training import record_event
     from mentalsim.ranking import RPCRanker
 
@@ -75,7 +75,7 @@ def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
         row = Model(
             object_set=key,
             campaign_id=None,
-            status="champion",
+            status=ModelStatus.CHAMPION,
             reason=f"shipped champion: {entry['trained_on']}",
             parent_version=None,
             training_scenes=int(entry["training_scenes"]),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from datetime import UTC, datetime
+from enum import StrEnum
 from pathlib import Path
 
 from sqlalchemy import (
@@ -45,9 +46,6 @@ from sqlalchemy.orm import (
     sessionmaker,
 )
 from sqlalchemy.sql.expression import FunctionElement
-
-JOB_STATES = ("queued", "running", "done", "failed")
-WORKER_STATES = ("starting", "working", "paused_load", "outside_window", "stopped")
 
 
 def utcnow() -> datetime:
@@ -127,6 +125,15 @@ class Variant(Base):
     scene: Mapped[Scene] = relationship(back_populates="variants")
 
 
+class JobStatus(StrEnum):
+    """Where a job is (``jobs.status``); ``sent_at`` tells whether a queued one has a message."""
+
+    QUEUED = "queued"  # waiting for a worker, with or without a message on the broker
+    RUNNING = "running"  # claimed by a worker, which heartbeats it
+    DONE = "done"  # its samples and features are stored
+    FAILED = "failed"  # given up, its reason in ``error``
+
+
 class Job(Base):
     """Planning one variant with all its repetitions: the unit of work of a worker."""
 
@@ -134,7 +141,7 @@ class Job(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), unique=True)
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
-    status: Mapped[str] = mapped_column(String(10), default="queued", index=True)
+    status: Mapped[str] = mapped_column(String(10), default=JobStatus.QUEUED, index=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     worker: Mapped[str | None] = mapped_column(String(200))
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
@@ -183,12 +190,23 @@ class Features(Base):
     pair_regret: Mapped[list | None] = mapped_column(JSON)
 
 
+class WorkerStatus(StrEnum):
+    """What a worker is doing (``workers.state``, ``worker_states.state``)."""
+
+    STARTING = "starting"  # the column's default: every heartbeat writes one of the others
+    WORKING = "working"  # consuming the queue
+    PAUSED_LOAD = "paused_load"  # not consuming: other work keeps the host's CPU busy
+    OUTSIDE_WINDOW = "outside_window"  # not consuming: outside MENTALSIM_WINDOW
+    STOPPED = "stopped"  # its consumer stopped: shut down, or reconnecting to the broker
+    LOST = "lost"  # reported, never stored: silent for longer than MENTALSIM_STALE_AFTER
+
+
 class Worker(Base):
     """A worker's last heartbeat and state (working, paused for load, outside the window)."""
 
     __tablename__ = "workers"
     name: Mapped[str] = mapped_column(String(200), primary_key=True)
-    state: Mapped[str] = mapped_column(String(20), default="starting")
+    state: Mapped[str] = mapped_column(String(20), default=WorkerStatus.STARTING)
     heartbeat_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     host_cpu: Mapped[float | None] = mapped_column(Float)  # percent, all processes
@@ -208,11 +226,16 @@ class WorkerState(Base):
     __table_args__ = (Index("ix_worker_states_worker_at", "worker", "at"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     worker: Mapped[str] = mapped_column(String(200))
-    state: Mapped[str] = mapped_column(String(20))  # one of WORKER_STATES
+    state: Mapped[str] = mapped_column(String(20))  # a WorkerStatus
     at: Mapped[datetime] = mapped_column(DateTime, index=True)
 
 
-MODEL_STATES = ("champion", "rejected", "retired")
+class ModelStatus(StrEnum):
+    """A model's fate in the registry (``models.status``, ``model_events.status``)."""
+
+    CHAMPION = "champion"  # what the services predict with: at most one per object set
+    REJECTED = "rejected"  # not promoted: the gate, or a pinned or shipped champion, held
+    RETIRED = "retired"  # a former champion, replaced or rolled back
 
 
 class Model(Base):
@@ -229,14 +252,14 @@ class Model(Base):
             "uq_models_one_champion",
             "object_set",
             unique=True,
-            sqlite_where=text("status = 'champion'"),
-            postgresql_where=text("status = 'champion'"),
+            sqlite_where=text(f"status = '{ModelStatus.CHAMPION}'"),
+            postgresql_where=text(f"status = '{ModelStatus.CHAMPION}'"),
         ),
     )
     version: Mapped[int] = mapped_column(primary_key=True)
     object_set: Mapped[str] = mapped_column(String(400), index=True)  # scene.object_set_key
     campaign_id: Mapped[int | None] = mapped_column(ForeignKey("campaigns.id"), index=True)
-    status: Mapped[str] = mapped_column(String(10), index=True)  # champion | rejected | retired
+    status: Mapped[str] = mapped_column(String(10), index=True)  # a ModelStatus
     reason: Mapped[str] = mapped_column(Text, default="")
     parent_version: Mapped[int | None] = mapped_column(Integer)  # the champion it challenged
     training_scenes: Mapped[int] = mapped_column(Integer)
@@ -252,7 +275,7 @@ class ModelEvent(Base):
     __tablename__ = "model_events"
     id: Mapped[int] = mapped_column(primary_key=True)
     version: Mapped[int] = mapped_column(ForeignKey("models.version"), index=True)
-    status: Mapped[str] = mapped_column(String(10))  # champion | rejected | retired | unpinned
+    status: Mapped[str] = mapped_column(String(10))  # the ModelStatus it had then
     reason: Mapped[str] = mapped_column(Text)
     actor: Mapped[str] = mapped_column(String(200))  # trainer host:pid, api, cli user@host
     at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
@@ -279,6 +302,14 @@ class Evaluation(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 
+class TrainingStatus(StrEnum):
+    """How a training run went (``trainings.status``)."""
+
+    RUNNING = "running"  # under way, or its trainer died mid-training
+    DONE = "done"  # its evaluation is recorded
+    FAILED = "failed"  # ended by an error, its reason in ``error``
+
+
 class Training(Base):
     """A training run as it happens: written when it starts, finished in the transaction that
     records its evaluation. A row left ``running`` is a trainer that died mid-training."""
@@ -287,7 +318,7 @@ class Training(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
     batch: Mapped[int] = mapped_column(Integer)
-    status: Mapped[str] = mapped_column(String(10), default="running")  # running|done|failed
+    status: Mapped[str] = mapped_column(String(10), default=TrainingStatus.RUNNING)
     trainer: Mapped[str] = mapped_column(String(200))  # host:pid
     error: Mapped[str | None] = mapped_column(Text)
     started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)

@@ -49,9 +49,11 @@ from mentalsim.factory.storage import (
     Features,
     Model,
     ModelEvent,
+    ModelStatus,
     Sample,
     Scene,
     Training,
+    TrainingStatus,
     Variant,
     utcnow,
 )
@@ -435,7 +437,7 @@ def _compatible(model: RPCRanker, data: CampaignData) -> bool:
 
 def champion_row(session: Session, object_set: str | Iterable[str], *, lock: bool = False):
     key = object_set if isinstance(object_set, str) else object_set_key(object_set)
-    query = select(Model).where(Model.object_set == key, Model.status == "champion")
+    query = select(Model).where(Model.object_set == key, Model.status == ModelStatus.CHAMPION)
     if lock:
         query = query.with_for_update()
     return session.scalars(query.order_by(Model.version.desc())).first()
@@ -508,10 +510,10 @@ def retrain(
         session.execute(  # this trainer's earlier try of the batch, if the database went away
             update(Training)  # before it could record how that try ended
             .where(Training.campaign_id == campaign_id, Training.batch == batch,
-                   Training.trainer == training.trainer, Training.status == "running",
-                   Training.id != training_id)
-            .values(status="failed", finished_at=utcnow(), error="not recorded (the database "
-                    f"was lost); tried again as training {training_id}")
+                   Training.trainer == training.trainer,
+                   Training.status == TrainingStatus.RUNNING, Training.id != training_id)
+            .values(status=TrainingStatus.FAILED, finished_at=utcnow(), error="not recorded "
+                    f"(the database was lost); tried again as training {training_id}")
         )  # fmt: skip
     try:
         outcome = _train_and_record(sessions, campaign_id, batch, key, training_id, start, pause)
@@ -532,7 +534,7 @@ def _mark_failed(sessions: sessionmaker, training_id: int, error: str) -> None:
         session.execute(
             update(Training)
             .where(Training.id == training_id)
-            .values(status="failed", finished_at=utcnow(), error=error)
+            .values(status=TrainingStatus.FAILED, finished_at=utcnow(), error=error)
         )
 
 
@@ -580,13 +582,13 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         if held:  # the gate's verdict does not replace this champion (yet)
             promoted, reason = False, f"{reason}; not promoted: {held}"
         if promoted and retrained and current is not None:  # retired first: one champion
-            current.status = "retired"
+            current.status = ModelStatus.RETIRED
             session.flush()
         if model is not None:
             row = Model(
                 object_set=key,
                 campaign_id=campaign_id,
-                status="champion" if promoted else "rejected",
+                status=ModelStatus.CHAMPION if promoted else ModelStatus.REJECTED,
                 reason=reason,
                 parent_version=champion_version,
                 training_scenes=n_train,
@@ -641,7 +643,7 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         session.execute(
             update(Training)
             .where(Training.id == training_id)
-            .values(status="done", finished_at=utcnow())
+            .values(status=TrainingStatus.DONE, finished_at=utcnow())
         )
     return Outcome(
         batch, version, promoted, new.median, None if old is None else old.median,
@@ -687,16 +689,17 @@ def rollback(session: Session, version: int, *, actor: str = "cli") -> Model:
     row = session.get(Model, version, with_for_update=True)
     if row is None:
         raise ModelError(f"no model version {version} (see mentalsim model list)")
-    if row.status == "champion":  # e.g. the second of two requests for one promotion
+    if row.status == ModelStatus.CHAMPION:  # e.g. the second of two requests for one promotion
         raise AlreadyChampionError(f"model v{version} is already the champion of {row.object_set}")
     current = champion_row(session, row.object_set, lock=True)
     if current is not None:
-        current.status, current.reason = "retired", f"rolled back to v{version}"
+        current.status, current.reason = ModelStatus.RETIRED, f"rolled back to v{version}"
         current.pinned = False
         session.flush()  # retired before the other is champion: one champion per object set
         record_event(session, current, actor)
     previous = "" if current is None else f" from v{current.version}"
-    row.status, row.reason = "champion", f"rolled back{previous} ({row.status} before), pinned"
+    row.reason = f"rolled back{previous} ({row.status} before), pinned"
+    row.status = ModelStatus.CHAMPION
     row.pinned = True
     record_event(session, row, actor)
     return row

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from functools import partial
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, HTTPException, Query
 from sqlalchemy import func, select
@@ -14,7 +14,7 @@ from mentalsim.factory import jobs
 from mentalsim.factory.campaigns import create_campaign, learning_curve
 from mentalsim.factory.jobs import send_queued
 from mentalsim.factory.queue import producer, send_jobs
-from mentalsim.factory.storage import Campaign, Job
+from mentalsim.factory.storage import Campaign, Job, JobStatus
 from mentalsim.scene import parse_scene
 from mentalsim_api.deps import KeyDep, SessionDep, StateDep
 from mentalsim_api.openapi import errors, scene_examples
@@ -116,8 +116,11 @@ def post_scenes(
         ) from None
     if replayed:  # sent already, unless the broker was down then: a worker sends those
         with state.sessions() as session:
-            unsent = session.scalar(select(func.count()).where(
-                Job.id.in_(job_ids), Job.status == "queued", Job.sent_at.is_(None)))  # fmt: skip
+            unsent = session.scalar(
+                select(func.count()).where(
+                    Job.id.in_(job_ids), Job.status == JobStatus.QUEUED, Job.sent_at.is_(None)
+                )
+            )
         return ScenesQueued(jobs=job_ids, sent=not unsent, replayed=True)
     return ScenesQueued(jobs=job_ids, sent=_send(state, job_ids), replayed=False)
 
@@ -126,7 +129,7 @@ def post_scenes(
 def get_jobs(
     session: SessionDep,
     campaign: str | None = None,
-    status: Literal["queued", "running", "done", "failed"] | None = None,
+    status: JobStatus | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> list[JobPublic]:
     """Jobs, newest first, optionally of one campaign and in one state."""

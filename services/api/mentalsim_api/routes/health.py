@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 from sqlalchemy import func, select, text
 
-from mentalsim.factory.storage import Model
+from mentalsim.factory.storage import Model, ModelStatus
 from mentalsim_api.deps import State, StateDep
 from mentalsim_api.metrics import exposition
 from mentalsim_api.schemas import Health, Readiness
@@ -36,7 +36,7 @@ def _database(state: State) -> tuple[str, str | None]:
         with state.sessions() as session:
             session.execute(text("SELECT 1"))
             champions = session.scalar(
-                select(func.count()).select_from(Model).where(Model.status == "champion")
+                select(func.count()).select_from(Model).where(Model.status == ModelStatus.CHAMPION)
             )
         return "ok", f"{champions} champion(s)"
     except Exception as error:  # any driver error means: not ready

@@ -39,7 +39,15 @@ from mentalsim.factory.jobs import (
 )
 from mentalsim.factory.queue import producer, send_jobs
 from mentalsim.factory.settings import load_settings, redacted
-from mentalsim.factory.storage import Job, Worker, database_now, make_engine, make_sessions
+from mentalsim.factory.storage import (
+    Job,
+    JobStatus,
+    Worker,
+    WorkerStatus,
+    database_now,
+    make_engine,
+    make_sessions,
+)
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 
@@ -75,7 +83,7 @@ def _through(
                 since = database_now(session) - timedelta(seconds=settings.stale_after)
                 return (
                     session.query(Worker)
-                    .filter(Worker.state == "working", Worker.heartbeat_at >= since)
+                    .filter(Worker.state == WorkerStatus.WORKING, Worker.heartbeat_at >= since)
                     .count()
                 )
 
@@ -95,7 +103,7 @@ def _through(
             with sessions() as session:
                 finished = (
                     session.query(Job)
-                    .filter(Job.id.in_(ids), Job.status.in_(("done", "failed")))
+                    .filter(Job.id.in_(ids), Job.status.in_((JobStatus.DONE, JobStatus.FAILED)))
                     .count()
                 )
             return finished == len(ids)

@@ -27,6 +27,7 @@ from mentalsim.factory.jobs import CampaignSpec, get_or_create_campaign
 from mentalsim.factory.storage import (
     Features,
     Job,
+    JobStatus,
     Sample,
     Scene,
     Variant,
@@ -92,7 +93,7 @@ def synthetic_campaign(
                 variant = Variant(scene_id=scene.id, variant=v, scene_json={"synthetic": True})
                 session.add(variant)
                 session.flush()
-                job = Job(variant_id=variant.id, campaign_id=campaign.id, status="done")
+                job = Job(variant_id=variant.id, campaign_id=campaign.id, status=JobStatus.DONE)
                 session.add(job)
                 session.flush()
                 x = base + _VARIANT_NOISE * rng.normal(size=n_features)

@@ -254,7 +254,13 @@ def _check_worker(database_url: str, stale_after: float) -> int:
     else: no migration, no domain imports (0.5 s of CPU instead of 3 s)."""
     from sqlalchemy import select
 
-    from mentalsim.factory.storage import Worker, database_now, make_engine, make_sessions
+    from mentalsim.factory.storage import (
+        Worker,
+        WorkerStatus,
+        database_now,
+        make_engine,
+        make_sessions,
+    )
 
     host = socket.gethostname()
     engine = make_engine(database_url)
@@ -262,7 +268,7 @@ def _check_worker(database_url: str, stale_after: float) -> int:
         now = database_now(session)
         mine = [
             (w.name, w.state, (now - w.heartbeat_at).total_seconds())
-            for w in session.scalars(select(Worker).where(Worker.state != "stopped"))
+            for w in session.scalars(select(Worker).where(Worker.state != WorkerStatus.STOPPED))
             if w.name.endswith(f"@{host}")
         ]
     engine.dispose()
