@@ -553,25 +553,14 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
     references = reference_rankings(data)
     n_train = len(data.split("train"))
     training_set = training_set_key(data, policy.pair_weights)
-    old = (
-        score(champion_model, references)
-        if champion_model is not None and data.labels and _compatible(champion_model, data)
-        else None
-    )
+    comparable = champion_model is not None and data.labels and _compatible(champion_model, data)
+    old = score(champion_model, references) if comparable else None
     retrained = not (n_train and old is not None and champion_set == training_set)
     if not retrained:  # the fit would give the champion again: score it on the new test scenes
         model, new, promoted = None, old, True
         reason = f"training set unchanged: champion v{champion_version} kept, not refitted"
     else:
-        try:
-            model = fit_ranker(data, policy.pair_weights)
-        except ModelError as error:
-            model, reason = None, str(error)
-        new = score(model, references) if model is not None else Score(None, None, None, [])
-        if model is not None:
-            promoted, reason = gate(new, old, champion_version)
-        else:
-            promoted = False
+        model, new, promoted, reason = _fit_gated(data, policy, references, old, champion_version)
     if pause:
         time.sleep(pause)
     seconds = time.perf_counter() - start
@@ -605,7 +594,7 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
                     "champion_tau_w_median": None if old is None else old.median,
                     "pair_weights": policy.pair_weights,
                     "training_set": training_set,
-                },
+                },  # fmt: skip
                 model=model.to_dict(),
             )
             session.add(row)
@@ -617,33 +606,13 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
             record_event(session, current, _trainer_name())
         discard = not promoted and not held and policy.rejected_samples == "discard"
         if discard and model is not None:  # a hold is no verdict on the batch: samples stay
-            session.execute(
-                update(Sample)
-                .where(
-                    Sample.variant_id.in_(
-                        select(Variant.id)
-                        .join(Scene, Scene.id == Variant.scene_id)
-                        .where(Scene.campaign_id == campaign_id, Scene.batch == batch)
-                    )
-                )
-                .values(rejected=True)
-            )
-        session.add(
-            Evaluation(
-                campaign_id=campaign_id,
-                batch=batch,
-                model_version=version,
-                training_scenes=n_train,
-                test_scenes=len(references),
-                median=new.median,
-                q1=new.q1,
-                q3=new.q3,
-                champion_median=None if old is None else old.median,
-                per_scene=new.per_scene,
-                promoted=promoted,
-                seconds=seconds,
-            )
-        )
+            _reject_batch(session, campaign_id, batch)
+        session.add(Evaluation(
+            campaign_id=campaign_id, batch=batch, model_version=version, training_scenes=n_train,
+            test_scenes=len(references), median=new.median, q1=new.q1, q3=new.q3,
+            champion_median=None if old is None else old.median, per_scene=new.per_scene,
+            promoted=promoted, seconds=seconds,
+        ))  # fmt: skip
         session.execute(
             update(Training)
             .where(Training.id == training_id)
@@ -653,6 +622,35 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         batch, version, promoted, new.median, None if old is None else old.median,
         n_train, seconds, reason, retrained,
     )  # fmt: skip
+
+
+def _fit_gated(data: CampaignData, policy: Policy, references, old: Score | None, version):
+    """A new model fitted on the training scenes, its score on the test scenes, and the
+    gate's verdict against the score ``old`` of champion ``version`` (Algorithm 4, lines
+    6-8)."""
+    try:
+        model = fit_ranker(data, policy.pair_weights)
+    except ModelError as error:
+        return None, Score(None, None, None, []), False, str(error)
+    new = score(model, references)
+    promoted, reason = gate(new, old, version)
+    return model, new, promoted, reason
+
+
+def _reject_batch(session: Session, campaign_id: int, batch: int) -> None:
+    """Mark a rejected batch's samples ``rejected``: later trainings leave them out
+    (``rejected_samples="discard"``, Algorithm 4 line 8)."""
+    session.execute(
+        update(Sample)
+        .where(
+            Sample.variant_id.in_(
+                select(Variant.id)
+                .join(Scene, Scene.id == Variant.scene_id)
+                .where(Scene.campaign_id == campaign_id, Scene.batch == batch)
+            )
+        )
+        .values(rejected=True)
+    )
 
 
 def _held(champion: Model | None, test_scenes: int) -> str | None:
