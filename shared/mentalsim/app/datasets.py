@@ -316,12 +316,38 @@ def replay(
     scenes); ``splits`` random 2:1 splits give the Fig. 13 point (0: none); ``model_out``
     receives the final champion's model JSON.
     """
-    from mentalsim.factory.campaigns import batch_range
-    from mentalsim.factory.overview import best_fit_line
     from mentalsim.factory.storage import make_engine, make_sessions, migrate
-    from mentalsim.factory.training import Policy, champion_row, load_campaign_data, retrain
+
+    policy, params = _replay_policy(
+        dataset, rejected_samples, pair_weights, encoding, batch, splits
+    )
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="mentalsim-replay-") as directory:
+        url = f"sqlite:///{Path(directory) / 'replay.db'}"
+        migrate(url, shipped_champions=False)  # the loop from no model, as it was run
+        engine = make_engine(url)
+        try:
+            sessions = make_sessions(engine)
+            campaign_id = load_dataset(sessions, dataset, params, progress=progress)
+            loaded = time.perf_counter()
+            outcomes = _retrain_batches(sessions, campaign_id, progress)
+            trained = time.perf_counter()
+            final, fig13 = _replay_final(
+                sessions, campaign_id, dataset, outcomes, params, policy, splits, model_out
+            )
+        finally:
+            engine.dispose()
+    return _replay_report(
+        dataset, policy, params, outcomes, final, fig13, times=(started, loaded, trained)
+    )
+
+
+def _replay_policy(dataset, rejected_samples, pair_weights, encoding, batch, splits):
+    """The replay's training policy and campaign parameters: the recorded ones, each option
+    that is not None replacing its recorded value; a :class:`DatasetError` if ``dataset`` was
+    not trained in batches or ``batch`` or ``splits`` is out of range."""
+    from mentalsim.factory.training import Policy
     from mentalsim.features import check_encoding
-    from mentalsim.scene import object_set_key
 
     recorded = dataset["campaign"]["params"]
     if "initial" not in recorded:
@@ -344,38 +370,50 @@ def replay(
         "feature_encoding": check_encoding(encoding or recorded.get("feature_encoding", "paper")),
         "batch": int(batch or recorded["batch"]),
     }
-    started = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="mentalsim-replay-") as directory:
-        url = f"sqlite:///{Path(directory) / 'replay.db'}"
-        migrate(url, shipped_champions=False)  # the loop from no model, as it was run
-        engine = make_engine(url)
-        try:
-            sessions = make_sessions(engine)
-            campaign_id = load_dataset(sessions, dataset, params, progress=progress)
-            loaded = time.perf_counter()
-            with sessions() as session:
-                batches = sorted(set(session.scalars(
-                    select(Scene.batch).where(Scene.campaign_id == campaign_id))))  # fmt: skip
-            outcomes = []
-            for number in tqdm(batches, desc="retrain", unit="batch", disable=not progress):
-                outcome = retrain(sessions, campaign_id, number)
-                if outcome is None:  # only another trainer in this database could cause it
-                    raise DatasetError(f"batch {number}: the retrain recorded nothing")
-                outcomes.append(outcome)
-            trained = time.perf_counter()
-            with sessions() as session:  # every sample: the same test scenes for every policy
-                data = load_campaign_data(
-                    session, campaign_id, up_to_batch=10**9, include_rejected=True
-                )
-                row = champion_row(session, object_set_key(dataset["campaign"]["object_set"]))
-            last = outcomes[-1] if outcomes else None
-            gate = (
-                None if last is None else (last.median if last.promoted else last.champion_median)
-            )
-            final = {"tau_w_median": gate} | _final(row, data, model_out)
-            fig13 = _fig13(data, int(params["repetitions"]), splits, policy.pair_weights)
-        finally:
-            engine.dispose()
+    return policy, params
+
+
+def _retrain_batches(sessions, campaign_id: int, progress: bool) -> list:
+    """Retrain campaign ``campaign_id`` after each of its batches in order, as the trainer
+    service does: the outcome of each (:func:`mentalsim.factory.training.retrain`)."""
+    from mentalsim.factory.training import retrain
+
+    with sessions() as session:
+        batches = sorted(set(session.scalars(
+            select(Scene.batch).where(Scene.campaign_id == campaign_id))))  # fmt: skip
+    outcomes = []
+    for number in tqdm(batches, desc="retrain", unit="batch", disable=not progress):
+        outcome = retrain(sessions, campaign_id, number)
+        if outcome is None:  # only another trainer in this database could cause it
+            raise DatasetError(f"batch {number}: the retrain recorded nothing")
+        outcomes.append(outcome)
+    return outcomes
+
+
+def _replay_final(sessions, campaign_id, dataset, outcomes, params, policy, splits, model_out):
+    """The replay's final champion (:func:`_final`, with the gate's last tau_w median) and its
+    Fig. 13 point (:func:`_fig13`), judged on every sample of the campaign."""
+    from mentalsim.factory.training import champion_row, load_campaign_data
+    from mentalsim.scene import object_set_key
+
+    with sessions() as session:  # every sample: the same test scenes for every policy
+        data = load_campaign_data(session, campaign_id, up_to_batch=10**9, include_rejected=True)
+        row = champion_row(session, object_set_key(dataset["campaign"]["object_set"]))
+    last = outcomes[-1] if outcomes else None
+    gate = None if last is None else (last.median if last.promoted else last.champion_median)
+    final = {"tau_w_median": gate} | _final(row, data, model_out)
+    fig13 = _fig13(data, int(params["repetitions"]), splits, policy.pair_weights)
+    return final, fig13
+
+
+def _replay_report(dataset, policy, params, outcomes, final, fig13, *, times):
+    """What :func:`replay` returns: the policy, the learning curve batch by batch, its slope,
+    the share of fitted models promoted, the final champion, the Fig. 13 point and the times
+    (``times``: the ``time.perf_counter()`` readings at the start, loaded and trained)."""
+    from mentalsim.factory.campaigns import batch_range
+    from mentalsim.factory.overview import best_fit_line
+
+    started, loaded, trained = times
     planned = [batch_range(params, o.batch).stop for o in outcomes]
     line = best_fit_line(planned, [o.median for o in outcomes])
     fitted = [o for o in outcomes[1:] if o.retrained and o.version is not None]
@@ -485,45 +523,11 @@ def fit(
     default to today's (``training.DEFAULT_PAIR_WEIGHTS``, ``features.DEFAULT_ENCODING``),
     ``base`` to ``training.DEFAULT_DEPLOYMENT_BASE`` (boosted trees).
     """
-    from dataclasses import replace
+    from mentalsim.factory.training import fit_ranker
 
-    from mentalsim.factory.training import (
-        BASES,
-        DEFAULT_DEPLOYMENT_BASE,
-        CampaignData,
-        Policy,
-        PolicyError,
-        fit_ranker,
-    )
-    from mentalsim.features import DEFAULT_ENCODING, check_encoding
-
-    if not datasets:
-        raise DatasetError("fitting needs at least one data set")
-    keys = {tuple(sorted(d["campaign"]["object_set"])) for d in datasets}
-    if len(keys) > 1:
-        raise DatasetError(
-            "the data sets are of different object sets: "
-            + "; ".join(",".join(k) for k in sorted(keys))
-        )
-    pair_weights = Policy.named(pair_weights=pair_weights).pair_weights
-    encoding = check_encoding(encoding or DEFAULT_ENCODING)
-    base = base or DEFAULT_DEPLOYMENT_BASE
-    if base not in BASES:
-        raise PolicyError(f"base must be {' or '.join(BASES)}, got {base!r}")
+    pair_weights, encoding, base = _fit_options(datasets, pair_weights, encoding, base)
     started = time.perf_counter()
-    merged: CampaignData | None = None
-    offset = 0
-    with tempfile.TemporaryDirectory(prefix="mentalsim-fit-") as directory:
-        for number, dataset in enumerate(datasets):  # a database each: one name may recur
-            data = _campaign_data(dataset, encoding, Path(directory) / f"{number}.db", progress)
-            scenes = [replace(s, index=offset + s.index, split="train") for s in data.scenes]
-            offset += 1 + max((s["index"] for s in dataset["scenes"]), default=0)
-            if merged is None:
-                merged = replace(data, scenes=scenes)
-            elif data.feature_names != merged.feature_names:
-                raise DatasetError("the data sets' variants have different features")
-            else:
-                merged.scenes += scenes
+    merged = _merged_data(datasets, encoding, progress)
     loaded = time.perf_counter()
     model = fit_ranker(merged, pair_weights, base)
     fitted = time.perf_counter()
@@ -546,6 +550,51 @@ def fit(
         ),
         "seconds": {"load": round(loaded - started, 3), "fit": round(fitted - loaded, 3)},
     }
+
+
+def _fit_options(datasets, pair_weights, encoding, base) -> tuple[str, str, str]:
+    """:func:`fit`'s pair weights, feature encoding and base, each None replaced by today's
+    default; a :class:`DatasetError` unless ``datasets`` are one or more of one object set."""
+    from mentalsim.factory.training import BASES, DEFAULT_DEPLOYMENT_BASE, Policy, PolicyError
+    from mentalsim.features import DEFAULT_ENCODING, check_encoding
+
+    if not datasets:
+        raise DatasetError("fitting needs at least one data set")
+    keys = {tuple(sorted(d["campaign"]["object_set"])) for d in datasets}
+    if len(keys) > 1:
+        raise DatasetError(
+            "the data sets are of different object sets: "
+            + "; ".join(",".join(k) for k in sorted(keys))
+        )
+    pair_weights = Policy.named(pair_weights=pair_weights).pair_weights
+    encoding = check_encoding(encoding or DEFAULT_ENCODING)
+    base = base or DEFAULT_DEPLOYMENT_BASE
+    if base not in BASES:
+        raise PolicyError(f"base must be {' or '.join(BASES)}, got {base!r}")
+    return pair_weights, encoding, base
+
+
+def _merged_data(datasets, encoding: str, progress: bool):
+    """Every sample of ``datasets`` as one campaign's (features in ``encoding``), every scene a
+    training scene, the scenes of each data set numbered after those of the one before."""
+    from dataclasses import replace
+
+    from mentalsim.factory.training import CampaignData
+
+    merged: CampaignData | None = None
+    offset = 0
+    with tempfile.TemporaryDirectory(prefix="mentalsim-fit-") as directory:
+        for number, dataset in enumerate(datasets):  # a database each: one name may recur
+            data = _campaign_data(dataset, encoding, Path(directory) / f"{number}.db", progress)
+            scenes = [replace(s, index=offset + s.index, split="train") for s in data.scenes]
+            offset += 1 + max((s["index"] for s in dataset["scenes"]), default=0)
+            if merged is None:
+                merged = replace(data, scenes=scenes)
+            elif data.feature_names != merged.feature_names:
+                raise DatasetError("the data sets' variants have different features")
+            else:
+                merged.scenes += scenes
+    return merged
 
 
 def _campaign_data(dataset, encoding: str, path: Path, progress: bool):

@@ -262,16 +262,10 @@ def _clock(seconds: float) -> str:
     return f"{hours}:{minutes:02d}:{rest:02d}"
 
 
-def write_report(results: dict[str, Any], out: Path, *, discussion: str | None = None) -> Path:
-    """Write ``out/results.json``, the figures and ``out/report.md``; returns the report's path.
-
-    ``discussion`` (Markdown) replaces the placeholder of the Discussion section; a
-    ``discussion.md`` in ``out`` is used when it exists.
-    """
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    config, timing = results["config"], results["timing"]
-    lines = [
+def _intro_lines(results: dict[str, Any]) -> list[str]:
+    """The title and the run's command, sizes, seed, processes and mode."""
+    config = results["config"]
+    return [
         "# Reproduction of the paper's experiments",
         "",
         f"`mentalsim reproduce{' --quick' if config['quick'] else ''}`: "
@@ -282,6 +276,14 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         f"process(es), {results['mode']}. Fig. 13: {config['splits']} random 2:1 splits per box "
         f"(paper: 100); damage: {config['executions']} executions per test scene and strategy.",
         "",
+    ]
+
+
+def _time_lines(results: dict[str, Any]) -> list[str]:
+    """## Time: planning time per plan, the estimates against the wall time, the phases, the
+    load at the end and the jobs' states."""
+    config, timing = results["config"], results["timing"]
+    return [
         "## Time",
         "",
         "- measured planning time per plan: "
@@ -314,6 +316,12 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
             for s, j in results.get("jobs", {}).items()
         ),
         "",
+    ]
+
+
+def _table2_lines(results: dict[str, Any]) -> list[str]:
+    """## Table 2: one table per scenario beside the paper's scenes, then both scenarios."""
+    lines = [
         "## Table 2: mental simulation statistics (Section 6.2.3)",
         "",
         "Per scene: means over all its variants and repetitions; costs per node mean ± std over "
@@ -331,12 +339,16 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         + [_PRUNE_TITLES[k] for k in ("total", *PRUNE_CATEGORIES)] + ["significant"]) + " |",
         "|" + "---|" * 10, _table2_row("**total (ours)**", table2["total"]),
         _table2_row("paper total", table2["paper"]["total"]), ""]  # fmt: skip
+    return lines
 
-    lines += ["## Figs. 11-12: first-ranked sequences and preference weights (6.2.3-6.2.5)", "",
-              "Two base scenes per scenario (indices 0 and 1, not chosen by their outcome); "
-              "histogram over all samples of the scene (its variants × repetitions), τ and τ_w "
-              "of each sequence against the most frequent one, τ_w with the scene's own w_ij.",
-              ""]  # fmt: skip
+
+def _showcase_lines(results: dict[str, Any], out: Path) -> list[str]:
+    """## Figs. 11-12: one figure per showcase scene (drawn into ``out``) and its caption."""
+    lines = ["## Figs. 11-12: first-ranked sequences and preference weights (6.2.3-6.2.5)", "",
+             "Two base scenes per scenario (indices 0 and 1, not chosen by their outcome); "
+             "histogram over all samples of the scene (its variants × repetitions), τ and τ_w "
+             "of each sequence against the most frequent one, τ_w with the scene's own w_ij.",
+             ""]  # fmt: skip
     for scenario, entries in results["showcase"].items():
         for entry in entries:
             if not entry["histogram"]:
@@ -350,26 +362,36 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
                       f"first-ranked sequences in {entry['repetitions']} samples; the most "
                       f"frequent, "
                       f"{' → '.join(best['sequence'])}, {best['count']} times.", ""]  # fmt: skip
+    return lines
 
-    if results.get("tendencies"):
-        lines += ["Section 6.2.4's patterns over all samples: of the object pairs more than 5 cm "
-                  "apart along an axis, the share in which the higher, the right (-y, the PR2's "
-                  "arm side) or the front (nearer the robot) object is removed first; 50 % is no "
-                  "preference.", "",
-                  "| scenario | higher first | right first | front first |",
-                  "|---|---|---|---|"]  # fmt: skip
-        for scenario, t in results["tendencies"].items():
-            cells = [f"{_share(t[k]['share_first'])} of {t[k]['pairs']}"
-                     for k in ("higher", "right", "front")]  # fmt: skip
-            lines.append(f"| {scenario} | " + " | ".join(cells) + " |")
-        lines.append("")
-    lines += ["## Fig. 13: τ_w over random 2:1 splits (Section 6.2.6)", "",
-              "For N = the first 10, 20, ... scenes: one RPC fit per random split on the "
-              "training scenes (all samples, or a fifth of them per variant), scored on the test "
-              "scenes against their first-ranked sequence and own w_ij (`training.score`: "
-              "median over the test scenes). Soft/binary voting and with/without preference "
-              "weights are four predictions of the same fit. Cells: median [Q1, Q3] over the "
-              "splits.", ""]  # fmt: skip
+
+def _tendencies_lines(results: dict[str, Any]) -> list[str]:
+    """Section 6.2.4's removal patterns per scenario (none if the results have none)."""
+    if not results.get("tendencies"):
+        return []
+    lines = ["Section 6.2.4's patterns over all samples: of the object pairs more than 5 cm "
+             "apart along an axis, the share in which the higher, the right (-y, the PR2's "
+             "arm side) or the front (nearer the robot) object is removed first; 50 % is no "
+             "preference.", "",
+             "| scenario | higher first | right first | front first |",
+             "|---|---|---|---|"]  # fmt: skip
+    for scenario, t in results["tendencies"].items():
+        cells = [f"{_share(t[k]['share_first'])} of {t[k]['pairs']}"
+                 for k in ("higher", "right", "front")]  # fmt: skip
+        lines.append(f"| {scenario} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines
+
+
+def _fig13_lines(results: dict[str, Any], out: Path) -> list[str]:
+    """## Fig. 13: one figure per scenario (drawn into ``out``) and its table of medians."""
+    lines = ["## Fig. 13: τ_w over random 2:1 splits (Section 6.2.6)", "",
+             "For N = the first 10, 20, ... scenes: one RPC fit per random split on the "
+             "training scenes (all samples, or a fifth of them per variant), scored on the test "
+             "scenes against their first-ranked sequence and own w_ij (`training.score`: "
+             "median over the test scenes). Soft/binary voting and with/without preference "
+             "weights are four predictions of the same fit. Cells: median [Q1, Q3] over the "
+             "splits.", ""]  # fmt: skip
     for scenario, rows in results["fig13"].items():
         if not rows:
             continue
@@ -377,15 +399,19 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
         fig13_figure(rows, scenario, out / name)
         lines += [f"### {scenario}", "", f"![Fig. 13 {scenario}]({name})", "",
                   *_fig13_medians(rows), ""]  # fmt: skip
+    return lines
 
-    lines += ["## Fig. 14: the self-supervised loop (Section 6.2.7, Algorithm 4)", "",
-              "Each point is one retrain of the trainer's gate (`training.retrain`) after a "
-              "batch, placed at the number of base scenes planned so far: the new model's "
-              "median τ_w over the campaign's test scenes so far, the Q1-Q3 envelope over "
-              "those scenes, promoted if τ_w did not drop below the champion's on the same "
-              "scenes (under the campaign's `discard` policy a rejected batch's samples are "
-              "then left out of later trainings, under `keep` they stay). The "
-              "paper's envelope is over 10 random splits per point instead.", ""]  # fmt: skip
+
+def _fig14_lines(results: dict[str, Any], out: Path) -> list[str]:
+    """## Fig. 14: one figure of the loop per scenario (drawn into ``out``) and its summary."""
+    lines = ["## Fig. 14: the self-supervised loop (Section 6.2.7, Algorithm 4)", "",
+             "Each point is one retrain of the trainer's gate (`training.retrain`) after a "
+             "batch, placed at the number of base scenes planned so far: the new model's "
+             "median τ_w over the campaign's test scenes so far, the Q1-Q3 envelope over "
+             "those scenes, promoted if τ_w did not drop below the champion's on the same "
+             "scenes (under the campaign's `discard` policy a rejected batch's samples are "
+             "then left out of later trainings, under `keep` they stay). The "
+             "paper's envelope is over 10 random splits per point instead.", ""]  # fmt: skip
     for scenario, curve in results["fig14"].items():
         name = f"fig14_{scenario}.png"
         line = fig14_figure(curve, scenario, out / name)
@@ -400,8 +426,12 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
                   f"them promoted (a batch of test scenes only scores the champion again); "
                   f"best-fit slope {slope}; "
                   f"last median τ_w {final}.", ""]  # fmt: skip
+    return lines
 
-    lines += [
+
+def _damage_lines(results: dict[str, Any], out: Path) -> list[str]:
+    """## Damage: the figure (drawn into ``out``) and one table of strategies per scenario."""
+    lines = [
         "## Damage: executed orders on held-out scenes",
         "",
         "Each test scene (variant 0) is cleared in simulation with fresh noise "
@@ -433,11 +463,37 @@ def write_report(results: dict[str, Any], out: Path, *, discussion: str | None =
                 f"{s['lost_per_execution']:.2f} |"
             )
         lines.append("")
+    return lines
+
+
+def _discussion_lines(out: Path, discussion: str | None) -> list[str]:
+    """## Discussion: ``discussion``, else ``out/discussion.md``, else a placeholder."""
     text = discussion
     if text is None and (out / "discussion.md").exists():
         text = (out / "discussion.md").read_text()
-    lines += ["## Discussion", "", (text or "(to be written after looking at the numbers)").strip(),
-              ""]  # fmt: skip
+    return ["## Discussion", "", (text or "(to be written after looking at the numbers)").strip(),
+            ""]  # fmt: skip
+
+
+def write_report(results: dict[str, Any], out: Path, *, discussion: str | None = None) -> Path:
+    """Write ``out/results.json``, the figures and ``out/report.md``; returns the report's path.
+
+    ``discussion`` (Markdown) replaces the placeholder of the Discussion section; a
+    ``discussion.md`` in ``out`` is used when it exists.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    lines = [
+        *_intro_lines(results),
+        *_time_lines(results),
+        *_table2_lines(results),
+        *_showcase_lines(results, out),
+        *_tendencies_lines(results),
+        *_fig13_lines(results, out),
+        *_fig14_lines(results, out),
+        *_damage_lines(results, out),
+        *_discussion_lines(out, discussion),
+    ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -696,9 +696,6 @@ def run(
     (:func:`mentalsim.app.datasets.read_dataset`, see :func:`dataset_config`) whose plans are
     used instead of planning, trained under today's defaults (local runs only).
     """
-    from mentalsim.factory.jobs import reap_stale_jobs
-    from mentalsim.factory.storage import Job, make_engine, make_sessions, migrate
-
     config.check()
     out.mkdir(parents=True, exist_ok=True)
     local = database_url is None
@@ -716,90 +713,13 @@ def run(
             estimate_seconds(full, per_plan),
         )
         phases["calibration"] = time.perf_counter() - t
-        say(
-            "mentalsim reproduce: measured "
-            + ", ".join(f"{s} {v:.3f} s/plan" for s, v in per_plan.items())
-            + f" on {config.workers} process(es)"
-        )
-        say(
-            f"  this run: {len(config.scenarios)} scenario(s) x {config.scenes} scenes x "
-            f"{config.variants} variants x {config.repetitions} repetitions, estimated "
-            f"{_clock(estimate)}"
-        )
-        say(f"  the full run (80 x 5 x 100, both scenarios): estimated {_clock(estimate_full)}")
-        say(f"  database {redacted(url)}" + ("" if local else " (a running factory does the work)"))
-
-        migrate(url, shipped_champions=False)
-        engine = make_engine(url)
-        sessions = make_sessions(engine)
-        if local:
-            reap_stale_jobs(sessions, stale_after=0)  # jobs of an interrupted run: again
+        _announce(config, per_plan, estimate, estimate_full, url, local, say)
+        engine, sessions = _open_database(url, local)
         t = time.perf_counter()
-        if datasets:
-            _load_datasets(sessions, config, datasets)
-        campaign_ids = _create_campaigns(sessions, config, None if local else send)
-        expected = len(config.scenarios) * config.scenes * config.variants
-        bar = _Progress("planning", expected=expected, enabled=progress, say=say)
-        try:
-            if local:
-                _run_local(pool, sessions, list(campaign_ids.values()), bar)
-            else:
-                _wait_for_factory(sessions, list(campaign_ids.values()), bar)
-        finally:
-            bar.close()
+        campaign_ids = _plan_and_train(pool, sessions, config, datasets, send, local, progress, say)
         phases["planning_and_training"] = time.perf_counter() - t
         in_run = _plan_seconds_in_run(sessions, campaign_ids)
-        names = {s: config.campaign_name(s) for s in campaign_ids}
-
-        t = time.perf_counter()
-        table2 = _table2(sessions, campaign_ids, names)
-        showcase = {s: _showcase(sessions, names[s], config.scenes) for s in campaign_ids}
-        patterns = {s: tendencies(sessions, c) for s, c in campaign_ids.items()}
-        phases["table2_and_showcase"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        tasks = [
-            (c, size, samples, config.splits, config.seed)
-            for c in campaign_ids.values()
-            for size in config.sizes()
-            for samples in config.sample_levels()
-        ]
-        scenario_of = {c: s for s, c in campaign_ids.items()}
-        fig13: dict[str, list] = {s: [] for s in campaign_ids}
-        bar = tqdm(total=len(tasks), desc="Fig. 13", unit="box", disable=not progress)
-        with bar:
-            for task, rows in zip(tasks, pool.imap(_fig13_task, tasks), strict=True):
-                fig13[scenario_of[task[0]]] += rows
-                bar.update()
-        phases["fig13"] = time.perf_counter() - t
-
-        from mentalsim.factory.campaigns import learning_curve
-
-        jobs = {s: _job_counts(sessions, [c]) for s, c in campaign_ids.items()}
-        with sessions() as session:
-            failures = {
-                s: sorted(set(session.scalars(
-                    select(Job.error).where(Job.campaign_id == c, Job.status == "failed")
-                )))
-                for s, c in campaign_ids.items()
-            }  # fmt: skip
-
-        with sessions() as session:
-            fig14 = {s: learning_curve(session, names[s]) for s in campaign_ids}
-
-        t = time.perf_counter()
-        damage: dict[str, Any] = {}
-        for number, (scenario, campaign_id) in enumerate(campaign_ids.items()):
-            tasks = _damage_tasks(sessions, number, campaign_id, config)
-            bar = tqdm(total=len(tasks), desc=f"damage {scenario}", disable=not progress)
-            runs = []
-            with bar:
-                for result in pool.imap_unordered(_damage_task, tasks):
-                    runs.append(result)
-                    bar.update()
-            runs.sort(key=lambda r: (r["scene"], STRATEGIES.index(r["strategy"])))
-            damage[scenario] = {"summary": summarise_damage(runs), "runs": runs}
-        phases["damage"] = time.perf_counter() - t
+        experiments = _experiments(pool, sessions, config, campaign_ids, phases, progress)
         engine.dispose()
     finally:
         pool.terminate()
@@ -826,6 +746,103 @@ def run(
             "cpu_count": os.cpu_count(),
             "load_average_at_end": list(os.getloadavg()),
         },
+        **experiments,
+    }
+
+
+def _announce(
+    config: Config, per_plan: dict[str, float], estimate: float, estimate_full: float,
+    url: str, local: bool, say,
+) -> None:  # fmt: skip
+    """Say the measured planning times, the estimates of this run and the full run, and the
+    database, before the run."""
+    say(
+        "mentalsim reproduce: measured "
+        + ", ".join(f"{s} {v:.3f} s/plan" for s, v in per_plan.items())
+        + f" on {config.workers} process(es)"
+    )
+    say(
+        f"  this run: {len(config.scenarios)} scenario(s) x {config.scenes} scenes x "
+        f"{config.variants} variants x {config.repetitions} repetitions, estimated "
+        f"{_clock(estimate)}"
+    )
+    say(f"  the full run (80 x 5 x 100, both scenarios): estimated {_clock(estimate_full)}")
+    say(f"  database {redacted(url)}" + ("" if local else " (a running factory does the work)"))
+
+
+def _open_database(url: str, local: bool) -> tuple[Any, Any]:
+    """The migrated database at ``url``: its engine and sessions; in a local run the jobs an
+    interrupted run left running are queued again."""
+    from mentalsim.factory.jobs import reap_stale_jobs
+    from mentalsim.factory.storage import make_engine, make_sessions, migrate
+
+    migrate(url, shipped_champions=False)
+    engine = make_engine(url)
+    sessions = make_sessions(engine)
+    if local:
+        reap_stale_jobs(sessions, stale_after=0)  # jobs of an interrupted run: again
+    return engine, sessions
+
+
+def _plan_and_train(
+    pool, sessions, config: Config, datasets, send, local: bool, progress: bool, say
+) -> dict[str, int]:
+    """Create the campaigns (their plans loaded from ``datasets`` if given) and plan and train
+    them: locally in ``pool``, else by the running factory that ``send`` queues jobs for;
+    returns the campaign ids by scenario."""
+    if datasets:
+        _load_datasets(sessions, config, datasets)
+    campaign_ids = _create_campaigns(sessions, config, None if local else send)
+    expected = len(config.scenarios) * config.scenes * config.variants
+    bar = _Progress("planning", expected=expected, enabled=progress, say=say)
+    try:
+        if local:
+            _run_local(pool, sessions, list(campaign_ids.values()), bar)
+        else:
+            _wait_for_factory(sessions, list(campaign_ids.values()), bar)
+    finally:
+        bar.close()
+    return campaign_ids
+
+
+def _experiments(
+    pool, sessions, config: Config, campaign_ids: dict[str, int], phases: dict[str, float],
+    progress: bool,
+) -> dict[str, Any]:  # fmt: skip
+    """The experiments read back from the planned and trained campaigns: the jobs' states,
+    Table 2, the showcase scenes and patterns, Figs. 13 and 14 and the damage; the seconds
+    of the timed ones go into ``phases``."""
+    from mentalsim.factory.campaigns import learning_curve
+    from mentalsim.factory.storage import Job
+
+    names = {s: config.campaign_name(s) for s in campaign_ids}
+
+    t = time.perf_counter()
+    table2 = _table2(sessions, campaign_ids, names)
+    showcase = {s: _showcase(sessions, names[s], config.scenes) for s in campaign_ids}
+    patterns = {s: tendencies(sessions, c) for s, c in campaign_ids.items()}
+    phases["table2_and_showcase"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    fig13 = _fig13(pool, campaign_ids, config, progress)
+    phases["fig13"] = time.perf_counter() - t
+
+    jobs = {s: _job_counts(sessions, [c]) for s, c in campaign_ids.items()}
+    with sessions() as session:
+        failures = {
+            s: sorted(set(session.scalars(
+                select(Job.error).where(Job.campaign_id == c, Job.status == "failed")
+            )))
+            for s, c in campaign_ids.items()
+        }  # fmt: skip
+
+    with sessions() as session:
+        fig14 = {s: learning_curve(session, names[s]) for s in campaign_ids}
+
+    t = time.perf_counter()
+    damage = _damage(pool, sessions, campaign_ids, config, progress)
+    phases["damage"] = time.perf_counter() - t
+    return {
         "jobs": {s: {"counts": jobs[s], "failures": failures[s]} for s in jobs},
         "table2": table2,
         "showcase": showcase,
@@ -834,3 +851,41 @@ def run(
         "fig14": fig14,
         "damage": damage,
     }
+
+
+def _fig13(pool, campaign_ids: dict[str, int], config: Config, progress: bool) -> dict[str, list]:
+    """Fig. 13's rows by scenario: every box (scenes, samples per variant) of every campaign,
+    its random splits scored in ``pool`` (:func:`_fig13_task`)."""
+    tasks = [
+        (c, size, samples, config.splits, config.seed)
+        for c in campaign_ids.values()
+        for size in config.sizes()
+        for samples in config.sample_levels()
+    ]
+    scenario_of = {c: s for s, c in campaign_ids.items()}
+    fig13: dict[str, list] = {s: [] for s in campaign_ids}
+    bar = tqdm(total=len(tasks), desc="Fig. 13", unit="box", disable=not progress)
+    with bar:
+        for task, rows in zip(tasks, pool.imap(_fig13_task, tasks), strict=True):
+            fig13[scenario_of[task[0]]] += rows
+            bar.update()
+    return fig13
+
+
+def _damage(
+    pool, sessions, campaign_ids: dict[str, int], config: Config, progress: bool
+) -> dict[str, Any]:
+    """The damage by scenario: every strategy's executions on the test scenes, run in ``pool``
+    (:func:`_damage_task`), and their summary."""
+    damage: dict[str, Any] = {}
+    for number, (scenario, campaign_id) in enumerate(campaign_ids.items()):
+        tasks = _damage_tasks(sessions, number, campaign_id, config)
+        bar = tqdm(total=len(tasks), desc=f"damage {scenario}", disable=not progress)
+        runs = []
+        with bar:
+            for result in pool.imap_unordered(_damage_task, tasks):
+                runs.append(result)
+                bar.update()
+        runs.sort(key=lambda r: (r["scene"], STRATEGIES.index(r["strategy"])))
+        damage[scenario] = {"summary": summarise_damage(runs), "runs": runs}
+    return damage

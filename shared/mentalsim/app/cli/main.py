@@ -417,14 +417,8 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="mentalsim",
-        description="Damage-avoiding manipulation planning by mental simulation.",
-    )
-    parser.add_argument("--version", action="version", version=f"mentalsim {__version__}")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_plan(commands) -> None:
+    """Register ``mentalsim plan``."""
     p = commands.add_parser("plan", help="plan the damage-minimising removal order of a scene")
     p.add_argument("scene", help="scene JSON file")
     p.add_argument("--budget", type=_seconds, help="seconds for the robust answer (1.5)")
@@ -440,6 +434,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.set_defaults(func=_cmd_plan)
 
+
+def _add_simulate(commands) -> None:
+    """Register ``mentalsim simulate``."""
     w = commands.add_parser(
         "simulate", help="carry out one removal order in physics: what if the robot took this?"
     )
@@ -457,6 +454,9 @@ def _build_parser() -> argparse.ArgumentParser:
     w.add_argument("--json", action="store_true", help="print the result as JSON")
     w.set_defaults(func=_cmd_simulate)
 
+
+def _add_generate(commands) -> None:
+    """Register ``mentalsim generate``."""
     g = commands.add_parser("generate", help="generate training scenes (Section 2.2)")
     g.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
     g.add_argument("--scenes", type=_positive, required=True, help="base scenes")
@@ -466,6 +466,9 @@ def _build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="output directory")
     g.set_defaults(func=_cmd_generate)
 
+
+def _add_features(commands) -> None:
+    """Register ``mentalsim features``."""
     f = commands.add_parser("features", help="the scene features of Table 1 (23n + 17p values)")
     f.add_argument("scene", help="scene JSON file")
     f.add_argument("--encoding", help="feature encoding: paper (Table 1) or linear "
@@ -474,6 +477,9 @@ def _build_parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help='print {"names": [...], "values": [...]}')
     f.set_defaults(func=_cmd_features)
 
+
+def _add_calibrate_visibility(commands) -> None:
+    """Register ``mentalsim calibrate-visibility``."""
     c = commands.add_parser(
         "calibrate-visibility", help="fit the visibility mixtures of a scenario (Section 4.3.2)"
     )
@@ -484,6 +490,9 @@ def _build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="calibration file (default: the cache under var/visibility)")
     c.set_defaults(func=_cmd_calibrate_visibility)
 
+
+def _add_reproduce(commands) -> None:
+    """Register ``mentalsim reproduce``."""
     r = commands.add_parser(
         "reproduce", help="the paper's experiments: Table 2, Figs. 11-14, damage vs baselines"
     )
@@ -509,15 +518,9 @@ def _build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     r.set_defaults(func=_cmd_reproduce)
 
-    from mentalsim.app.cli import factory as factory_cli
 
-    factory_cli.add_commands(commands, positive=_positive, scale=_scale)
-    from mentalsim.app.cli import trainer as trainer_cli
-
-    trainer_cli.add_commands(commands, positive=_positive, scale=_scale)
-
-    bench = commands.add_parser("bench", help="speed and quality benchmarks")
-    benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
+def _add_bench_api(benches) -> None:
+    """Register ``mentalsim bench api``."""
     api = benches.add_parser("api", help="POST /v1/sequence latency, 1 and 16 clients")
     api.add_argument("--requests", type=_positive, default=400, help="requests per run")
     api.add_argument("--workers", type=_positive, default=1, help="uvicorn worker processes")
@@ -534,6 +537,10 @@ def _build_parser() -> argparse.ArgumentParser:
     api.add_argument("--seconds", type=_scale, default=60.0, help="--fleet: open-loop duration")
     api.add_argument("--json", action="store_true")
     api.set_defaults(func=_cmd_bench_api)
+
+
+def _add_bench_factory(benches) -> None:
+    """Register ``mentalsim bench factory``."""
     factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")
     factory.add_argument("--jobs", type=_positive, default=8, help="variants to plan")
     factory.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")
@@ -546,6 +553,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     factory.add_argument("--json", action="store_true")
     factory.set_defaults(func=_cmd_bench_factory)
+
+
+def _add_bench_planner(benches) -> None:
+    """Register ``mentalsim bench planner``."""
     planner = benches.add_parser(
         "planner", help="planning speed, the oracle gap, damage under noise, Table 2"
     )
@@ -559,6 +570,9 @@ def _build_parser() -> argparse.ArgumentParser:
     planner.add_argument("--json", action="store_true")
     planner.set_defaults(func=_cmd_bench_planner)
 
+
+def _add_bench_strategy(benches) -> None:
+    """Register ``mentalsim bench strategy``."""
     strategy = benches.add_parser(
         "strategy", help="damage of the champion (model, verified auto), planner and baselines"
     )
@@ -577,12 +591,18 @@ def _build_parser() -> argparse.ArgumentParser:
     strategy.add_argument("--json", action="store_true")
     strategy.set_defaults(func=_cmd_bench_strategy)
 
+
+def _add_bench_simulate(benches) -> None:
+    """Register ``mentalsim bench simulate``."""
     simulate = benches.add_parser("simulate", help="POST /v1/simulate latency, 4 objects, 1 core")
     simulate.add_argument("--requests", type=_positive, default=60, help="requests of each kind")
     simulate.add_argument("--seed", type=int, default=0)
     simulate.add_argument("--json", action="store_true")
     simulate.set_defaults(func=_cmd_bench_simulate)
 
+
+def _add_bench_features(benches) -> None:
+    """Register ``mentalsim bench features``."""
     features = benches.add_parser("features", help="feature extraction time per scene")
     features.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")
     features.add_argument("--repeats", type=_positive, default=5, help="timings per scene")
@@ -591,8 +611,9 @@ def _build_parser() -> argparse.ArgumentParser:
     features.add_argument("--json", action="store_true")
     features.set_defaults(func=_cmd_bench_features)
 
-    trainer_cli.add_bench(benches, positive=_positive)
 
+def _add_bench_ranking(benches) -> None:
+    """Register ``mentalsim bench ranking``."""
     ranking = benches.add_parser(
         "ranking", help="RPC on the label-ranking benchmark data sets (10-fold CV)"
     )
@@ -607,6 +628,46 @@ def _build_parser() -> argparse.ArgumentParser:
         help="skip the speed measurement on 40,000 synthetic samples (about 20 s)",
     )  # fmt: skip
     ranking.set_defaults(func=_cmd_bench_ranking)
+
+
+def _add_bench(commands) -> None:
+    """Register ``mentalsim bench`` and its benchmarks."""
+    from mentalsim.app.cli import trainer as trainer_cli
+
+    bench = commands.add_parser("bench", help="speed and quality benchmarks")
+    benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
+    _add_bench_api(benches)
+    _add_bench_factory(benches)
+    _add_bench_planner(benches)
+    _add_bench_strategy(benches)
+    _add_bench_simulate(benches)
+    _add_bench_features(benches)
+    trainer_cli.add_bench(benches, positive=_positive)
+    _add_bench_ranking(benches)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    """The ``mentalsim`` parser: its options and every command, in the order of its help."""
+    parser = argparse.ArgumentParser(
+        prog="mentalsim",
+        description="Damage-avoiding manipulation planning by mental simulation.",
+    )
+    parser.add_argument("--version", action="version", version=f"mentalsim {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_plan(commands)
+    _add_simulate(commands)
+    _add_generate(commands)
+    _add_features(commands)
+    _add_calibrate_visibility(commands)
+    _add_reproduce(commands)
+
+    from mentalsim.app.cli import factory as factory_cli
+
+    factory_cli.add_commands(commands, positive=_positive, scale=_scale)
+    from mentalsim.app.cli import trainer as trainer_cli
+
+    trainer_cli.add_commands(commands, positive=_positive, scale=_scale)
+    _add_bench(commands)
     return parser
 
 

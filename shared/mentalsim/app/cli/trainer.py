@@ -358,10 +358,8 @@ def add_bench(benches, *, positive) -> None:
     bench.set_defaults(func=_cmd_bench_trainer)
 
 
-def add_commands(commands, *, positive, scale) -> None:
-    """Register the trainer subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
-    the main parser's argument types). ``bench trainer`` is added by :func:`add_bench`."""
-
+def _add_campaign(commands, *, positive, scale) -> None:
+    """Register ``mentalsim campaign create|show``."""
     campaign = commands.add_parser("campaign", help="trained campaigns (Algorithm 4)")
     actions = campaign.add_subparsers(dest="action", required=True, metavar="ACTION")
     create = actions.add_parser("create", help="create a trained campaign, queue its first scenes")
@@ -392,6 +390,9 @@ def add_commands(commands, *, positive, scale) -> None:
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=_cmd_campaign_show)
 
+
+def _add_dataset(commands, *, positive) -> None:
+    """Register ``mentalsim dataset export|replay|fit``."""
     dataset = commands.add_parser("dataset", help="planned data sets: export, replay, fit")
     datasets = dataset.add_subparsers(dest="action", required=True, metavar="ACTION")
     export = datasets.add_parser("export", help="a campaign's plans as a compact file")
@@ -433,9 +434,9 @@ def add_commands(commands, *, positive, scale) -> None:
     fit.add_argument("--json", action="store_true")
     fit.set_defaults(func=_cmd_dataset_fit)
 
-    trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
-    trainer.set_defaults(func=_cmd_trainer)
 
+def _add_model(commands, *, positive) -> None:
+    """Register ``mentalsim model list|rollback|unpin|install-shipped``."""
     model = commands.add_parser("model", help="the model registry")
     models = model.add_subparsers(dest="action", required=True, metavar="ACTION")
     listing = models.add_parser("list", help="model versions, newest first")
@@ -452,3 +453,13 @@ def add_commands(commands, *, positive, scale) -> None:
         "install-shipped", help="the shipped champions, for object sets without a model yet"
     )
     ship.set_defaults(func=_cmd_model_install_shipped)
+
+
+def add_commands(commands, *, positive, scale) -> None:
+    """Register the trainer subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
+    the main parser's argument types). ``bench trainer`` is added by :func:`add_bench`."""
+    _add_campaign(commands, positive=positive, scale=scale)
+    _add_dataset(commands, positive=positive)
+    trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
+    trainer.set_defaults(func=_cmd_trainer)
+    _add_model(commands, positive=positive)
