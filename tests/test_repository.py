@@ -1,8 +1,10 @@
 """The repository stands alone: its documentation links resolve inside it, and no file points
-into a folder beside the checkout that users do not have."""
+into a folder beside the checkout that users do not have. Its functions stay short enough to
+read (issue 18)."""
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 from pathlib import Path
@@ -20,6 +22,12 @@ _DEFINITION = re.compile(r"^\s{0,3}\[[^\]]+\]:\s*<?([^\s>]+)>?")
 _HEADING = re.compile(r"^#{1,6}\s+(.*?)(?:\s+#+)?\s*$")
 _SCHEME = re.compile(r"^[a-z][a-z0-9+.-]*:", re.IGNORECASE)
 _DOCS_REFERENCE = re.compile(r"(?<![\w./-])(docs/[\w./-]+\.md)(?:#([\w-]+))?")
+#: The longest a function may be: lines from its ``def`` to the end of its body.
+MAX_FUNCTION_LINES = 80
+#: The directories whose functions are held to it (to widen to ``shared`` and ``services``).
+SHORT_FUNCTION_DIRECTORIES = ("shared/mentalsim/app",)
+#: Generated-style code that is exempt: the database migrations.
+LONG_FUNCTION_EXEMPT = ("shared/mentalsim/factory/migrations",)
 
 
 def _files() -> list[str]:
@@ -147,3 +155,38 @@ def test_the_licence_is_the_mit_licence_that_pyproject_declares():
     assert project["license"] == "MIT"
     assert licence.startswith("MIT License\n\nCopyright (c) 2026 the mentalsim authors\n")
     assert 'THE SOFTWARE IS PROVIDED "AS IS", WITHOUT WARRANTY OF ANY KIND' in licence
+
+
+def _long_functions(root: Path, directories, limit: int) -> list[str]:
+    """``path:line name (lines)`` of each function in the ``.py`` files under ``directories``
+    of ``root`` (outside ``LONG_FUNCTION_EXEMPT``), nested ones included, longer than ``limit``
+    lines from its ``def`` to the end of its body (decorators excluded)."""
+    exempt = tuple(f"{directory}/" for directory in LONG_FUNCTION_EXEMPT)
+    long = []
+    for path in sorted(p for directory in directories for p in (root / directory).rglob("*.py")):
+        name = path.relative_to(root).as_posix()
+        if name.startswith(exempt):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), filename=name)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > limit:
+                    long.append(f"{name}:{node.lineno} {node.name} ({lines} lines)")
+    return long
+
+
+def test_no_function_outside_the_migrations_is_longer_than_80_lines():
+    assert _long_functions(ROOT, SHORT_FUNCTION_DIRECTORIES, MAX_FUNCTION_LINES) == []
+
+
+def test_the_length_check_counts_from_def_to_the_end_of_the_body_and_skips_the_migrations(
+    tmp_path,
+):
+    body = "".join(f"    x{k} = {k}\n" for k in range(80))
+    code = f"@decorator\ndef long():\n{body}\n\ndef short():\n    pass\n"
+    migrations = tmp_path / LONG_FUNCTION_EXEMPT[0]
+    migrations.mkdir(parents=True)
+    (tmp_path / "shared" / "long.py").write_text(code)
+    (migrations / "0001_long.py").write_text(code)
+    assert _long_functions(tmp_path, ["shared"], 80) == ["shared/long.py:2 long (81 lines)"]
+    assert _long_functions(tmp_path, ["shared"], 81) == []
