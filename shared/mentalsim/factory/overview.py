@@ -259,6 +259,24 @@ def night_history(
     count = max(1, int(hours * 3600 // bucket))
     start = last - timedelta(seconds=(count - 1) * bucket)
     starts = [start + timedelta(seconds=i * bucket) for i in range(count)]
+    return {
+        "now": now.isoformat() + "Z",
+        "bucket_seconds": bucket,
+        "buckets": [s.isoformat() + "Z" for s in starts],
+        "throughput": _throughput(session, starts, bucket),
+        "workers": _workers_per_state(session, starts, bucket, now, stale_after),
+        "changes": _recent_changes(session, start),
+        "failed": _failed_jobs(session),
+        "failed_total": session.scalar(
+            select(func.count()).select_from(Job).where(Job.status == JobStatus.FAILED)
+        ),
+    }
+
+
+def _throughput(session: Session, starts: list[datetime], bucket: int) -> dict[str, list[int]]:
+    """Per bucket: the samples stored by the jobs that finished in it, and those jobs, done
+    and failed."""
+    start, count = starts[0], len(starts)
     plans, done, failed = [0] * count, [0] * count, [0] * count
     for status, finished, samples in session.execute(
         select(Job.status, Job.finished_at, func.count(Sample.id))
@@ -271,6 +289,15 @@ def night_history(
             continue
         (done if status == JobStatus.DONE else failed)[i] += 1
         plans[i] += samples if status == JobStatus.DONE else 0
+    return {"plans": plans, "done": done, "failed": failed}
+
+
+def _workers_per_state(
+    session: Session, starts: list[datetime], bucket: int, now: datetime, stale_after: float
+) -> dict[str, list[float]]:
+    """Per state of :data:`HISTORY_STATES` and bucket, the time-weighted mean number of
+    workers in it (see :func:`night_history`)."""
+    start, count, last = starts[0], len(starts), starts[-1]
     workers = {state: [0.0] * count for state in HISTORY_STATES}
     end = last + timedelta(seconds=bucket)
     elapsed = max((now - last).total_seconds(), 1e-6)  # of the bucket holding now, so far
@@ -289,18 +316,7 @@ def night_history(
 
     heartbeats = dict(session.execute(select(Worker.name, Worker.heartbeat_at)).all())
     for name in sorted(heartbeats):
-        before = session.scalar(  # the state it was in when the range began
-            select(WorkerState.state)
-            .where(WorkerState.worker == name, WorkerState.at < start)
-            .order_by(WorkerState.at.desc(), WorkerState.id.desc())
-            .limit(1)
-        )
-        marks = [(start, before)] if before is not None else []
-        marks += session.execute(
-            select(WorkerState.at, WorkerState.state)
-            .where(WorkerState.worker == name, WorkerState.at >= start)
-            .order_by(WorkerState.at, WorkerState.id)
-        ).all()
+        marks = _state_marks(session, name, start)
         for (at, state), nxt in zip(marks, [*marks[1:], (None, None)], strict=True):
             if nxt[0] is not None:
                 spend(state, at, nxt[0])
@@ -311,7 +327,29 @@ def night_history(
                 spend(WorkerStatus.LOST, max(at, silent), now)
             else:
                 spend(state, at, now)
-    changes = [
+    return workers
+
+
+def _state_marks(session: Session, name: str, start: datetime) -> list[tuple[datetime, str]]:
+    """Worker ``name``'s (time, state) changes from ``start`` on, led by the state it was in
+    when the range began."""
+    before = session.scalar(
+        select(WorkerState.state)
+        .where(WorkerState.worker == name, WorkerState.at < start)
+        .order_by(WorkerState.at.desc(), WorkerState.id.desc())
+        .limit(1)
+    )
+    marks = [(start, before)] if before is not None else []
+    return marks + list(session.execute(
+        select(WorkerState.at, WorkerState.state)
+        .where(WorkerState.worker == name, WorkerState.at >= start)
+        .order_by(WorkerState.at, WorkerState.id)
+    ).all())  # fmt: skip
+
+
+def _recent_changes(session: Session, start: datetime) -> list[dict[str, Any]]:
+    """The latest :data:`HISTORY_ROWS` state changes from ``start`` on, newest first."""
+    return [
         {"worker": w, "state": state, "at": at.isoformat() + "Z"}
         for w, state, at in session.execute(
             select(WorkerState.worker, WorkerState.state, WorkerState.at)
@@ -320,7 +358,11 @@ def night_history(
             .limit(HISTORY_ROWS)
         )
     ]
-    failed_jobs = [
+
+
+def _failed_jobs(session: Session) -> list[dict[str, Any]]:
+    """The latest :data:`HISTORY_ROWS` failed jobs, any time, with reason, campaign and scene."""
+    return [
         {
             "job": job_id,
             "campaign": campaign,
@@ -348,15 +390,3 @@ def night_history(
             .limit(HISTORY_ROWS)
         )
     ]
-    return {
-        "now": now.isoformat() + "Z",
-        "bucket_seconds": bucket,
-        "buckets": [s.isoformat() + "Z" for s in starts],
-        "throughput": {"plans": plans, "done": done, "failed": failed},
-        "workers": workers,
-        "changes": changes,
-        "failed": failed_jobs,
-        "failed_total": session.scalar(
-            select(func.count()).select_from(Job).where(Job.status == JobStatus.FAILED)
-        ),
-    }
