@@ -295,7 +295,7 @@ def test_an_interrupted_runs_partial_data_set_continues_with_the_same_plans(run,
     "args, message",
     [
         (["--scenes", "2"], "--scenes must be at least 3"),
-        (["--scenario", "moon"], "invalid choice: 'moon'"),
+        (["--scenario", "moon"], "unknown scenario 'moon': choose from logistics, supermarket"),
         (["--variants", "0"], "expected a positive integer, got '0'"),
     ],
 )

@@ -49,8 +49,9 @@ from tqdm import tqdm
 from mentalsim.errors import MentalsimError
 from mentalsim.factory.settings import redacted
 from mentalsim.repetitions import default_processes
+from mentalsim.scenarios import BUILTIN_SCENARIOS
 
-SCENARIOS = ("logistics", "supermarket")
+SCENARIOS = tuple(BUILTIN_SCENARIOS)  # the registry's scenarios, in its order
 STRATEGIES = ("learned", "planner", "random", "highest_first", "nearest_first")
 #: The paper's sizes (Sections 6.2.3, 6.2.6-6.2.7) and the reduced ones of ``--quick``.
 FULL = {"scenes": 80, "variants": 5, "repetitions": 100, "splits": 100, "executions": 5}
@@ -97,8 +98,6 @@ class Config:
         return self.processes or default_processes()
 
     def check(self) -> None:
-        from mentalsim.scenarios import BUILTIN_SCENARIOS
-
         unknown = [s for s in self.scenarios if s not in BUILTIN_SCENARIOS]
         if unknown or not self.scenarios:
             raise ReproductionError(

@@ -80,6 +80,8 @@ def champion_paths(models: list[str], scenarios=SCENARIOS) -> dict[str, Path]:
             )
     out = {}
     for name in scenarios:
+        if name not in BUILTIN_SCENARIOS:
+            raise MentalsimError(f"unknown scenario {name!r}: choose from {', '.join(SCENARIOS)}")
         key = object_set_key(BUILTIN_SCENARIOS[name].object_set)
         path = files.get(name, directory / f"{key}.json")
         if not path.is_file():

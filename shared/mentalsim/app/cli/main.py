@@ -496,7 +496,7 @@ def _add_reproduce(commands) -> None:
     r = commands.add_parser(
         "reproduce", help="the paper's experiments: Table 2, Figs. 11-14, damage vs baselines"
     )
-    r.add_argument("--scenario", choices=("logistics", "supermarket"), help="(default: both)")
+    r.add_argument("--scenario", help="a built-in scenario (default: all of them)")
     r.add_argument("--scenes", type=_positive, help="base scenes per scenario (80; quick 20)")
     r.add_argument("--variants", type=_positive, help="variants per scene (5; quick 3)")
     r.add_argument("--repetitions", type=_positive, help="plans per variant (100; quick 20)")
@@ -581,9 +581,7 @@ def _add_bench_strategy(benches) -> None:
         help="a scenario's champion JSON, or a directory of <object set key>.json "
         "(default: the shipped champions); repeatable",
     )  # fmt: skip
-    strategy.add_argument(
-        "--scenario", choices=("logistics", "supermarket"), help="(default: both)"
-    )
+    strategy.add_argument("--scenario", help="a built-in scenario (default: all of them)")
     strategy.add_argument("--scenes", type=_positive, default=40, help="scenes per scenario (40)")
     strategy.add_argument("--draws", type=_positive, default=5, help="noise draws per scene")
     strategy.add_argument("--seed", type=int, help="scene seed (default: the held-out one)")
