@@ -456,6 +456,24 @@ def test_a_campaign_that_would_generate_too_much_in_one_request_is_a_422_at_once
     assert client.get("/v1/campaigns/big").status_code == 404  # nothing was stored
 
 
+def test_a_campaign_request_has_the_bounds_of_the_campaign_spec(client):
+    """One set of rules (``CampaignSpec``): the API's schema carries its bounds, and a rule
+    between fields gets the CLI's message."""
+    from mentalsim_api.schemas import CampaignCreate
+    from pydantic import TypeAdapter
+
+    spec = TypeAdapter(CampaignSpec).json_schema()["properties"]
+    request = CampaignCreate.model_json_schema()["properties"]
+    for field in ("name", "batch", "max_scenes", "variants", "repetitions", "seed"):
+        for bound in ("minimum", "maximum", "minLength", "maxLength", "pattern"):
+            assert request[field].get(bound) == spec[field].get(bound), (field, bound)
+    assert request["initial"]["minimum"] == spec["initial"]["anyOf"][0]["minimum"] == 3
+    body = {"name": "short", "scenario": "logistics", "initial": 10, "max_scenes": 5}
+    response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})
+    assert response.status_code == 422
+    assert response.json()["detail"] == "max_scenes (5) must not be below initial (10)"
+
+
 def test_creating_a_campaign_whose_name_is_taken_is_a_409(client):
     body = {"name": "api", "scenario": "logistics", "initial": 3, "max_scenes": 3}
     response = client.post("/v1/campaigns", json=body, headers={"X-API-Key": KEY})

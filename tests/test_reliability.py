@@ -258,9 +258,9 @@ def test_two_concurrent_enqueues_into_one_campaign_store_four_different_scenes(
         monkeypatch.setenv("DATABASE_URL", url)
         monkeypatch.setenv("REDIS_URL", f"redis://127.0.0.1:{free_port()}/0")  # nobody there
         with ThreadPoolExecutor(2) as pool:
-            stored = list(pool.map(lambda _: enqueue_campaign(
-                "c", scenario_name="logistics", scenes=2, variants=1, repetitions=1
-            ), range(2)))  # fmt: skip
+            spec = CampaignSpec(name="c", scenario="logistics", object_set=[], variants=1,
+                                repetitions=1)  # fmt: skip
+            stored = list(pool.map(lambda _: enqueue_campaign(spec, scenes=2), range(2)))
         engine = make_engine(url)
         with make_sessions(engine)() as session:
             rows = session.execute(select(Scene.index, Variant.scene_json).join(Variant)).all()

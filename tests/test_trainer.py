@@ -461,23 +461,33 @@ def test_a_worker_computes_the_features_in_its_campaigns_encoding(sessions):
         assert features["names"] == feature_names(4, encoding)  # {}: made before encodings
 
 
-def test_campaign_create_names_a_bad_option_in_one_line(sessions, monkeypatch, capsys):
+def test_campaign_create_and_enqueue_name_a_bad_option_in_one_line(sessions, monkeypatch, capsys):
+    """The options are checked by the campaign spec (the API's bounds too), before anything is
+    generated or stored."""
+    from mentalsim.factory.storage import Campaign
+
     monkeypatch.setenv("DATABASE_URL", str(sessions.kw["bind"].url))
-    assert main(["campaign", "create", "c", "--scenario", "logistics", "--initial", "2"]) == 2
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1 and "--initial must be at least 3" in error
-    args = ["campaign", "create", "c", "--scenario", "logistics", "--max-scenes", "5"]
-    assert main(args) == 2
-    assert "--max-scenes (5) must not be below --initial (10)" in capsys.readouterr().err
-    assert main(["campaign", "show", "nothing"]) == 2
-    assert "no campaign 'nothing'" in capsys.readouterr().err
-    for option, message in (
-        ("--rejected-samples", "--rejected-samples must be discard or keep, got 'maybe'"),
-        ("--pair-weights", "--pair-weights must be none or regret, got 'maybe'"),
-    ):
-        assert main(["campaign", "create", "c", "--scenario", "logistics", option, "maybe"]) == 2
+    create = ["campaign", "create", "c", "--scenario", "logistics"]
+    for options, message in (
+        (["--initial", "2"], "--initial: Input should be greater than or equal to 3, got 2"),
+        (["--max-scenes", "5"], "max_scenes (5) must not be below initial (10)"),
+        (["--variants", "0"], "--variants: Input should be greater than or equal to 1, got 0"),
+        (["--noise", "nan"], "--noise: Input should be a finite number, got nan"),
+        (["--rejected-samples", "maybe"],
+         "--rejected-samples: Input should be 'discard' or 'keep', got 'maybe'"),
+        (["--pair-weights", "maybe"],
+         "--pair-weights: Input should be 'none' or 'regret', got 'maybe'"),
+    ):  # fmt: skip
+        assert main([*create, *options]) == 2
         error = capsys.readouterr().err
         assert error.count("\n") == 1 and message in error
+    assert main(["enqueue", "--campaign", "a b", "--repetitions", "0"]) == 2
+    error = capsys.readouterr().err
+    assert "--name: String should match pattern" in error and "--repetitions: Input" in error
+    assert main(["campaign", "show", "nothing"]) == 2
+    assert "no campaign 'nothing'" in capsys.readouterr().err
+    with sessions() as session:
+        assert session.query(Campaign).count() == 0
 
 
 def test_campaign_show_names_the_training_policy(sessions, monkeypatch, capsys):

@@ -18,13 +18,14 @@ from pydantic import (
     Field,
     StrictFloat,
     StrictInt,
+    create_model,
     model_validator,
 )
 
 from mentalsim.cost import LOST_COST
 from mentalsim.damage import BASELINES
+from mentalsim.factory.jobs import CampaignSpec, Initial
 from mentalsim.factory.storage import JobStatus, ModelStatus
-from mentalsim.factory.training import PAIR_WEIGHTS, REJECTED_SAMPLES
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.sequencing import VERIFY_BUDGET, VERIFY_COST_PER_NODE
 from mentalsim.whatif import REPLAY_FPS, STRATEGIES
@@ -145,30 +146,13 @@ class SequencePublic(BaseModel):
     )
 
 
-class CampaignCreate(BaseModel):
+class _RequestSize(BaseModel):
+    """The API's own bound on a campaign request (admission, not campaign semantics)."""
+
     model_config = ConfigDict(extra="forbid")
 
-    name: Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[\w.-]+$")]
-    scenario: ScenarioName
-    initial: Annotated[StrictInt, Field(ge=3, le=1000)] = 10
-    batch: Annotated[StrictInt, Field(ge=1, le=1000)] = 5
-    max_scenes: Annotated[StrictInt, Field(ge=3, le=10000)] = 80
-    variants: Annotated[StrictInt, Field(ge=1, le=100)] = 5
-    repetitions: Annotated[StrictInt, Field(ge=1, le=1000)] = 100
-    seed: Annotated[StrictInt, Field(ge=0, le=2**31)] = 0
-    rejected_samples: Literal[REJECTED_SAMPLES] | None = Field(
-        None,
-        description="samples of a batch whose model the gate rejects: left out of later "
-        "trainings (discard, Algorithm 4 line 8) or kept; null: the trainer's default",
-    )
-    pair_weights: Literal[PAIR_WEIGHTS] | None = Field(
-        None,
-        description="pairwise examples weigh alike (none) or by the planner's regret of their "
-        "inversion (regret); null: the trainer's default",
-    )
-
     @model_validator(mode="after")
-    def _bounded(self) -> CampaignCreate:
+    def _bounded(self) -> _RequestSize:
         for what, size, limit in (
             ("initial x variants", self.initial * self.variants, MAX_REQUEST_VARIANTS),
             ("batch x variants", self.batch * self.variants, MAX_REQUEST_VARIANTS),
@@ -177,6 +161,36 @@ class CampaignCreate(BaseModel):
             if size > limit:
                 raise ValueError(f"{what} is {size} variant scenes, more than {limit}")
         return self
+
+
+def _spec_field(name: str) -> tuple[Any, Any]:
+    field = CampaignSpec.__pydantic_fields__[name]
+    return field.annotation, field
+
+
+#: ``POST /v1/campaigns``: a trained campaign on a built-in scenario, with the options, bounds,
+#: defaults and descriptions of :class:`mentalsim.factory.jobs.CampaignSpec` (validated there
+#: again, by the same rules, when the route builds the spec) and the request-size bounds above.
+CampaignCreate = create_model(
+    "CampaignCreate",
+    __base__=_RequestSize,
+    __module__=__name__,
+    name=_spec_field("name"),
+    scenario=(ScenarioName, ...),
+    initial=(Initial, 10),
+    **{
+        name: _spec_field(name)
+        for name in (
+            "batch",
+            "max_scenes",
+            "variants",
+            "repetitions",
+            "seed",
+            "rejected_samples",
+            "pair_weights",
+        )
+    },  # fmt: skip
+)
 
 
 class ScenesEnqueue(BaseModel):

@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
 from mentalsim.factory.jobs import (
     CampaignSpec,
+    campaign_params,
     campaign_scenario,
     enqueue_scenes,
     new_campaign,
@@ -74,23 +75,6 @@ class UnknownCampaignError(CampaignError, NotFoundError):
     """No campaign has that name, or it has no scene of that index (HTTP 404)."""
 
 
-def check_spec(spec: CampaignSpec) -> None:
-    if spec.initial is None:
-        raise CampaignError("a trained campaign needs its number of initial scenes")
-    if spec.initial < 3:
-        raise CampaignError(
-            f"--initial must be at least 3 (two training scenes and one test scene), "
-            f"got {spec.initial}"
-        )
-    if spec.max_scenes < spec.initial:
-        raise CampaignError(
-            f"--max-scenes ({spec.max_scenes}) must not be below --initial ({spec.initial})"
-        )
-    if spec.batch < 1 or spec.variants < 1 or spec.repetitions < 1:
-        raise CampaignError("--batch, --variants and --repetitions must be positive")
-    Policy.named(spec.rejected_samples, spec.pair_weights)
-
-
 def batch_range(params: dict[str, Any], batch: int) -> range:
     """Indices of the base scenes of ``batch`` (0 = the initial scenes)."""
     initial, size, top = int(params["initial"]), int(params["batch"]), int(params["max_scenes"])
@@ -112,11 +96,13 @@ def create_campaign(
     """Create a trained campaign and enqueue its initial scenes (batch 0), in one transaction:
     of two concurrent creates of one name, one stores its batch and the other raises
     :class:`CampaignExistsError`, before or after generating its scenes."""
-    check_spec(spec)
+    if spec.initial is None:
+        raise CampaignError("a trained campaign needs its number of initial scenes")
     with sessions() as session:
         _check_name_free(session, spec.name)
     scenario = spec_scenario(spec)
-    groups, object_set = _generate(scenario, spec, batch_range(_params(spec), 0), progress)
+    params = campaign_params(spec, scenario)
+    groups, object_set = _generate(scenario, params, batch_range(params, 0), progress)
     spec = replace(spec, object_set=object_set)
     try:
         with sessions.begin() as session:
@@ -134,20 +120,17 @@ def _check_name_free(session: Session, name: str) -> None:
         raise CampaignExistsError(f"campaign {name!r} exists already")
 
 
-def _params(spec: CampaignSpec) -> dict[str, Any]:
-    return {"initial": spec.initial, "batch": spec.batch, "max_scenes": spec.max_scenes}
-
-
-def _generate(scenario: Scenario, params, indices: range, progress: bool):
+def _generate(scenario: Scenario, params: dict[str, Any], indices: range, progress: bool):
+    """The base scenes ``indices`` of a campaign of ``params`` (:func:`campaign_params`), with
+    their variants, and the object set they share."""
     from mentalsim.generation import generate_scenes
 
-    get = params.get if isinstance(params, dict) else lambda k: getattr(params, k)
     groups = generate_scenes(
         scenario,
         len(indices),
-        seed=int(get("seed")),
-        variants=int(get("variants")),
-        types=get("types"),
+        seed=int(params["seed"]),
+        variants=int(params["variants"]),
+        types=params.get("types"),
         first=indices.start,
         progress=progress,
     )

@@ -23,10 +23,13 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import timedelta
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import pydantic
+import pydantic.dataclasses
 from celery.exceptions import SoftTimeLimitExceeded
+from pydantic import ConfigDict, Field, InstanceOf, StrictInt
 from sqlalchemy import Text, func, literal, or_, select, update
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
@@ -48,6 +51,7 @@ from mentalsim.factory.storage import (
     database_now,
     db_utcnow,
 )
+from mentalsim.factory.training import PAIR_WEIGHTS, REJECTED_SAMPLES, Policy
 from mentalsim.scenarios import (
     Scenario,
     is_builtin,
@@ -68,26 +72,78 @@ class JobError(MentalsimError):
     """A job cannot be done: its reason is stored with the failed job."""
 
 
-@dataclass(frozen=True)
+#: The number of initial scenes of a trained campaign (batch 0): two training scenes and one test
+#: scene at least.
+Initial = Annotated[
+    StrictInt, Field(ge=3, le=1000, description="base scenes of batch 0 (paper: 10)")
+]
+
+
+@pydantic.dataclasses.dataclass(frozen=True, config=ConfigDict(extra="forbid"))
 class CampaignSpec:
-    name: str
+    """What a campaign plans, validated once, here: a bad option raises pydantic's
+    ``ValidationError`` naming it. The API's request schema is derived from these fields
+    (``mentalsim_api.schemas.CampaignCreate``), the CLI's options carry their names."""
+
+    name: Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[\w.-]+$")]
     #: A built-in scenario's name, a user scenario's file, or the scenario itself; a user
     #: scenario is stored by value with the campaign (:func:`campaign_scenario`).
-    scenario: str | Scenario
+    scenario: str | InstanceOf[Scenario]
     object_set: list[str]
-    variants: int = 5
-    repetitions: int = 100
-    seed: int = 0
-    noise: float = 1.0
+    variants: Annotated[
+        StrictInt, Field(ge=1, le=100, description="noisy variants per base scene (paper: 5)")
+    ] = 5
+    repetitions: Annotated[
+        StrictInt, Field(ge=1, le=1000, description="plans per variant, for w_ij (paper: 100)")
+    ] = 100
+    seed: Annotated[StrictInt, Field(ge=0, le=2**31, description="seed of the scenes")] = 0
+    noise: Annotated[
+        float, Field(ge=0, le=10, allow_inf_nan=False, description="scale of the planning noise")
+    ] = 1.0
     #: A trained campaign (Algorithm 4, ``mentalsim campaign create``): the trainer plans it
     #: batch by batch. ``None`` for a campaign that is only planned (``mentalsim enqueue``).
-    initial: int | None = None
-    batch: int = 5
-    max_scenes: int = 80
+    initial: Initial | None = None
+    batch: Annotated[StrictInt, Field(ge=1, le=1000, description="base scenes per later batch")] = 5
+    max_scenes: Annotated[
+        StrictInt, Field(ge=3, le=10_000, description="base scenes in all (paper: 80)")
+    ] = 80
     types: list[str] | None = None
     #: The training policy (:class:`mentalsim.factory.training.Policy`); None: its default.
-    rejected_samples: str | None = None
-    pair_weights: str | None = None
+    rejected_samples: Literal[REJECTED_SAMPLES] | None = Field(
+        None,
+        description="samples of a batch whose model the gate rejects: left out of later "
+        "trainings (discard, Algorithm 4 line 8) or kept; null: the trainer's default",
+    )
+    pair_weights: Literal[PAIR_WEIGHTS] | None = Field(
+        None,
+        description="pairwise examples weigh alike (none) or by the planner's regret of their "
+        "inversion (regret); null: the trainer's default",
+    )
+
+    def __post_init__(self) -> None:
+        if self.initial is not None and self.max_scenes < self.initial:
+            raise ValueError(
+                f"max_scenes ({self.max_scenes}) must not be below initial ({self.initial})"
+            )
+
+
+class CampaignSpecError(MentalsimError):
+    """A campaign option is out of its bounds."""
+
+
+def campaign_spec(*, spelling: Callable[[str], str] = str, **options: Any) -> CampaignSpec:
+    """``CampaignSpec(**options)``, or a :class:`CampaignSpecError` naming every bad option as
+    ``spelling`` spells it (the CLI: ``--max-scenes``)."""
+    try:
+        return CampaignSpec(**options)
+    except pydantic.ValidationError as error:
+        problems = [
+            f"{spelling(str(e['loc'][0]))}: {e['msg']}, got {e['input']!r}"
+            if e["loc"]
+            else str(e.get("ctx", {}).get("error", e["msg"]))
+            for e in error.errors()
+        ]
+        raise CampaignSpecError("; ".join(problems)) from None
 
 
 def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
@@ -98,40 +154,42 @@ def get_or_create_campaign(session: Session, spec: CampaignSpec) -> Campaign:
 
 
 def new_campaign(session: Session, spec: CampaignSpec) -> Campaign:
-    """Add the campaign ``spec`` describes; its variants' features are computed in the feature
-    encoding that is the default now, and a trained campaign's policy options left None get
-    the defaults of now. A name taken meanwhile raises ``IntegrityError`` at the flush."""
-    from mentalsim.factory.training import Policy
-    from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
-
+    """Add the campaign ``spec`` describes (its params: :func:`campaign_params`). A name taken
+    meanwhile raises ``IntegrityError`` at the flush."""
     scenario = spec_scenario(spec)
     campaign = Campaign(
         name=spec.name,
         scenario=scenario.name,
         object_set=list(spec.object_set),
-        params=({} if is_builtin(scenario) else {"scenario": scenario_to_dict(scenario)})
-        | {
-            "variants": spec.variants,
-            "repetitions": spec.repetitions,
-            "seed": spec.seed,
-            "noise": spec.noise,
-            "feature_encoding": DEFAULT_ENCODING,
-        }
-        | (
-            {}
-            if spec.initial is None
-            else {
-                "initial": spec.initial,
-                "batch": spec.batch,
-                "max_scenes": spec.max_scenes,
-                "types": list(spec.types) if spec.types else None,
-            }
-            | asdict(Policy.named(spec.rejected_samples, spec.pair_weights))
-        ),
+        params=campaign_params(spec, scenario),
     )
     session.add(campaign)
     session.flush()
     return campaign
+
+
+def campaign_params(spec: CampaignSpec, scenario: Scenario) -> dict[str, Any]:
+    """The ``campaigns.params`` of ``spec``: its variants' features are computed in the feature
+    encoding that is the default now, a trained campaign's policy options left None get the
+    defaults of now, and a user scenario is stored by value."""
+    from mentalsim.features import DEFAULT_ENCODING  # pybullet only where features are made
+
+    params = {} if is_builtin(scenario) else {"scenario": scenario_to_dict(scenario)}
+    params |= {
+        "variants": spec.variants,
+        "repetitions": spec.repetitions,
+        "seed": spec.seed,
+        "noise": spec.noise,
+        "feature_encoding": DEFAULT_ENCODING,
+    }
+    if spec.initial is not None:
+        params |= {
+            "initial": spec.initial,
+            "batch": spec.batch,
+            "max_scenes": spec.max_scenes,
+            "types": list(spec.types) if spec.types else None,
+        } | asdict(Policy.named(spec.rejected_samples, spec.pair_weights))
+    return params
 
 
 def spec_scenario(spec: CampaignSpec) -> Scenario:
@@ -517,7 +575,6 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
     Samples of a batch the gate has judged already (a job that finished late) follow its
     verdict: under the discard policy a rejected batch's samples are stored rejected, as its
     others were marked (Algorithm 4, line 8), so they never reach a later training set."""
-    from mentalsim.factory.training import Policy
 
     with sessions.begin() as session:
         finished = session.execute(

@@ -43,14 +43,7 @@ def _send(state, job_ids: list[int]) -> bool:
 )  # fmt: skip
 def post_campaign(body: CampaignCreate, state: StateDep) -> CampaignCreated:
     """Create a trained campaign (Algorithm 4) and queue its initial scenes."""
-    from mentalsim.factory.jobs import CampaignSpec
-
-    spec = CampaignSpec(
-        name=body.name, scenario=body.scenario, object_set=[], variants=body.variants,
-        repetitions=body.repetitions, seed=body.seed, initial=body.initial, batch=body.batch,
-        max_scenes=body.max_scenes, rejected_samples=body.rejected_samples,
-        pair_weights=body.pair_weights,
-    )  # fmt: skip
+    spec = jobs.campaign_spec(object_set=[], **body.model_dump())
     campaign = create_campaign(
         state.sessions, spec, send=partial(send_jobs, producer(state.settings))
     )

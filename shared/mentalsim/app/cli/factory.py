@@ -9,6 +9,7 @@ import socket
 import sys
 import time
 
+from mentalsim.app.cli.options import add_campaign_options, campaign_spec
 from mentalsim.errors import MentalsimError
 
 
@@ -115,43 +116,24 @@ def _cmd_migrate(args) -> int:
 
 
 def _cmd_enqueue(args) -> int:
-    enqueue_campaign(
-        args.campaign,
-        scenario_name=args.scenario,
-        scenes=args.scenes,
-        variants=args.variants,
-        repetitions=args.repetitions,
-        seed=args.seed,
-        noise=args.noise,
-        types=args.types.split(",") if args.types else None,
-        scene_files=args.scene,
-    )
+    spec = campaign_spec(args, name=args.campaign, object_set=[])
+    enqueue_campaign(spec, scenes=args.scenes, scene_files=args.scene)
     return 0
 
 
 _ENQUEUE_TRIES = 5
 
 
-def enqueue_campaign(
-    name: str,
-    *,
-    scenario_name: str,
-    scenes: int,
-    variants: int,
-    repetitions: int,
-    seed: int = 0,
-    noise: float = 1.0,
-    types: list[str] | None = None,
-    scene_files: list[str] | None = None,
-) -> list[int]:
-    """Generate (or read) scenes, store them with their jobs, and send the job ids."""
+def enqueue_campaign(spec, *, scenes: int, scene_files: list[str] | None = None) -> list[int]:
+    """Generate ``scenes`` base scenes of campaign ``spec`` (or read ``scene_files``), store
+    them with their jobs, and send the job ids; the campaign is created if new."""
+    from dataclasses import replace
     from functools import partial
 
     from sqlalchemy.exc import IntegrityError
 
     from mentalsim.errors import ConflictError
     from mentalsim.factory.jobs import (
-        CampaignSpec,
         enqueue_scenes,
         get_or_create_campaign,
         next_scene_index,
@@ -170,33 +152,34 @@ def enqueue_campaign(
     sessions = make_sessions(engine)
     for attempt in range(_ENQUEUE_TRIES):  # another enqueue may store scenes meanwhile
         with sessions.begin() as session:
-            first = next_scene_index(session, name)
+            first = next_scene_index(session, spec.name)
         if scene_files:
             groups, first = [[load_scene(path)] for path in scene_files], None
             scenario = groups[0][0].scenario
         else:
-            scenario = load_scenario(scenario_name)
-            groups = generate_scenes(scenario, scenes, seed=seed, variants=variants, types=types,
-                                     first=first, progress=sys.stderr.isatty())  # fmt: skip
+            scenario = load_scenario(spec.scenario)
+            groups = generate_scenes(scenario, scenes, seed=spec.seed, variants=spec.variants,
+                                     types=spec.types, first=first,
+                                     progress=sys.stderr.isatty())  # fmt: skip
         object_set = sorted(o.type.name for o in groups[0][0].objects)
-        spec = CampaignSpec(
-            name=name, scenario=scenario, object_set=object_set, variants=variants,
-            repetitions=repetitions, seed=seed, noise=noise,
-        )  # fmt: skip
         try:
             with sessions.begin() as session:
-                campaign = get_or_create_campaign(session, spec)
+                campaign = get_or_create_campaign(
+                    session, replace(spec, scenario=scenario, object_set=object_set)
+                )
                 if campaign.scenario != scenario.name or campaign.object_set != object_set:
                     raise MentalsimError(
-                        f"campaign {name!r} plans {campaign.scenario} scenes of "
+                        f"campaign {spec.name!r} plans {campaign.scenario} scenes of "
                         f"{campaign.object_set}, not {scenario.name} scenes of {object_set}"
                     )
                 job_ids = enqueue_scenes(session, campaign, groups, first=first)
             break
         except (ConflictError, IntegrityError) as error:  # generated for a taken index: again
             if attempt + 1 == _ENQUEUE_TRIES:
-                raise ConflictError(f"campaign {name!r} kept growing: enqueue again") from error
-    print(f"campaign {name}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
+                raise ConflictError(
+                    f"campaign {spec.name!r} kept growing: enqueue again"
+                ) from error
+    print(f"campaign {spec.name}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
     if not send_queued(sessions, partial(send_jobs, producer(settings)), job_ids):
         print("the broker is down: the jobs stay queued and are sent when a worker runs")
     engine.dispose()
@@ -317,11 +300,7 @@ def add_commands(commands, *, positive, scale) -> None:
     enqueue.add_argument("--campaign", required=True, help="campaign name (created if new)")
     enqueue.add_argument("--scenario", default="logistics", help="scenario of generated scenes")
     enqueue.add_argument("--scenes", type=positive, default=10, help="base scenes to generate")
-    enqueue.add_argument("--variants", type=positive, default=5, help="variants per scene")
-    enqueue.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
-    enqueue.add_argument("--seed", type=int, default=0)
-    enqueue.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
-    enqueue.add_argument("--types", help="comma-separated object types of generated scenes")
+    add_campaign_options(enqueue)
     enqueue.add_argument("--scene", nargs="+", help="queue these scene files instead")
     enqueue.set_defaults(func=_cmd_enqueue)
 

@@ -664,7 +664,7 @@ def _build_parser() -> argparse.ArgumentParser:
     factory_cli.add_commands(commands, positive=_positive, scale=_scale)
     from mentalsim.app.cli import trainer as trainer_cli
 
-    trainer_cli.add_commands(commands, positive=_positive, scale=_scale)
+    trainer_cli.add_commands(commands, positive=_positive)
     _add_bench(commands)
     return parser
 

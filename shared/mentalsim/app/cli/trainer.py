@@ -10,6 +10,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from mentalsim.app.cli.options import add_campaign_options, campaign_spec
+
 
 def _sessions():
     from mentalsim.factory.settings import load_settings
@@ -24,33 +26,18 @@ def _cmd_campaign_create(args) -> int:
     from functools import partial
 
     from mentalsim.factory.campaigns import create_campaign
-    from mentalsim.factory.jobs import CampaignSpec
     from mentalsim.factory.queue import producer, send_jobs
     from mentalsim.scenarios import load_scenario
 
+    spec = campaign_spec(args, scenario=load_scenario(args.scenario), object_set=[])
     settings, sessions = _sessions()
-    spec = CampaignSpec(
-        name=args.name,
-        scenario=load_scenario(args.scenario),
-        object_set=[],  # filled from the generated scenes
-        variants=args.variants,
-        repetitions=args.repetitions,
-        seed=args.seed,
-        noise=args.noise,
-        initial=args.initial,
-        batch=args.batch,
-        max_scenes=args.max_scenes,
-        types=args.types.split(",") if args.types else None,
-        rejected_samples=args.rejected_samples,
-        pair_weights=args.pair_weights,
-    )
     campaign = create_campaign(
         sessions, spec, send=partial(send_jobs, producer(settings)), progress=sys.stderr.isatty()
     )
     print(
-        f"campaign {campaign.name}: {args.initial} initial scenes of {campaign.object_set} queued "
-        f"({args.initial * args.variants} jobs); the trainer plans up to {args.max_scenes} "
-        f"scenes in batches of {args.batch}; rejected batches' samples: "
+        f"campaign {campaign.name}: {spec.initial} initial scenes of {campaign.object_set} queued "
+        f"({spec.initial * spec.variants} jobs); the trainer plans up to {spec.max_scenes} "
+        f"scenes in batches of {spec.batch}; rejected batches' samples: "
         f"{campaign.params['rejected_samples']}, pair weights: {campaign.params['pair_weights']}"
     )
     return 0
@@ -357,21 +344,17 @@ def add_bench(benches, *, positive) -> None:
     bench.set_defaults(func=_cmd_bench_trainer)
 
 
-def _add_campaign(commands, *, positive, scale) -> None:
-    """Register ``mentalsim campaign create|show``."""
+def _add_campaign(commands) -> None:
+    """Register ``mentalsim campaign create|show``; :mod:`.options` checks the options."""
     campaign = commands.add_parser("campaign", help="trained campaigns (Algorithm 4)")
     actions = campaign.add_subparsers(dest="action", required=True, metavar="ACTION")
     create = actions.add_parser("create", help="create a trained campaign, queue its first scenes")
     create.add_argument("name", help="campaign name")
     create.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
-    create.add_argument("--initial", type=positive, default=10, help="initial scenes (batch 0)")
-    create.add_argument("--batch", type=positive, default=5, help="scenes per later batch")
-    create.add_argument("--max-scenes", type=positive, default=80, help="scenes in all")
-    create.add_argument("--variants", type=positive, default=5, help="variants per scene")
-    create.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
-    create.add_argument("--seed", type=int, default=0)
-    create.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
-    create.add_argument("--types", help="comma-separated object types (default: the scenario's)")
+    create.add_argument("--initial", type=int, default=10, help="initial scenes (batch 0)")
+    create.add_argument("--batch", type=int, default=5, help="scenes per later batch")
+    create.add_argument("--max-scenes", type=int, default=80, help="scenes in all")
+    add_campaign_options(create)
     create.add_argument(
         "--rejected-samples", metavar="discard|keep",
         help="samples of a batch whose model the gate rejects: discard them from later trainings "
@@ -454,10 +437,10 @@ def _add_model(commands, *, positive) -> None:
     ship.set_defaults(func=_cmd_model_install_shipped)
 
 
-def add_commands(commands, *, positive, scale) -> None:
-    """Register the trainer subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
-    the main parser's argument types). ``bench trainer`` is added by :func:`add_bench`."""
-    _add_campaign(commands, positive=positive, scale=scale)
+def add_commands(commands, *, positive) -> None:
+    """Register the trainer subcommands on the ``mentalsim`` parser (``positive``: the main
+    parser's argument type). ``bench trainer`` is added by :func:`add_bench`."""
+    _add_campaign(commands)
     _add_dataset(commands, positive=positive)
     trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
     trainer.set_defaults(func=_cmd_trainer)
