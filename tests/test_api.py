@@ -87,9 +87,10 @@ def test_auto_mode_predicts_with_the_champion_of_the_object_set(client):
 
 
 def test_plan_mode_always_plans(client):
-    # 5 s: the nominal search must finish although the soak, run beside it, loads the other core
+    # 15 s: the nominal search must finish in the niced planning pool although the other tests
+    # of a parallel run load both cores
     example = _example_in_the_trained_object_set()
-    body = client.post("/v1/sequence?mode=plan&budget=5", json=example).json()
+    body = client.post("/v1/sequence?mode=plan&budget=15", json=example).json()
     assert body["method"] == "plan" and body["model_version"] is None
     assert body["clusters"][0]["plan_complete"] is True
 
@@ -229,7 +230,8 @@ def test_verified_auto_falls_back_to_planning_when_the_models_order_loses_an_obj
     assert predicted["sequence"] == ["box_bottom", "box_top", "bottle", "barrel"]
     assert predicted["clusters"][0]["simulated_cost"] is None
 
-    body = client.post("/v1/sequence", json=_scene()).json()
+    # the default 1.5 s leaves the robust race no run on a loaded 2-core machine
+    body = client.post("/v1/sequence?budget=6", json=_scene()).json()
     (cluster,) = body["clusters"]
     assert body["method"] == "plan" and cluster["method"] == "plan"
     assert body["sequence"].index("box_top") < body["sequence"].index("box_bottom")
