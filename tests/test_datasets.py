@@ -22,13 +22,10 @@ from mentalsim.app.datasets import (
 from mentalsim.factory import shipped, training
 from mentalsim.factory.campaigns import learning_curve
 from mentalsim.factory.jobs import CampaignSpec
+from mentalsim.factory.registry import current_champion
 from mentalsim.factory.simulation_statistics import campaign_table2
 from mentalsim.factory.storage import Sample, Scene, Variant, make_engine, make_sessions
-from mentalsim.factory.training import (
-    DEFAULT_PAIR_WEIGHTS,
-    DEFAULT_REJECTED_SAMPLES,
-    current_champion,
-)
+from mentalsim.factory.training import DEFAULT_PAIR_WEIGHTS, DEFAULT_REJECTED_SAMPLES
 from mentalsim.features import feature_names
 from mentalsim.ranking import RPCRanker
 

@@ -15,7 +15,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 from mentalsim.app.http import install_error_handlers
 from mentalsim.errors import SceneError, UnavailableError
 from mentalsim.factory.campaigns import CampaignError, CampaignExistsError, UnknownCampaignError
-from mentalsim.factory.training import UnknownModelError
+from mentalsim.factory.registry import UnknownModelError
 from mentalsim.sequencing import NoModelError
 
 RAISED = {

@@ -12,15 +12,15 @@ from sqlalchemy import func, select
 from mentalsim.app.benchmarks.training import OBJECT_SET, synthetic_campaign
 from mentalsim.factory import shipped
 from mentalsim.factory.campaigns import learning_curve
+from mentalsim.factory.registry import current_champion
 from mentalsim.factory.storage import Model, Sample, make_engine, make_sessions
 from mentalsim.factory.training import (
     SHIPPED_MIN_TEST_SCENES,
-    current_champion,
     fit_ranker,
     load_campaign_data,
-    object_set_key,
     retrain,
 )
+from mentalsim.scene import object_set_key
 
 pytestmark = pytest.mark.integration  # the recorded commands
 

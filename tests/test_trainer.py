@@ -21,6 +21,7 @@ from mentalsim.app.benchmarks.training import LABELS, synthetic_campaign
 from mentalsim.app.cli.main import main
 from mentalsim.factory.campaigns import learning_curve
 from mentalsim.factory.jobs import execute_job
+from mentalsim.factory.registry import current_champion, list_models, rollback
 from mentalsim.factory.storage import (
     Evaluation,
     Features,
@@ -37,13 +38,10 @@ from mentalsim.factory.training import (
     CS,
     DEFAULT_PAIR_WEIGHTS,
     FOLDS,
-    current_champion,
     fit_ranker,
-    list_models,
     load_campaign_data,
     regret_bounds,
     retrain,
-    rollback,
     scene_split,
     training_rows,
 )

@@ -396,7 +396,8 @@ def _retrain_batches(sessions, campaign_id: int, progress: bool) -> list:
 def _replay_final(sessions, campaign_id, dataset, outcomes, params, policy, splits, model_out):
     """The replay's final champion (:func:`_final`, with the gate's last tau_w median) and its
     Fig. 13 point (:func:`_fig13`), judged on every sample of the campaign."""
-    from mentalsim.factory.training import champion_row, load_campaign_data
+    from mentalsim.factory.registry import champion_row
+    from mentalsim.factory.training import load_campaign_data
     from mentalsim.scene import object_set_key
 
     with sessions() as session:  # every sample: the same test scenes for every policy

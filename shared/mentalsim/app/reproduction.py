@@ -559,8 +559,8 @@ def _damage_task(task) -> dict[str, Any]:
 
 def _damage_tasks(sessions, number: int, campaign_id: int, config: Config) -> list[tuple]:
     """Per test scene (variant 0): the learned order, the planner's order and the baselines."""
+    from mentalsim.factory.registry import current_champion
     from mentalsim.factory.storage import Campaign, Features, Sample, Scene, Variant
-    from mentalsim.factory.training import current_champion
     from mentalsim.metrics import ranks_to_order
 
     tasks = []

@@ -629,7 +629,7 @@ def dispatch(
 
 def _discarded(session: Session, campaign_id: int, batch: int) -> bool:
     """Whether the gate discarded the batch's samples (Algorithm 4 line 8): a rejection that
-    a pinned champion caused discards nothing (``training.rollback``)."""
+    a pinned champion caused discards nothing (``registry.rollback``)."""
     return (
         session.scalar(
             select(Sample.id)

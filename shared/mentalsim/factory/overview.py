@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session
 from mentalsim.factory.campaigns import find_campaign, learning_curve
 from mentalsim.factory.jobs import status_summary
 from mentalsim.factory.queue import QUEUE
+from mentalsim.factory.registry import list_models
 from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
@@ -42,7 +43,6 @@ from mentalsim.factory.storage import (
     WorkerStatus,
     database_now,
 )
-from mentalsim.factory.training import list_models
 
 _BROKER_TIMEOUT = 1.0  # seconds: a dashboard refresh must not hang on a dead broker
 #: Seconds after its last heartbeat that a stopped or lost worker is folded away in the
@@ -171,7 +171,7 @@ def campaign_scenes(session: Session, campaign_name: str) -> list[dict[str, Any]
 
 
 def registry(session: Session) -> list[dict[str, Any]]:
-    """:func:`mentalsim.factory.training.list_models` (newest first) with each model's campaign
+    """:func:`mentalsim.factory.registry.list_models` (newest first) with each model's campaign
     name."""
     names = dict(session.execute(select(Campaign.id, Campaign.name)).all())
     return [{**m, "campaign": names.get(m["campaign_id"])} for m in list_models(session)]

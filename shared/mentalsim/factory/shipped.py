@@ -62,8 +62,8 @@ def ship(
 def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
     """Make each shipped champion the champion of its object set, where the registry has no
     model of that object set yet; returns the new versions. Call inside a transaction."""
+    from mentalsim.factory.registry import record_event
     from mentalsim.factory.storage import Model, ModelStatus
-    from mentalsim.factory.training import record_event
     from mentalsim.ranking import RPCRanker
 
     versions = []

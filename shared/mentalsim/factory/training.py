@@ -1,5 +1,6 @@
 """Retraining, evaluation and the promotion gate of the learned strategy (Section 5, Algorithm 4
-lines 6-8; Sections 6.2.6-6.2.7), and the model registry.
+lines 6-8; Sections 6.2.6-6.2.7); the models and champions it stores are the registry's
+(:mod:`mentalsim.factory.registry`).
 
 After a batch of a campaign is planned, :func:`retrain` fits an RPC ranker (soft voting, no
 preference weights, the configuration chosen in Section 6.2.6) on the features of the campaign's
@@ -33,7 +34,6 @@ import os
 import socket
 import time
 from collections import Counter
-from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
@@ -42,13 +42,13 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
+from mentalsim.errors import MentalsimError
+from mentalsim.factory.registry import ModelError, champion_row, record_event
 from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
     Features,
     Model,
-    ModelEvent,
     ModelStatus,
     Sample,
     Scene,
@@ -100,22 +100,6 @@ DEFAULT_DEPLOYMENT_BASE = "boosted_trees"
 #: a campaign's model replaces one only on at least this many test scenes: a median over the 3
 #: of a demo says little (a 6-scene demo model once beat a 180-scene champion 1.000 to 0.933).
 SHIPPED_MIN_TEST_SCENES = 20
-
-
-class ModelError(MentalsimError):
-    """A model version does not exist or cannot take the requested status."""
-
-
-class UnknownModelError(ModelError, NotFoundError):
-    """No model has the requested version (the services: 404)."""
-
-
-class AlreadyChampionError(ModelError, ConflictError):
-    """The model to promote is the champion already (the services: 409)."""
-
-
-class NotPinnedError(ModelError, ConflictError):
-    """The model to unpin is not pinned (the services: 409)."""
 
 
 @dataclass(frozen=True)
@@ -439,21 +423,6 @@ def _compatible(model: RPCRanker, data: CampaignData) -> bool:
     return model.label_names_ == data.labels and model.feature_names_in_ == data.feature_names
 
 
-def champion_row(session: Session, object_set: str | Iterable[str], *, lock: bool = False):
-    key = object_set if isinstance(object_set, str) else object_set_key(object_set)
-    query = select(Model).where(Model.object_set == key, Model.status == ModelStatus.CHAMPION)
-    if lock:
-        query = query.with_for_update()
-    return session.scalars(query.order_by(Model.version.desc())).first()
-
-
-def current_champion(session: Session, object_set: str | Iterable[str]) -> RPCRanker | None:
-    """The champion of an object set (a key or a list of type names), loaded; None if the
-    object set has no model yet. What every service uses to predict."""
-    row = champion_row(session, object_set)
-    return None if row is None else RPCRanker.from_dict(row.model)
-
-
 @dataclass(frozen=True)
 class Outcome:
     """What :func:`retrain` recorded for a batch (or found already recorded). ``retrained`` is
@@ -675,77 +644,3 @@ def _evaluation(session: Session, campaign_id: int, batch: int) -> Evaluation | 
     return session.scalar(
         select(Evaluation).where(Evaluation.campaign_id == campaign_id, Evaluation.batch == batch)
     )
-
-
-def record_event(session: Session, row: Model, actor: str, reason: str | None = None) -> None:
-    """Log ``row``'s status as it is now (the registry's history, ``model_events``)."""
-    reason = row.reason if reason is None else reason
-    session.add(ModelEvent(version=row.version, status=row.status, reason=reason, actor=actor))
-
-
-def rollback(session: Session, version: int, *, actor: str = "cli") -> Model:
-    """Make model ``version`` the champion of its object set again and **pin** it: the gate
-    stores later models as rejected until :func:`unpin`. The current champion is retired.
-    Both changes are logged. Call inside one transaction (``sessions.begin()``): the flip is
-    atomic."""
-    row = session.get(Model, version, with_for_update=True)
-    if row is None:
-        raise UnknownModelError(f"no model version {version} (see mentalsim model list)")
-    if row.status == ModelStatus.CHAMPION:  # e.g. the second of two requests for one promotion
-        raise AlreadyChampionError(f"model v{version} is already the champion of {row.object_set}")
-    current = champion_row(session, row.object_set, lock=True)
-    if current is not None:
-        current.status, current.reason = ModelStatus.RETIRED, f"rolled back to v{version}"
-        current.pinned = False
-        session.flush()  # retired before the other is champion: one champion per object set
-        record_event(session, current, actor)
-    previous = "" if current is None else f" from v{current.version}"
-    row.reason = f"rolled back{previous} ({row.status} before), pinned"
-    row.status = ModelStatus.CHAMPION
-    row.pinned = True
-    record_event(session, row, actor)
-    return row
-
-
-def unpin(session: Session, version: int, *, actor: str = "cli") -> Model:
-    """Let the gate replace the pinned champion ``version`` again (logged)."""
-    row = session.get(Model, version, with_for_update=True)
-    if row is None:
-        raise UnknownModelError(f"no model version {version} (see mentalsim model list)")
-    if not row.pinned:
-        raise NotPinnedError(f"model v{version} is not pinned")
-    row.pinned = False
-    record_event(session, row, actor, reason="unpinned: the gate may replace it again")
-    return row
-
-
-def list_models(session: Session, object_set: str | None = None) -> list[dict[str, Any]]:
-    """The registry, newest first, without the model coefficients, each model with its
-    ``history`` (its logged status changes, oldest first) and whether it is ``pinned``."""
-    query = select(Model).order_by(Model.version.desc())
-    if object_set:
-        query = query.where(Model.object_set == object_set)
-    models = list(session.scalars(query))
-    history: dict[int, list[dict[str, str]]] = {}
-    events = select(ModelEvent).where(ModelEvent.version.in_([m.version for m in models]))
-    for event in session.scalars(events.order_by(ModelEvent.id)):
-        history.setdefault(event.version, []).append({
-            "status": event.status, "reason": event.reason, "actor": event.actor,
-            "at": event.at.isoformat(timespec="seconds"),
-        })  # fmt: skip
-    return [
-        {
-            "version": m.version,
-            "object_set": m.object_set,
-            "campaign_id": m.campaign_id,
-            "status": m.status,
-            "reason": m.reason,
-            "parent_version": m.parent_version,
-            "training_scenes": m.training_scenes,
-            "metrics": m.metrics,
-            "pinned": m.pinned,
-            "created_at": m.created_at.isoformat(timespec="seconds"),
-            "history": history.get(m.version, []),
-        }
-        for m in models
-    ]

@@ -6,8 +6,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path
 
+from mentalsim.factory.registry import list_models, rollback, unpin
 from mentalsim.factory.storage import Model
-from mentalsim.factory.training import list_models, rollback, unpin
 from mentalsim_api.deps import KeyDep, SessionDep, StateDep
 from mentalsim_api.openapi import errors
 from mentalsim_api.schemas import ModelChanged, ModelPublic

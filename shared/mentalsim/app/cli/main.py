@@ -186,9 +186,9 @@ def _cmd_simulate(args) -> int:
 
 def _registry_champions():
     """Object set key -> (version, model) of its champion in the configured database."""
+    from mentalsim.factory.registry import champion_row
     from mentalsim.factory.settings import load_settings
     from mentalsim.factory.storage import make_engine, make_sessions, migrate
-    from mentalsim.factory.training import champion_row
     from mentalsim.ranking import RPCRanker
 
     url = load_settings().database_url

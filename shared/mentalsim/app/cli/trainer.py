@@ -115,7 +115,7 @@ def _cmd_trainer(args) -> int:
 
 
 def _cmd_model_list(args) -> int:
-    from mentalsim.factory.training import list_models
+    from mentalsim.factory.registry import list_models
 
     _, sessions = _sessions()
     with sessions() as session:
@@ -140,7 +140,7 @@ def _actor() -> str:
 
 
 def _cmd_model_rollback(args) -> int:
-    from mentalsim.factory.training import rollback
+    from mentalsim.factory.registry import rollback
 
     _, sessions = _sessions()
     with sessions.begin() as session:
@@ -151,7 +151,7 @@ def _cmd_model_rollback(args) -> int:
 
 
 def _cmd_model_unpin(args) -> int:
-    from mentalsim.factory.training import unpin
+    from mentalsim.factory.registry import unpin
 
     _, sessions = _sessions()
     with sessions.begin() as session:
