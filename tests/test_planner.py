@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import make_scene
+from mentalsim.clustering import by_cluster, clusters, plan_scene
 from mentalsim.cost import LOST_COST
 from mentalsim.generation import generate_scenes
 from mentalsim.noise import Noise
@@ -238,3 +239,39 @@ def test_a_repetition_whose_noisy_world_does_not_settle_fails_alone():
     assert result.unsettled == [22, 24]
     assert len(result.plans) == 23 and sorted(result.numbers + result.unsettled) == list(range(25))
     assert result.to_dict()["repetitions"] == 25
+
+
+def _twelve_objects():
+    path = Path(__file__).parent / "data" / "logistics_12_scene.json"
+    return parse_scene(json.loads(path.read_text()))
+
+
+def test_each_cluster_starts_without_the_earlier_clusters_and_the_rest_where_they_left_it():
+    scene = _twelve_objects()
+    groups, seen = clusters(scene), []
+
+    def step(current, group):  # every other object moves 1 cm along x
+        seen.append(current)
+        others = [o for o in current.objects if o.id not in group]
+        return group, {
+            o.id: [o.position[0] + 0.01, *o.position[1:], *o.orientation] for o in others
+        }
+
+    assert by_cluster(scene, step) == groups
+    for k, current in enumerate(seen):
+        assert sorted(current.ids) == sorted(i for g in groups[k:] for i in g)
+        for o in current.objects:
+            assert o.position[0] == pytest.approx(scene.object(o.id).position[0] + 0.01 * k)
+    assert by_cluster(scene, lambda current, group: (group, None)) == groups[:1]  # failed: stop
+
+
+def test_plan_scene_of_twelve_objects_removes_every_object_once_cluster_by_cluster():
+    scene = _twelve_objects()
+    result = plan_scene(scene)
+    groups = clusters(scene)
+    assert len(groups) == 3
+    assert [sorted(result.sequence[4 * k : 4 * k + 4]) for k in range(3)] == [
+        sorted(g) for g in groups
+    ]
+    # clusters plan with 8, then 4 extra passive objects (64 nodes each), the last without (40)
+    assert result.total_nodes == 64 + 64 + 40 and len(result.node_costs) == 11

@@ -11,6 +11,8 @@ in the cost), starting from the state the previous clusters' best sequence left 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -18,6 +20,8 @@ from mentalsim.planner import PlanResult, plan, pruned_counts
 from mentalsim.scene import Scene
 
 MAX_CLUSTER = 4
+
+R = TypeVar("R")
 
 
 def clusters(scene: Scene, max_size: int = MAX_CLUSTER) -> list[list[str]]:
@@ -48,6 +52,52 @@ def clusters(scene: Scene, max_size: int = MAX_CLUSTER) -> list[list[str]]:
     return [sorted(g, key=order.get) for g in sorted(groups, key=distance)]
 
 
+def _rest(current: Scene, group: list[str], final: dict) -> Scene:
+    """The objects of ``current`` outside ``group``, each at its ``final`` pose if it has one;
+    none outside: ``current``."""
+    removed = set(group)
+    left = [o for o in current.objects if o.id not in removed]
+    if not left:
+        return current
+    return current.with_objects(
+        o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o for o in left
+    )
+
+
+def _listed(current: Scene, group: list[str], final: dict) -> Scene:
+    """Only the objects in ``final``, at those poses (the planner gives every other object's);
+    ``final`` empty: ``current`` as it is."""
+    left = [current.object(i).with_pose(p[:3], p[3:]) for i, p in final.items()]
+    return current.with_objects(left) if left else current
+
+
+def by_cluster(
+    scene: Scene,
+    step: Callable[[Scene, list[str]], tuple[R, dict | None]],
+    *,
+    carry: Callable[[Scene, list[str], dict], Scene] = _rest,
+) -> list[R]:
+    """The results of ``scene``'s clusters handled in turn (Section 6.1.3): its
+    :func:`clusters` above :data:`MAX_CLUSTER` objects, else one group of all.
+
+    ``step(current, group)`` handles one cluster in ``current``, the scene as the earlier
+    clusters left it, and returns its result and the final poses of the other objects
+    (``None``: the cluster failed, stop there). ``carry(current, group, final)`` is the next
+    cluster's scene; by default the objects outside ``group`` at their final poses (those
+    without one where they were), so ``current`` holds this and the later clusters' objects.
+    """
+    groups = clusters(scene) if len(scene.objects) > MAX_CLUSTER else [scene.ids]
+    results: list[R] = []
+    current = scene
+    for group in groups:
+        result, final = step(current, group)
+        results.append(result)
+        if final is None:
+            break
+        current = carry(current, group, final)
+    return results
+
+
 def plan_scene(scene: Scene, **options) -> PlanResult:
     """Plan any scene: directly up to four objects, cluster by cluster above that.
 
@@ -57,16 +107,13 @@ def plan_scene(scene: Scene, **options) -> PlanResult:
     """
     if len(scene.objects) <= MAX_CLUSTER:
         return plan(scene, **options)
-    parts: list[PlanResult] = []
-    current = scene
-    for group in clusters(scene):
+
+    def step(current: Scene, group: list[str]) -> tuple[PlanResult, dict | None]:
         part = plan(current, active=group, **options)
-        parts.append(part)
-        if part.sequence is None:
-            break
-        left = [current.object(i).with_pose(p[:3], p[3:]) for i, p in part.final_poses.items()]
-        current = current.with_objects(left) if left else current
-    feasible = all(p.sequence is not None for p in parts) and len(parts) == len(clusters(scene))
+        return part, part.final_poses if part.sequence is not None else None
+
+    parts = by_cluster(scene, step, carry=_listed)
+    feasible = parts[-1].sequence is not None  # the walk stops at the first cluster that fails
     sequence = [i for p in parts for i in p.sequence] if feasible else None
     node_costs = [c for p in parts for c in p.node_costs] if feasible else []
     second = parts[0]

@@ -28,7 +28,7 @@ from functools import partial
 
 import numpy as np
 
-from mentalsim.clustering import MAX_CLUSTER, clusters
+from mentalsim.clustering import by_cluster
 from mentalsim.damage import Execution, execute
 from mentalsim.errors import MentalsimError, NotFoundError, StoppedError, UnavailableError
 from mentalsim.features import encoding_of, scene_features
@@ -234,41 +234,61 @@ def decide(
         raise MentalsimError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     start = time.perf_counter()
     deadline = start + time_budget
-    groups = clusters(scene) if len(scene.objects) > MAX_CLUSTER else [scene.ids]
-    objects_left = len(scene.objects)
-    current = scene
-    decisions: list[ClusterDecision] = []
     missing, rejected, unreachable = [], [], []  # object sets, rejected orders, registry errors
     with ExitStack() as held:
-        reserve = partial(_reserve, admit, held, deadline, [])
-        for group in groups:
-            share = max(deadline - time.perf_counter(), 0.0) * len(group) / objects_left
-            objects_left -= len(group)
-            sub = scene.with_objects(scene.object(i) for i in group)
-            key = object_set_key(o.type.name for o in sub.objects)
-            champion = _champion(champions, key, mode, unreachable)
-            if champion is None:
-                if mode == "auto" and not unreachable:
-                    missing.append(key)
-                decision, final = _plan(
-                    current, sub, key, seed=seed, time_budget=share, executor=executor,
-                    reserve=reserve, stop=stop,
-                )  # fmt: skip
-            else:
-                decision, final, reason = _predicted(
-                    current, sub, key, champion, seed=seed, time_budget=share,
-                    verify=mode == "auto" and share >= VERIFY_BUDGET,
-                    executor=executor, visibility=visibility, reserve=reserve, stop=stop,
-                )  # fmt: skip
-                if reason is not None:
-                    rejected.append(reason)
-            decisions.append(decision)
-            current = _after(current, group, final)
+        step = partial(
+            _decide_cluster, scene=scene, mode=mode, champions=champions, deadline=deadline,
+            seed=seed, visibility=visibility, executor=executor, stop=stop,
+            reserve=partial(_reserve, admit, held, deadline, []),
+            notes=(missing, rejected, unreachable),
+        )  # fmt: skip
+        decisions = by_cluster(scene, step)
     reasons = [
         f"no model for object set {', '.join(sorted(set(missing)))}: planned by mental simulation"
     ] if missing else []  # fmt: skip
     reasons += [f"{problem}: planned by mental simulation" for problem in sorted(set(unreachable))]
     return _combined(decisions, "; ".join(reasons + rejected) or None, time.perf_counter() - start)
+
+
+def _decide_cluster(
+    current,
+    group,
+    *,
+    scene,
+    mode,
+    champions,
+    deadline,
+    seed,
+    visibility,
+    executor,
+    reserve,
+    stop,
+    notes,
+) -> tuple[ClusterDecision, dict]:
+    """Cluster ``group`` of ``scene`` decided in ``current`` (the earlier clusters removed, the
+    others where they left them) with the budget left in proportion to its share of the objects
+    left: the decision and where it leaves the others. ``notes`` gathers why clusters were
+    planned: object sets without a model, rejected orders, registry errors."""
+    missing, rejected, unreachable = notes
+    share = max(deadline - time.perf_counter(), 0.0) * len(group) / len(current.objects)
+    sub = scene.with_objects(scene.object(i) for i in group)
+    key = object_set_key(o.type.name for o in sub.objects)
+    champion = _champion(champions, key, mode, unreachable)
+    if champion is None:
+        if mode == "auto" and not unreachable:
+            missing.append(key)
+        return _plan(
+            current, sub, key, seed=seed, time_budget=share, executor=executor, reserve=reserve,
+            stop=stop,
+        )  # fmt: skip
+    decision, final, reason = _predicted(
+        current, sub, key, champion, seed=seed, time_budget=share,
+        verify=mode == "auto" and share >= VERIFY_BUDGET,
+        executor=executor, visibility=visibility, reserve=reserve, stop=stop,
+    )  # fmt: skip
+    if reason is not None:
+        rejected.append(reason)
+    return decision, final
 
 
 def _reserve(admit, held: ExitStack, deadline: float, slot: list) -> None:
@@ -291,18 +311,6 @@ def _champion(champions: Champions, key: str, mode: str, unreachable: list[str])
     if champion is None and mode == "model":
         raise NoModelError(f"no model for object set {key!r}: train one or use mode=plan")
     return champion
-
-
-def _after(current: Scene, group: list[str], final: dict) -> Scene:
-    """The scene left once ``group`` is removed, its objects at their ``final`` poses: the
-    next cluster starts where this one's sequence left the others (Section 6.1.3)."""
-    removed = set(group)
-    left = [o for o in current.objects if o.id not in removed]
-    if not left:
-        return current
-    return current.with_objects(
-        o.with_pose(final[o.id][:3], final[o.id][3:]) if o.id in final else o for o in left
-    )
 
 
 def _combined(decisions: list[ClusterDecision], fallback: str | None, seconds: float) -> Decision:
