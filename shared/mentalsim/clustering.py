@@ -64,27 +64,18 @@ def _rest(current: Scene, group: list[str], final: dict) -> Scene:
     )
 
 
-def _listed(current: Scene, group: list[str], final: dict) -> Scene:
-    """Only the objects in ``final``, at those poses (the planner gives every other object's);
-    ``final`` empty: ``current`` as it is."""
-    left = [current.object(i).with_pose(p[:3], p[3:]) for i, p in final.items()]
-    return current.with_objects(left) if left else current
-
-
 def by_cluster(
     scene: Scene,
     step: Callable[[Scene, list[str]], tuple[R, dict | None]],
-    *,
-    carry: Callable[[Scene, list[str], dict], Scene] = _rest,
 ) -> list[R]:
     """The results of ``scene``'s clusters handled in turn (Section 6.1.3): its
     :func:`clusters` above :data:`MAX_CLUSTER` objects, else one group of all.
 
     ``step(current, group)`` handles one cluster in ``current``, the scene as the earlier
     clusters left it, and returns its result and the final poses of the other objects
-    (``None``: the cluster failed, stop there). ``carry(current, group, final)`` is the next
-    cluster's scene; by default the objects outside ``group`` at their final poses (those
-    without one where they were), so ``current`` holds this and the later clusters' objects.
+    (``None``: the cluster failed, stop there). The next cluster's scene is the objects
+    outside ``group`` at their final poses (those without one where they were), so ``current``
+    holds this and the later clusters' objects.
     """
     groups = clusters(scene) if len(scene.objects) > MAX_CLUSTER else [scene.ids]
     results: list[R] = []
@@ -94,7 +85,7 @@ def by_cluster(
         results.append(result)
         if final is None:
             break
-        current = carry(current, group, final)
+        current = _rest(current, group, final)
     return results
 
 
@@ -112,7 +103,7 @@ def plan_scene(scene: Scene, **options) -> PlanResult:
         part = plan(current, active=group, **options)
         return part, part.final_poses if part.sequence is not None else None
 
-    parts = by_cluster(scene, step, carry=_listed)
+    parts = by_cluster(scene, step)
     feasible = parts[-1].sequence is not None  # the walk stops at the first cluster that fails
     sequence = [i for p in parts for i in p.sequence] if feasible else None
     node_costs = [c for p in parts for c in p.node_costs] if feasible else []
