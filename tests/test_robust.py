@@ -126,6 +126,7 @@ def test_with_more_candidates_than_time_to_score_the_nominal_and_the_most_propos
     assert [race.candidates.index(c) for c in field] == [10, 5, 8, 2]
 
 
+@pytest.mark.serial  # wall time: 0.9 s on two processes
 def test_a_robust_answer_with_a_budget_full_of_candidates_is_carried_out_under_noise():
     scene = parse_scene(
         json.loads((DATA.parents[1] / "examples" / "logistics_scene.json").read_text())
