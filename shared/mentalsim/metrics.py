@@ -119,6 +119,12 @@ def _discordant(pi: ArrayLike, pi_prime: ArrayLike) -> tuple[np.ndarray, int]:
     return (pi[..., i] - pi[..., j]) * (pi_prime[..., i] - pi_prime[..., j]) < 0, n_labels
 
 
+def _tau(loss: np.ndarray, n_labels: int) -> np.float64 | np.ndarray:
+    """``1 - 4 loss / (n (n - 1))``: tau (Eq. 4.7) or tau_w (Eq. 4.8) from the loss summed over
+    the label pairs; a scalar for one ranking."""
+    return (1.0 - 4.0 * loss / (n_labels * (n_labels - 1)))[()]
+
+
 def discordant_pairs(pi: ArrayLike, pi_prime: ArrayLike) -> np.int64 | np.ndarray:
     """Number of label pairs the two rankings order differently, l(pi, pi') of Eq. 4.6.
 
@@ -135,19 +141,11 @@ def discordant_pairs(pi: ArrayLike, pi_prime: ArrayLike) -> np.int64 | np.ndarra
 
 
 def kendall_tau(pi: ArrayLike, pi_prime: ArrayLike) -> np.float64 | np.ndarray:
-    """Kendall's tau, Eq. 4.7: ``1 - 4 l(pi, pi') / (n (n - 1))``, in [-1, 1].
-
-    Parameters
-    ----------
-    pi, pi_prime : array-like of shape (n_labels,) or (..., n_labels)
-        Rankings (rank vectors, 1 = first); stacks broadcast against each other.
-
-    Returns
-    -------
-    tau : float or ndarray of float, shape ``(...)``
+    """Kendall's tau, Eq. 4.7: ``1 - 4 l(pi, pi') / (n (n - 1))``, in [-1, 1], of the rankings
+    :func:`discordant_pairs` takes: a float, or an ndarray of shape ``(...)`` for stacks.
     """
     discordant, n_labels = _discordant(pi, pi_prime)
-    return (1.0 - 4.0 * discordant.sum(axis=-1) / (n_labels * (n_labels - 1)))[()]
+    return _tau(discordant.sum(axis=-1), n_labels)
 
 
 def preference_weights(
@@ -229,4 +227,4 @@ def weighted_kendall_tau(
         raise RankingInputError("w must hold preference weights in [0, 1]")
     i, j = np.triu_indices(n_labels, k=1)
     d = 2.0 * (np.maximum(w[..., i, j], w[..., j, i]) - 0.5)
-    return (1.0 - 4.0 * (discordant * d).sum(axis=-1) / (n_labels * (n_labels - 1)))[()]
+    return _tau((discordant * d).sum(axis=-1), n_labels)
