@@ -34,6 +34,16 @@ def errors(*statuses: int, own: dict[int, str] | None = None) -> dict[int | str,
     }
 
 
+def scene_errors(parameter: str, invalid: str) -> dict[int | str, dict[str, Any]]:
+    """The ``responses`` of a route that plans a posted scene, with ``parameter=model`` asking
+    for its object set's champion; ``invalid``: what its 422 means."""
+    return errors(400, 413, 429, own={
+        404: f"{parameter}=model and no model for the object set",
+        422: invalid,
+        503: f"{parameter}=model while the model registry is unavailable",
+    })  # fmt: skip
+
+
 def _examples_dir() -> Path | None:
     """``examples/`` of the checkout this package runs from, else of the working directory
     (the image's ``/app``); ``None`` where there is none (the document then has no examples)."""

@@ -13,15 +13,11 @@ from mentalsim.scene import object_set_key, parse_scene
 from mentalsim.sequencing import VERIFY_BUDGET, decide
 from mentalsim_api.admission import until_disconnect
 from mentalsim_api.deps import StateDep
-from mentalsim_api.openapi import errors, scene_examples
+from mentalsim_api.openapi import scene_errors, scene_examples
 from mentalsim_api.schemas import SceneIn, SequencePublic
 
 router = APIRouter(tags=["sequence"])
-ERRORS = errors(400, 413, 429, own={
-    404: "mode=model and no model for the object set",
-    422: "invalid scene: the detail names the field that is wrong",
-    503: "mode=model while the model registry is unavailable",
-})  # fmt: skip
+ERRORS = scene_errors("mode", "invalid scene: the detail names the field that is wrong")
 
 
 @router.post("/v1/sequence", responses=ERRORS)

@@ -13,15 +13,13 @@ from mentalsim.scene import parse_scene
 from mentalsim.whatif import simulate
 from mentalsim_api.admission import until_disconnect
 from mentalsim_api.deps import StateDep
-from mentalsim_api.openapi import errors, scene_examples
+from mentalsim_api.openapi import scene_errors, scene_examples
 from mentalsim_api.schemas import SimulateIn, SimulationPublic
 
 router = APIRouter(tags=["simulate"])
-ERRORS = errors(400, 413, 429, own={
-    404: "order=model and no model for the object set",
-    422: "invalid scene, or an order that is not the scene's objects: the detail names it",
-    503: "order=model while the model registry is unavailable",
-})  # fmt: skip
+ERRORS = scene_errors(
+    "order", "invalid scene, or an order that is not the scene's objects: the detail names it"
+)
 EXAMPLES = {
     name: {**example, "value": {"scene": example["value"], "order": "planner", "seed": 0}}
     for name, example in scene_examples().items()
