@@ -367,7 +367,7 @@ def test_predicting_needs_a_fitted_model_and_the_fitted_feature_count():
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("{", "cannot read RPCRanker model"),
+        ("{", "RPCRanker model file .* is not valid JSON"),
         ('{"format": "other"}', "not an RPCRanker model"),
         ('{"format": "mentalsim.rpc_ranker", "format_version": 99}', "format_version 99"),
         ('{"format": "mentalsim.rpc_ranker", "format_version": 1}', "missing field 'params'"),

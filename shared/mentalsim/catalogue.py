@@ -8,7 +8,6 @@ numbers come from ``docs/facts.md#objects``. Units: metres, kilograms.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -17,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from mentalsim.errors import SceneError
+from mentalsim.errors import SceneError, read_json
 
 _MAX_SIZE = 5.0  # metres: larger than any container side; a larger object is a typo
 _MAX_MASS = 1000.0  # kilograms
@@ -200,12 +199,7 @@ def parse_object_type(spec: Any, where: str, base_dir: Path | None = None) -> Ob
 def load_object_types(path: str | Path) -> dict[str, ObjectType]:
     """Load user object types from a JSON file: one object or a list of them."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError as error:
-        raise SceneError(f"object file {str(path)!r} not found") from error
-    except json.JSONDecodeError as error:
-        raise SceneError(f"object file {str(path)!r} is not valid JSON: {error}") from error
+    data = read_json(path, "object", SceneError)
     specs = data if isinstance(data, list) else [data]
     types = [parse_object_type(s, f"{path.name}[{i}]", path.parent) for i, s in enumerate(specs)]
     return {t.name: t for t in types}

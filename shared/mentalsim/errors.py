@@ -5,6 +5,12 @@ The CLI prints any of them as one line. A service answers by the error's role
 :class:`BusyError` 429, :class:`UnavailableError` 503, any other 422 (invalid input).
 """
 
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
 
 class MentalsimError(Exception):
     """Base class: the CLI prints these as one line, the services as a 4xx."""
@@ -51,3 +57,19 @@ class BusyError(MentalsimError):
     def __init__(self, message: str, retry_after: int):
         super().__init__(message)
         self.retry_after = retry_after
+
+
+def read_json(path: str | Path, what: str, error: type[MentalsimError] = MentalsimError) -> Any:
+    """The JSON value in ``path``, a ``what`` file (e.g. ``"scene"``); ``error`` says that it is
+    missing, unreadable or not JSON, naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError as problem:
+        raise error(f"{what} file {str(path)!r} not found") from problem
+    except (OSError, UnicodeDecodeError) as problem:
+        raise error(f"cannot read {what} file {str(path)!r}: {problem}") from problem
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as problem:
+        raise error(f"{what} file {str(path)!r} is not valid JSON: {problem}") from problem

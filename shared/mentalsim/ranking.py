@@ -27,7 +27,7 @@ from sklearn.base import BaseEstimator
 from sklearn.exceptions import ConvergenceWarning
 from threadpoolctl import threadpool_limits
 
-from mentalsim.errors import RankingInputError
+from mentalsim.errors import RankingInputError, read_json
 from mentalsim.metrics import check_ranks, kendall_tau, preference_weights, ranks_to_order
 
 FORMAT = "mentalsim.rpc_ranker"
@@ -423,10 +423,7 @@ default=None
     @classmethod
     def load(cls, path: str | Path) -> RPCRanker:
         """Read a model written by :meth:`save`."""
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise RankingInputError(f"cannot read RPCRanker model {path}: {error}") from None
+        data = read_json(path, "RPCRanker model", RankingInputError)
         try:
             return cls.from_dict(data)
         except RankingInputError as error:

@@ -22,7 +22,6 @@ its scenes and with its campaign, so a worker on another machine needs no file.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from mentalsim.errors import SceneError
+from mentalsim.errors import SceneError, read_json
 
 
 @dataclass(frozen=True)
@@ -318,10 +317,4 @@ def load_scenario(name_or_path: str, base_dir: Path | None = None) -> Scenario:
             f"unknown scenario {name_or_path!r}: use one of {known} or a scenario .json file"
         )
     path = Path(name_or_path) if base_dir is None else base_dir / name_or_path
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError as error:
-        raise SceneError(f"scenario file {str(path)!r} not found") from error
-    except json.JSONDecodeError as error:
-        raise SceneError(f"scenario file {str(path)!r} is not valid JSON: {error}") from error
-    return scenario_from_dict(data, where=path.name)
+    return scenario_from_dict(read_json(path, "scenario", SceneError), where=path.name)

@@ -13,7 +13,6 @@ is built (:class:`mentalsim.simulation.Physics`).
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
@@ -23,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from mentalsim.catalogue import BUILTIN_TYPES, ObjectType, parse_object_type
-from mentalsim.errors import SceneError
+from mentalsim.errors import SceneError, read_json
 from mentalsim.scenarios import (
     BUILTIN_SCENARIOS,
     Scenario,
@@ -264,14 +263,4 @@ def _parse_scenario(value: Any, base_dir: Path | None, files: bool) -> Scenario:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError as error:
-        raise SceneError(f"scene file {str(path)!r} not found") from error
-    except OSError as error:
-        raise SceneError(f"cannot read scene file {str(path)!r}: {error}") from error
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise SceneError(f"scene file {str(path)!r} is not valid JSON: {error}") from error
-    return parse_scene(data, base_dir=path.parent)
+    return parse_scene(read_json(path, "scene", SceneError), base_dir=path.parent)

@@ -47,7 +47,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from mentalsim.catalogue import BUILTIN_TYPES, ObjectType
-from mentalsim.errors import CalibrationError, SceneError
+from mentalsim.errors import CalibrationError, SceneError, read_json
 from mentalsim.scenarios import BUILTIN_SCENARIOS, Camera, Scenario, load_scenario
 from mentalsim.scene import Scene, SceneObject, check_in_workspace
 from mentalsim.simulation import Physics
@@ -481,15 +481,7 @@ class VisibilityCalibration:
     @classmethod
     def load(cls, path: str | Path) -> VisibilityCalibration:
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError as error:
-            raise CalibrationError(f"calibration file {str(path)!r} not found") from error
-        except (OSError, json.JSONDecodeError) as error:
-            raise CalibrationError(
-                f"cannot read calibration file {str(path)!r}: {error}"
-            ) from error
-        return cls.from_dict(data, where=path.name)
+        return cls.from_dict(read_json(path, "calibration", CalibrationError), where=path.name)
 
 
 def _placement(scenario: Scenario, object_type: ObjectType, rng: np.random.Generator):

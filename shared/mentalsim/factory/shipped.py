@@ -21,7 +21,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from mentalsim.errors import MentalsimError
+from mentalsim.errors import MentalsimError, read_json
 
 DIRECTORY = Path(__file__).parents[1] / "data" / "champions"  # mentalsim/data
 INDEX = "index.json"
@@ -32,8 +32,8 @@ def entries(directory: Path = DIRECTORY) -> list[dict[str, Any]]:
     path = directory / INDEX
     if not path.exists():
         return []
+    index = read_json(path, "shipped-champion index")
     try:
-        index = json.loads(path.read_text())
         return [dict(entry) for entry in index["champions"]]
     except (ValueError, KeyError, TypeError) as error:
         raise MentalsimError(f"{path}: not a shipped-champion index ({error})") from None

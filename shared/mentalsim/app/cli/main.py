@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from mentalsim import __version__
-from mentalsim.errors import MentalsimError
+from mentalsim.errors import MentalsimError, read_json
 
 
 def _positive(text: str) -> int:
@@ -366,10 +366,7 @@ def _cmd_reproduce(args) -> int:
 
     out = Path(args.out)
     if args.report_only:  # draw again from DIR/results.json (e.g. after writing discussion.md)
-        try:
-            results = json.loads((out / "results.json").read_text())
-        except (OSError, ValueError) as error:
-            raise MentalsimError(f"cannot read {out / 'results.json'}: {error}") from None
+        results = read_json(out / "results.json", "results")
         print(f"wrote {write_report(results, out)}")
         return 0
     sizes = dict(QUICK if args.quick else FULL)
