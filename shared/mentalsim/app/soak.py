@@ -51,6 +51,7 @@ from mentalsim.factory.storage import (
     Training,
     TrainingStatus,
     Variant,
+    campaign_variants,
 )
 
 KINDS = ("worker_kill", "worker_stop", "trainer_kill", "redis_kill", "postgres_restart",
@@ -645,11 +646,7 @@ def exit_status(invariants: list[Invariant]) -> int:
 
 
 def _variants_of(campaign: Campaign):
-    return (
-        select(Variant.id)
-        .join(Scene, Scene.id == Variant.scene_id)
-        .where(Scene.campaign_id == campaign.id)
-    )
+    return campaign_variants(campaign.id, Variant.id)
 
 
 def _stored_once(session: Session, campaign: Campaign) -> Invariant:

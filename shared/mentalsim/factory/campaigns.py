@@ -45,6 +45,7 @@ from mentalsim.factory.storage import (
     Training,
     TrainingStatus,
     Variant,
+    campaign_variants,
 )
 from mentalsim.factory.training import (
     SHIPPED_MIN_TEST_SCENES,
@@ -175,11 +176,10 @@ def campaign_state(session: Session, campaign: Campaign) -> dict[str, Any]:
     """Per batch: its jobs by state and whether it is evaluated; the campaign's progress."""
     unfinished = case((Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)), 1), else_=0)
     queued = case((Job.status == JobStatus.QUEUED, 1), else_=0)
+    counts = (Scene.batch, func.count(Job.id), func.sum(unfinished), func.sum(queued))
     rows = session.execute(
-        select(Scene.batch, func.count(Job.id), func.sum(unfinished), func.sum(queued))
-        .join(Variant, Variant.scene_id == Scene.id)
+        campaign_variants(campaign.id, *counts)
         .join(Job, Job.variant_id == Variant.id)
-        .where(Scene.campaign_id == campaign.id)
         .group_by(Scene.batch)
     ).all()
     evaluated = set(

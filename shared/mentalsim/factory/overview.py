@@ -40,6 +40,7 @@ from mentalsim.factory.storage import (
     Worker,
     WorkerState,
     WorkerStatus,
+    campaign_variants,
     database_now,
 )
 from mentalsim.factory.training import list_models
@@ -138,23 +139,16 @@ def campaign_scenes(session: Session, campaign_name: str) -> list[dict[str, Any]
     Raises :class:`mentalsim.factory.campaigns.CampaignError` for an unknown campaign.
     """
     campaign = find_campaign(session, campaign_name)
-    samples = dict(
-        session.execute(
-            select(Scene.index, func.count(Sample.id))
-            .join(Variant, Variant.scene_id == Scene.id)
-            .join(Sample, Sample.variant_id == Variant.id)
-            .where(Scene.campaign_id == campaign.id)
+    counts = {
+        index: (variants, samples)
+        for index, variants, samples in session.execute(
+            campaign_variants(
+                campaign.id, Scene.index, func.count(Variant.id.distinct()), func.count(Sample.id)
+            )
+            .outerjoin(Sample, Sample.variant_id == Variant.id)
             .group_by(Scene.index)
-        ).all()
-    )
-    variants = dict(
-        session.execute(
-            select(Scene.index, func.count(Variant.id))
-            .join(Variant, Variant.scene_id == Scene.id)
-            .where(Scene.campaign_id == campaign.id)
-            .group_by(Scene.index)
-        ).all()
-    )
+        )
+    }
     rows = session.scalars(
         select(Scene).where(Scene.campaign_id == campaign.id).order_by(Scene.index)
     )
@@ -163,8 +157,8 @@ def campaign_scenes(session: Session, campaign_name: str) -> list[dict[str, Any]
             "scene": s.index,
             "split": s.split,
             "batch": s.batch,
-            "variants": variants.get(s.index, 0),
-            "samples": samples.get(s.index, 0),
+            "variants": counts.get(s.index, (0, 0))[0],
+            "samples": counts.get(s.index, (0, 0))[1],
         }
         for s in rows
     ]

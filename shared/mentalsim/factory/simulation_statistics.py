@@ -15,11 +15,10 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from mentalsim.factory.campaigns import find_campaign
-from mentalsim.factory.storage import Sample, Scene, Variant
+from mentalsim.factory.storage import Sample, Scene, Variant, campaign_variants
 from mentalsim.planner import PRUNE_CATEGORIES, PRUNE_RULES, pruned_counts
 
 # Table 2 of the paper: scenes 1-4 and the total (costs: mean, std; shares: fractions); each
@@ -89,10 +88,8 @@ def stored_plans(session: Session, campaign_id: int) -> dict[int, list[dict[str,
     """A campaign's stored repetitions per base scene index, in (scene, variant, repetition)
     order, with the fields :func:`table2` reads."""
     rows = session.execute(
-        select(Scene.index, *(getattr(Sample, name) for name in _FIELDS))
-        .join(Variant, Variant.scene_id == Scene.id)
+        campaign_variants(campaign_id, Scene.index, *(getattr(Sample, name) for name in _FIELDS))
         .join(Sample, Sample.variant_id == Variant.id)
-        .where(Scene.campaign_id == campaign_id)
         .order_by(Scene.index, Variant.variant, Sample.repetition)
     )
     by_scene: dict[int, list[dict[str, Any]]] = {}

@@ -26,6 +26,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    Select,
     String,
     Text,
     UniqueConstraint,
@@ -337,6 +338,15 @@ class ScenePost(Base):
     digest: Mapped[str] = mapped_column(String(64))  # sha256 of the request's scenes
     job_ids: Mapped[list] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+def campaign_variants(campaign_id: int, *columns) -> Select:
+    """``select(*columns)`` from the scenes of a campaign joined with their variants."""
+    return (
+        select(*columns)
+        .join_from(Scene, Variant, Variant.scene_id == Scene.id)
+        .where(Scene.campaign_id == campaign_id)
+    )
 
 
 def _sqlite_pragmas(engine: Engine) -> None:
