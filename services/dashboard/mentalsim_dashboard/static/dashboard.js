@@ -83,6 +83,15 @@
     node.classList.toggle("error", Boolean(isError));
   }
 
+  // A selector's options, [value, text] pairs, replaced only when they change: replacing them
+  // on every refresh would close its open list.
+  function setOptions(select, options) {
+    const key = JSON.stringify(options);
+    if (select.dataset.key === key) return;
+    select.replaceChildren(...options.map(([value, text]) => new Option(text, value)));
+    select.dataset.key = key;
+  }
+
   // ---- campaign selector ------------------------------------------------------------------
 
   function fillCampaigns(campaigns) {
@@ -96,13 +105,7 @@
       options.push([state.campaign, `${state.campaign} (unknown)`]);
     }
     if (!options.length) options.push(["", "no campaign yet"]);
-    const key = JSON.stringify(options);
-    if (select.dataset.key !== key) {
-      select.innerHTML = options
-        .map(([value, text]) => `<option value="${esc(value)}">${esc(text)}</option>`)
-        .join("");
-      select.dataset.key = key;
-    }
+    setOptions(select, options);
     select.value = state.campaign == null ? "" : state.campaign;
     select.disabled = !campaigns.length;
   }
@@ -443,13 +446,7 @@
     const options = scenes.map(
       (s) => [s.scene, `${s.scene} (${s.split}, batch ${s.batch}, ${s.samples} plans)`]
     );
-    const key = JSON.stringify(options);
-    if (select.dataset.key !== key) {
-      select.innerHTML = options
-        .map(([value, text]) => `<option value="${value}">${esc(text)}</option>`)
-        .join("");
-      select.dataset.key = key;
-    }
+    setOptions(select, options);
     if (state.scene != null) select.value = String(state.scene);
     select.disabled = !scenes.length;
   }
