@@ -132,6 +132,46 @@ def _measure(url: str, bodies, clients: int, requests: int, mode: str = "model")
 
 
 @contextlib.contextmanager
+def api_server(
+    database: str, var: Path, *, workers: int = 1, cores: set[int] | None = None, **env_extra: str
+):
+    """The API as its own uvicorn process on ``database`` (``cores``: the CPUs it may use, by
+    default all): its URL, once it answers ``/healthz``."""
+    from mentalsim.app.embedded import api_command
+
+    port = _free_port()
+    env = dict(
+        os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(var), MENTALSIM_API_PORT=str(port),
+        MENTALSIM_API_WORKERS=str(workers), MENTALSIM_API_KEY="bench-key-0123456789", **env_extra,
+    )  # fmt: skip
+    server = subprocess.Popen(
+        api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its workers and planning processes: one group to end
+        preexec_fn=None if cores is None else lambda: os.sched_setaffinity(0, cores),
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline or server.poll() is not None:
+                raise RuntimeError("the API did not start")
+            time.sleep(0.2)
+        yield url
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=5)
+        except subprocess.TimeoutExpired:  # a server that does not stop: end its group
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=30)
+
+
+@contextlib.contextmanager
 def _served(workers: int, **env_extra: str):
     """The API as its own uvicorn process on a private database with the benchmark's champion:
     its URL, once it answers and has been warmed up by 20 requests."""
@@ -139,39 +179,9 @@ def _served(workers: int, **env_extra: str):
     with tempfile.TemporaryDirectory(prefix="mentalsim-api-bench-") as tmp:
         database = f"sqlite:///{Path(tmp) / 'api.db'}"
         train_champion(database)
-        port = _free_port()
-        env = dict(
-            os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(Path(tmp) / "var"),
-            MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS=str(workers),
-            MENTALSIM_API_KEY="bench-key-0123456789", **env_extra,
-        )  # fmt: skip
-        from mentalsim.app.embedded import api_command
-
-        server = subprocess.Popen(
-            api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            start_new_session=True,  # its workers and planning processes: one group to end
-        )  # fmt: skip
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise RuntimeError("the API did not start")
-                time.sleep(0.2)
+        with api_server(database, Path(tmp) / "var", workers=workers, **env_extra) as url:
             _measure(url, bodies, 2 * workers, 20 * workers)  # calibrations, model, clients
             yield url
-        finally:
-            server.terminate()
-            try:
-                server.wait(timeout=5)
-            except subprocess.TimeoutExpired:  # a server that does not stop: end its group
-                os.killpg(server.pid, signal.SIGKILL)
-                server.wait(timeout=30)
 
 
 def _bodies() -> list[dict]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from mentalsim.app.benchmarks.api import _free_port, _percentiles
+from mentalsim.app.benchmarks.api import _percentiles, api_server
 from mentalsim.factory.storage import migrate
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
@@ -38,57 +37,29 @@ def _bodies(seed: int) -> list[dict]:
     return bodies
 
 
-def _wait_healthy(url: str, server: subprocess.Popen) -> None:
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline or server.poll() is not None:
-            raise RuntimeError("the API did not start")
-        time.sleep(0.2)
-
-
 def run_benchmark(*, requests: int = 60, seed: int = 0) -> dict:
     bodies = _bodies(seed)
     with tempfile.TemporaryDirectory(prefix="mentalsim-simulate-bench-") as tmp:
         database = f"sqlite:///{Path(tmp) / 'api.db'}"
         migrate(database)
-        port = _free_port()
-        env = dict(
-            os.environ, DATABASE_URL=database, MENTALSIM_VAR=str(Path(tmp) / "var"),
-            MENTALSIM_API_PORT=str(port), MENTALSIM_API_WORKERS="1",
-            MENTALSIM_API_KEY="bench-key-0123456789",
-        )  # fmt: skip
-        from mentalsim.app.embedded import api_command
-
-        core = min(os.sched_getaffinity(0))
-        server = subprocess.Popen(
-            api_command(), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            preexec_fn=lambda: os.sched_setaffinity(0, {core}),
-        )  # fmt: skip
-        url = f"http://127.0.0.1:{port}"
         results: dict[str, list] = {"plain": [], "trajectories": []}
         sizes, errors = [], 0
-        try:
-            _wait_healthy(url, server)
-            with httpx.Client(base_url=url, timeout=120) as client:
-                for body in bodies[:2]:  # warm-up: pybullet clients, imports
-                    client.post("/v1/simulate", json=body)
-                for k in range(requests):
-                    for kind in results:
-                        body = dict(bodies[k % len(bodies)], trajectories=kind == "trajectories")
-                        start = time.perf_counter()
-                        response = client.post("/v1/simulate", json=body)
-                        results[kind].append(time.perf_counter() - start)
-                        errors += response.status_code != 200
-                        if kind == "trajectories":
-                            sizes.append(len(response.content))
-        finally:
-            server.terminate()
-            server.wait(timeout=30)
+        core = {min(os.sched_getaffinity(0))}
+        with (
+            api_server(database, Path(tmp) / "var", cores=core) as url,
+            httpx.Client(base_url=url, timeout=120) as client,
+        ):
+            for body in bodies[:2]:  # warm-up: pybullet clients, imports
+                client.post("/v1/simulate", json=body)
+            for k in range(requests):
+                for kind in results:
+                    body = dict(bodies[k % len(bodies)], trajectories=kind == "trajectories")
+                    start = time.perf_counter()
+                    response = client.post("/v1/simulate", json=body)
+                    results[kind].append(time.perf_counter() - start)
+                    errors += response.status_code != 200
+                    if kind == "trajectories":
+                        sizes.append(len(response.content))
     return {
         "objects": 4, "cores": 1, "errors": errors,
         "plain": _percentiles(results["plain"]),
