@@ -3,12 +3,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import sys
 import time
 
+from mentalsim.app.cli.options import add_actions, add_planning
+from mentalsim.app.cli.output import print_result
 from mentalsim.errors import MentalsimError
 
 
@@ -216,9 +217,10 @@ def _cmd_status(args) -> int:
     migrate(settings.database_url)
     with make_sessions(make_engine(settings.database_url))() as session:
         summary = status_summary(session, stale_after=settings.stale_after)
-    if args.json:
-        print(json.dumps(summary, indent=2))
-        return 0
+    return print_result(summary, args.json, _print_status)
+
+
+def _print_status(summary: dict) -> None:
     jobs = summary["jobs"]
     print("jobs: " + ", ".join(f"{k} {v}" for k, v in jobs.items()))
     print(f"throughput: {summary['jobs_per_hour']:.0f} jobs/h (last 10 min)")
@@ -226,7 +228,6 @@ def _cmd_status(args) -> int:
     for w in summary["workers"]:
         cpu = "" if w["other_cpu"] is None else f", other CPU {w['other_cpu']:.0f}%"
         print(f"worker {w['name']}: {w['state']} ({w['heartbeat_age']:.0f} s ago{cpu})")
-    return 0
 
 
 def _cmd_jobs_requeue(args) -> int:
@@ -317,16 +318,12 @@ def add_commands(commands, *, positive, scale) -> None:
     enqueue.add_argument("--campaign", required=True, help="campaign name (created if new)")
     enqueue.add_argument("--scenario", default="logistics", help="scenario of generated scenes")
     enqueue.add_argument("--scenes", type=positive, default=10, help="base scenes to generate")
-    enqueue.add_argument("--variants", type=positive, default=5, help="variants per scene")
-    enqueue.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
-    enqueue.add_argument("--seed", type=int, default=0)
-    enqueue.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
+    add_planning(enqueue, positive=positive, scale=scale)
     enqueue.add_argument("--types", help="comma-separated object types of generated scenes")
     enqueue.add_argument("--scene", nargs="+", help="queue these scene files instead")
     enqueue.set_defaults(func=_cmd_enqueue)
 
-    jobs = commands.add_parser("jobs", help="the jobs table: requeue failed jobs")
-    jobs_actions = jobs.add_subparsers(dest="action", required=True, metavar="ACTION")
+    jobs_actions = add_actions(commands, "jobs", "the jobs table: requeue failed jobs")
     again = jobs_actions.add_parser("requeue", help="queue failed jobs again, attempts reset")
     again.add_argument("--failed", action="store_true", help="the failed jobs")
     again.add_argument("--campaign", help="only this campaign's")

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from mentalsim import __version__
+from mentalsim.app.cli.output import print_figures, print_result
 from mentalsim.errors import MentalsimError, read_json
 
 
@@ -95,10 +96,7 @@ def _cmd_plan(args) -> int:
             progress=sys.stderr.isatty() and not args.json,
         )
         report["repetitions"] = repetitions.to_dict()
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        _print_plan(report)
+    print_result(report, args.json, _print_plan)
     return 0 if found else 1
 
 
@@ -265,23 +263,6 @@ def _cmd_calibrate_visibility(args) -> int:
     return 0
 
 
-def _print_report(report: dict, as_json: bool) -> int:
-    """A benchmark's report: all of it as JSON, or its summary figures one per line."""
-    if as_json:
-        print(json.dumps(report, indent=2))
-        return 0
-
-    def show(prefix: str, group: dict) -> None:  # groups of figures, e.g. one run or scenario
-        for key, value in group.items():
-            if isinstance(value, dict):
-                show(f"{prefix}{key}.", value)
-            elif not isinstance(value, list):
-                print(f"{prefix}{key}: {value}")
-
-    show("", report)
-    return 0
-
-
 def _cmd_bench_features(args) -> int:
     from mentalsim.app.benchmarks.features import run_benchmark
     from mentalsim.features import DEFAULT_ENCODING
@@ -290,7 +271,7 @@ def _cmd_bench_features(args) -> int:
         scenes_per_scenario=args.scenes, seed=args.seed, repeats=args.repeats,
         encoding=args.encoding or DEFAULT_ENCODING,
     )  # fmt: skip
-    return _print_report(report, args.json)
+    return print_result(report, args.json, print_figures)
 
 
 def _cmd_bench_factory(args) -> int:
@@ -300,7 +281,7 @@ def _cmd_bench_factory(args) -> int:
         report = run_external(jobs=args.jobs, repetitions=args.repetitions, workers=args.workers)
     else:
         report = run_benchmark(jobs=args.jobs, repetitions=args.repetitions, progress=not args.json)
-    return _print_report(report, args.json)
+    return print_result(report, args.json, print_figures)
 
 
 def _cmd_bench_ranking(args) -> int:
@@ -316,7 +297,7 @@ def _cmd_bench_api(args) -> int:
         report = run_fleet(rate=args.rate, seconds=args.seconds, requests=args.requests)
     else:
         report = run_benchmark(requests=args.requests, workers=args.workers, mode=args.mode)
-    return _print_report(report, args.json)
+    return print_result(report, args.json, print_figures)
 
 
 def _cmd_bench_simulate(args) -> int:
@@ -344,7 +325,7 @@ def _cmd_bench_planner(args) -> int:
         test_draws=args.test_draws,
         table2_scenes=args.table2_scenes,
     )
-    return _print_report(report, args.json)
+    return print_result(report, args.json, print_figures)
 
 
 def _cmd_bench_strategy(args) -> int:
@@ -357,7 +338,7 @@ def _cmd_bench_strategy(args) -> int:
         seed=SEED if args.seed is None else args.seed, budget=args.budget or DEFAULT_BUDGET,
         progress=not args.json,
     )  # fmt: skip
-    return _print_report(report, args.json)
+    return print_result(report, args.json, print_figures)
 
 
 def _cmd_reproduce(args) -> int:
@@ -516,129 +497,115 @@ def _add_reproduce(commands) -> None:
     r.set_defaults(func=_cmd_reproduce)
 
 
-def _add_bench_api(benches) -> None:
-    """Register ``mentalsim bench api``."""
-    api = benches.add_parser("api", help="POST /v1/sequence latency, 1 and 16 clients")
-    api.add_argument("--requests", type=_positive, default=400, help="requests per run")
-    api.add_argument("--workers", type=_positive, default=1, help="uvicorn worker processes")
-    api.add_argument(
+def _api_options(bench) -> None:
+    bench.add_argument("--requests", type=_positive, default=400, help="requests per run")
+    bench.add_argument("--workers", type=_positive, default=1, help="uvicorn worker processes")
+    bench.add_argument(
         "--mode", choices=("model", "auto"), default="model",
         help="model: the prediction alone; auto: verified by a nominal simulation",
     )  # fmt: skip
-    api.add_argument(
+    bench.add_argument(
         "--fleet", action="store_true",
         help="issue 16's fleet on 2 uvicorn workers: one client, Poisson arrivals (open loop), "
         "saturation, a burst of 64 plans with /healthz probed",
     )  # fmt: skip
-    api.add_argument("--rate", type=_scale, default=60.0, help="--fleet: open-loop requests/s")
-    api.add_argument("--seconds", type=_scale, default=60.0, help="--fleet: open-loop duration")
-    api.add_argument("--json", action="store_true")
-    api.set_defaults(func=_cmd_bench_api)
+    bench.add_argument("--rate", type=_scale, default=60.0, help="--fleet: open-loop requests/s")
+    bench.add_argument("--seconds", type=_scale, default=60.0, help="--fleet: open-loop duration")
+    bench.add_argument("--json", action="store_true")
 
 
-def _add_bench_factory(benches) -> None:
-    """Register ``mentalsim bench factory``."""
-    factory = benches.add_parser("factory", help="plans per hour through 1 and 2 workers")
-    factory.add_argument("--jobs", type=_positive, default=8, help="variants to plan")
-    factory.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")
-    factory.add_argument(
+def _factory_options(bench) -> None:
+    bench.add_argument("--jobs", type=_positive, default=8, help="variants to plan")
+    bench.add_argument("--repetitions", type=_positive, default=10, help="plans per variant")
+    bench.add_argument(
         "--external", action="store_true",
         help="through the factory of DATABASE_URL and REDIS_URL and its running workers",
     )  # fmt: skip
-    factory.add_argument(
+    bench.add_argument(
         "--workers", type=_positive, default=1, help="--external: start once this many work"
     )
-    factory.add_argument("--json", action="store_true")
-    factory.set_defaults(func=_cmd_bench_factory)
+    bench.add_argument("--json", action="store_true")
 
 
-def _add_bench_planner(benches) -> None:
-    """Register ``mentalsim bench planner``."""
-    planner = benches.add_parser(
-        "planner", help="planning speed, the oracle gap, damage under noise, Table 2"
-    )
-    planner.add_argument("--parts", default="speed,oracle,noise,table2", help="parts to run")
-    planner.add_argument("--scenes", type=_positive, default=6, help="speed: scenes per scenario")
-    planner.add_argument("--oracle-scenes", type=_positive, default=10, help="per scenario")
-    planner.add_argument("--noise-scenes", type=_positive, default=20, help="per scenario")
-    planner.add_argument("--test-draws", type=_positive, default=5, help="noise: runs per scene")
-    planner.add_argument("--table2-scenes", type=_positive, default=80, help="per scenario")
-    planner.add_argument("--seed", type=int, default=0)
-    planner.add_argument("--json", action="store_true")
-    planner.set_defaults(func=_cmd_bench_planner)
+def _planner_options(bench) -> None:
+    bench.add_argument("--parts", default="speed,oracle,noise,table2", help="parts to run")
+    bench.add_argument("--scenes", type=_positive, default=6, help="speed: scenes per scenario")
+    bench.add_argument("--oracle-scenes", type=_positive, default=10, help="per scenario")
+    bench.add_argument("--noise-scenes", type=_positive, default=20, help="per scenario")
+    bench.add_argument("--test-draws", type=_positive, default=5, help="noise: runs per scene")
+    bench.add_argument("--table2-scenes", type=_positive, default=80, help="per scenario")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--json", action="store_true")
 
 
-def _add_bench_strategy(benches) -> None:
-    """Register ``mentalsim bench strategy``."""
-    strategy = benches.add_parser(
-        "strategy", help="damage of the champion (model, verified auto), planner and baselines"
-    )
-    strategy.add_argument(
+def _strategy_options(bench) -> None:
+    bench.add_argument(
         "--model", action="append", default=[], metavar="SCENARIO=FILE|DIR",
         help="a scenario's champion JSON, or a directory of <object set key>.json "
         "(default: the shipped champions); repeatable",
     )  # fmt: skip
-    strategy.add_argument("--scenario", help="a built-in scenario (default: all of them)")
-    strategy.add_argument("--scenes", type=_positive, default=40, help="scenes per scenario (40)")
-    strategy.add_argument("--draws", type=_positive, default=5, help="noise draws per scene")
-    strategy.add_argument("--seed", type=int, help="scene seed (default: the held-out one)")
-    strategy.add_argument("--budget", type=_seconds, help="seconds per robust plan (1.5)")
-    strategy.add_argument("--json", action="store_true")
-    strategy.set_defaults(func=_cmd_bench_strategy)
+    bench.add_argument("--scenario", help="a built-in scenario (default: all of them)")
+    bench.add_argument("--scenes", type=_positive, default=40, help="scenes per scenario (40)")
+    bench.add_argument("--draws", type=_positive, default=5, help="noise draws per scene")
+    bench.add_argument("--seed", type=int, help="scene seed (default: the held-out one)")
+    bench.add_argument("--budget", type=_seconds, help="seconds per robust plan (1.5)")
+    bench.add_argument("--json", action="store_true")
 
 
-def _add_bench_simulate(benches) -> None:
-    """Register ``mentalsim bench simulate``."""
-    simulate = benches.add_parser("simulate", help="POST /v1/simulate latency, 4 objects, 1 core")
-    simulate.add_argument("--requests", type=_positive, default=60, help="requests of each kind")
-    simulate.add_argument("--seed", type=int, default=0)
-    simulate.add_argument("--json", action="store_true")
-    simulate.set_defaults(func=_cmd_bench_simulate)
+def _simulate_options(bench) -> None:
+    bench.add_argument("--requests", type=_positive, default=60, help="requests of each kind")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--json", action="store_true")
 
 
-def _add_bench_features(benches) -> None:
-    """Register ``mentalsim bench features``."""
-    features = benches.add_parser("features", help="feature extraction time per scene")
-    features.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")
-    features.add_argument("--repeats", type=_positive, default=5, help="timings per scene")
-    features.add_argument("--seed", type=int, default=0)
-    features.add_argument("--encoding", help="feature encoding (default: the default)")
-    features.add_argument("--json", action="store_true")
-    features.set_defaults(func=_cmd_bench_features)
+def _features_options(bench) -> None:
+    bench.add_argument("--scenes", type=_positive, default=5, help="scenes per scenario")
+    bench.add_argument("--repeats", type=_positive, default=5, help="timings per scene")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--encoding", help="feature encoding (default: the default)")
+    bench.add_argument("--json", action="store_true")
 
 
-def _add_bench_ranking(benches) -> None:
-    """Register ``mentalsim bench ranking``."""
-    ranking = benches.add_parser(
-        "ranking", help="RPC on the label-ranking benchmark data sets (10-fold CV)"
-    )
-    ranking.add_argument(
+def _ranking_options(bench) -> None:
+    bench.add_argument(
         "--data", type=Path, metavar="DIR",
         help="your directory of label-ranking *.csv files, e.g. the KEBI benchmark data sets "
         "(docs/references.md; default: $MENTALSIM_LABEL_RANKING_DATA)",
     )  # fmt: skip
-    ranking.add_argument("--json", action="store_true", help="print the results as JSON")
-    ranking.add_argument(
+    bench.add_argument("--json", action="store_true", help="print the results as JSON")
+    bench.add_argument(
         "--no-speed", action="store_true",
         help="skip the speed measurement on 40,000 synthetic samples (about 20 s)",
     )  # fmt: skip
-    ranking.set_defaults(func=_cmd_bench_ranking)
 
 
 def _add_bench(commands) -> None:
-    """Register ``mentalsim bench`` and its benchmarks."""
+    """Register ``mentalsim bench`` and its benchmarks: name, help, options and command."""
+    from functools import partial
+
     from mentalsim.app.cli import trainer as trainer_cli
 
     bench = commands.add_parser("bench", help="speed and quality benchmarks")
     benches = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
-    _add_bench_api(benches)
-    _add_bench_factory(benches)
-    _add_bench_planner(benches)
-    _add_bench_strategy(benches)
-    _add_bench_simulate(benches)
-    _add_bench_features(benches)
-    trainer_cli.add_bench(benches, positive=_positive)
-    _add_bench_ranking(benches)
+    for name, help_, options, command in (
+        ("api", "POST /v1/sequence latency, 1 and 16 clients", _api_options, _cmd_bench_api),
+        ("factory", "plans per hour through 1 and 2 workers", _factory_options,
+         _cmd_bench_factory),
+        ("planner", "planning speed, the oracle gap, damage under noise, Table 2",
+         _planner_options, _cmd_bench_planner),
+        ("strategy", "damage of the champion (model, verified auto), planner and baselines",
+         _strategy_options, _cmd_bench_strategy),
+        ("simulate", "POST /v1/simulate latency, 4 objects, 1 core", _simulate_options,
+         _cmd_bench_simulate),
+        ("features", "feature extraction time per scene", _features_options, _cmd_bench_features),
+        ("trainer", "one retrain + evaluation at 80 x 5 x 100",
+         partial(trainer_cli.add_bench_options, positive=_positive), trainer_cli.bench_trainer),
+        ("ranking", "RPC on the label-ranking benchmark data sets (10-fold CV)",
+         _ranking_options, _cmd_bench_ranking),
+    ):  # fmt: skip
+        parser = benches.add_parser(name, help=help_)
+        options(parser)
+        parser.set_defaults(func=command)
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import sys
 import tempfile
 from pathlib import Path
+
+from mentalsim.app.cli.options import add_actions, add_planning
+from mentalsim.app.cli.output import print_figures, print_result
 
 
 def _sessions():
@@ -18,6 +20,13 @@ def _sessions():
     settings = load_settings()
     migrate(settings.database_url)
     return settings, make_sessions(make_engine(settings.database_url))
+
+
+def _read(query, *args, **kwargs):
+    """``query(session, *args, **kwargs)`` in a session of the configured database."""
+    _, sessions = _sessions()
+    with sessions() as session:
+        return query(session, *args, **kwargs)
 
 
 def _cmd_campaign_create(args) -> int:
@@ -59,12 +68,10 @@ def _cmd_campaign_create(args) -> int:
 def _cmd_campaign_show(args) -> int:
     from mentalsim.factory.campaigns import learning_curve
 
-    _, sessions = _sessions()
-    with sessions() as session:
-        curve = learning_curve(session, args.name)
-    if args.json:
-        print(json.dumps(curve, indent=2))
-        return 0
+    return print_result(_read(learning_curve, args.name), args.json, _print_curve)
+
+
+def _print_curve(curve: dict) -> None:
     print(f"campaign {curve['campaign']}: {curve['scenario']} scenes of {curve['object_set']}")
     if curve["state"]:
         evaluated = sum(b["evaluated"] for b in curve["state"]["batches"].values())
@@ -91,7 +98,6 @@ def _cmd_campaign_show(args) -> int:
         print(f"the shipped champion v{against['version']}: not beaten yet ({against['compared']} "
               f"model(s) compared on {against['test_scenes']} test scenes; it is replaced on >= "
               f"{against['min_test_scenes']} only)")  # fmt: skip
-    return 0
 
 
 def _verdict(evaluation) -> str:
@@ -117,12 +123,10 @@ def _cmd_trainer(args) -> int:
 def _cmd_model_list(args) -> int:
     from mentalsim.factory.training import list_models
 
-    _, sessions = _sessions()
-    with sessions() as session:
-        models = list_models(session, args.object_set)
-    if args.json:
-        print(json.dumps(models, indent=2))
-        return 0
+    return print_result(_read(list_models, args.object_set), args.json, _print_models)
+
+
+def _print_models(models: list) -> None:
     if not models:
         print("no models yet (a trained campaign gets its first after its initial scenes)")
     for m in models:
@@ -130,7 +134,6 @@ def _cmd_model_list(args) -> int:
         pin = " (pinned)" if m["pinned"] else ""
         print(f"v{m['version']:<4} {m['status']:<9} {m['object_set']}  {m['training_scenes']} "
               f"training scenes, tau_w {median}  {m['reason']}{pin}")  # fmt: skip
-    return 0
 
 
 def _actor() -> str:
@@ -176,9 +179,7 @@ def _cmd_model_install_shipped(args) -> int:
 def _cmd_dataset_export(args) -> int:
     from mentalsim.app.datasets import export_campaign, write_dataset
 
-    _, sessions = _sessions()
-    with sessions() as session:
-        dataset = export_campaign(session, args.campaign, features=not args.no_features)
+    dataset = _read(export_campaign, args.campaign, features=not args.no_features)
     size = write_dataset(dataset, args.out)
     samples = sum(len(v["samples"]["repetition"]) for s in dataset["scenes"] for v in s["variants"])
     partial = (
@@ -190,33 +191,63 @@ def _cmd_dataset_export(args) -> int:
 
 
 def _cmd_dataset_replay(args) -> int:
+    from functools import partial
+
     from mentalsim.app.datasets import read_dataset, replay
 
     dataset = read_dataset(args.file)
+    train = partial(
+        replay, dataset, rejected_samples=args.rejected_samples, pair_weights=args.pair_weights,
+        encoding=args.encoding, batch=args.batch, splits=args.splits,
+        progress=sys.stderr.isatty() and not args.json,
+    )  # fmt: skip
+    result = _train_and_ship(args, train, partial(_replay_entry, args, dataset))
+    return print_result(result, args.json, partial(_print_replay, args))
+
+
+def _train_and_ship(args, train, entry) -> dict:
+    """Run ``train(model_out=...)``, the model written to ``--model-out``; with ``--ship``, ship
+    it (:func:`mentalsim.factory.shipped.ship`) under the object set key and index entry that
+    ``entry(result)`` returns, the file shipped in ``result["shipped"]``."""
+    from mentalsim.factory import shipped
+
     with tempfile.TemporaryDirectory(prefix="mentalsim-ship-") as scratch:
         shipping = args.ship is not None
         model_out = args.model_out or (Path(scratch) / "model.json" if shipping else None)
-        result = replay(
-            dataset,
-            rejected_samples=args.rejected_samples,
-            pair_weights=args.pair_weights,
-            encoding=args.encoding,
-            batch=args.batch,
-            splits=args.splits,
-            model_out=model_out,
-            progress=sys.stderr.isatty() and not args.json,
-        )
+        result = train(model_out=model_out)
         if shipping:
-            shipped_to = _ship(args, dataset, result, model_out)
-            result["shipped"] = str(shipped_to)
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return 0
-    policy = result["policy"]
+            key, index_entry = entry(result)
+            directory = Path(args.ship) if args.ship else shipped.DIRECTORY
+            result["shipped"] = str(shipped.ship(Path(model_out), key, index_entry, directory))
+    return result
+
+
+#: What the replay and the fit call the options of their policy.
+_POLICY_TITLES = {
+    "rejected_samples": "rejected samples",
+    "pair_weights": "pair weights",
+    "feature_encoding": "features",
+    "batch": "batches of",
+    "base": "pair classifiers",
+}
+
+
+def _policy_text(policy: dict) -> str:
+    """A replay's or a fit's policy as it prints it, e.g. ``pair weights none, features ...``."""
+    return ", ".join(f"{title} {policy[k]}" for k, title in _POLICY_TITLES.items() if k in policy)
+
+
+def _print_outputs(args, result: dict, model: str) -> None:
+    """Where :func:`_train_and_ship` wrote and shipped ``model`` (e.g. "the model")."""
+    if args.model_out:
+        print(f"wrote {model} to {args.model_out}")
+    if "shipped" in result:
+        print(f"shipped {model} as {result['shipped']}")
+
+
+def _print_replay(args, result: dict) -> None:
     print(f"replay of {result['campaign']} ({result['scenario']}, {result['scenes']} scenes): "
-          f"rejected samples {policy['rejected_samples']}, pair weights "
-          f"{policy['pair_weights']}, features {policy['feature_encoding']}, batches of "
-          f"{policy['batch']}")  # fmt: skip
+          f"{_policy_text(result['policy'])}")  # fmt: skip
     print("batch  planned  train  tau_w median  champion  verdict")
     for b in result["batches"]:
         print(f"{b['batch']:5d}  {b['scenes_planned']:7d}  {b['training_scenes']:5d}  "
@@ -237,17 +268,12 @@ def _cmd_dataset_replay(args) -> int:
     if fig13:
         print(f"Fig. 13 at {fig13['scenes']} scenes: tau_w median {_number(fig13['tau_w_median'])}"
               f" over {fig13['splits']} random 2:1 splits (soft voting)")  # fmt: skip
-    if args.model_out:
-        print(f"wrote the final champion to {args.model_out}")
-    if shipping:
-        print(f"shipped the final champion as {shipped_to}")
-    return 0
+    _print_outputs(args, result, "the final champion")
 
 
-def _ship(args, dataset, result, model_path) -> Path:
-    """Ship the replay's final champion (``mentalsim.factory.shipped.ship``) with what made it."""
+def _replay_entry(args, dataset, result) -> tuple[str, dict]:
+    """The object set key and the shipped index entry of the replay's final champion."""
     from mentalsim.errors import MentalsimError
-    from mentalsim.factory import shipped
     from mentalsim.scene import object_set_key
 
     final, policy, info = result["final"], result["policy"], dataset["campaign"]
@@ -259,7 +285,6 @@ def _ship(args, dataset, result, model_path) -> Path:
         f"--pair-weights {policy['pair_weights']} --encoding {policy['feature_encoding']} "
         f"--batch {policy['batch']} --splits {args.splits} --ship"
     )
-    directory = Path(args.ship) if args.ship else shipped.DIRECTORY
     fig13 = result["fig13"] or {}
     entry = {
         "training_scenes": final["training_scenes"],
@@ -276,113 +301,119 @@ def _ship(args, dataset, result, model_path) -> Path:
             "fig13_tau_w_median": fig13.get("tau_w_median"),
         },
     }
-    return shipped.ship(Path(model_path), object_set_key(info["object_set"]), entry, directory)
+    return object_set_key(info["object_set"]), entry
 
 
 def _cmd_dataset_fit(args) -> int:
+    from functools import partial
+
     from mentalsim.app.datasets import fit, read_dataset
-    from mentalsim.factory import shipped
-    from mentalsim.factory.training import FOLDS
-    from mentalsim.scene import object_set_key
 
     datasets = [read_dataset(path) for path in args.files]
-    with tempfile.TemporaryDirectory(prefix="mentalsim-ship-") as scratch:
-        shipping = args.ship is not None
-        model_out = args.model_out or (Path(scratch) / "model.json" if shipping else None)
-        result = fit(
-            datasets, pair_weights=args.pair_weights, encoding=args.encoding, base=args.base,
-            model_out=model_out, progress=sys.stderr.isatty() and not args.json,
-        )  # fmt: skip
-        if shipping:
-            policy = result["policy"]
-            command = (
-                f"mentalsim dataset fit {' '.join(args.files)} --pair-weights "
-                f"{policy['pair_weights']} --encoding {policy['feature_encoding']} --base "
-                f"{policy['base']} --ship"
-            )
-            entry = {
-                "training_scenes": result["training_scenes"],
-                "trained_on": (
-                    f"{' + '.join(result['campaigns'])}: every scene ({result['training_scenes']}"
-                    f" {result['scenario']} scenes, {result['samples']} samples)"
-                ),
-                "command": command,
-                "policy": {"rejected_samples": "all planned samples", **policy},
-                "metrics": {"C": result["C"], "cv_tau_w_median": result["cv_tau_w_median"]},
-            }
-            directory = Path(args.ship) if args.ship else shipped.DIRECTORY
-            key = object_set_key(result["object_set"])
-            result["shipped"] = str(shipped.ship(Path(model_out), key, entry, directory))
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return 0
+    train = partial(
+        fit, datasets, pair_weights=args.pair_weights, encoding=args.encoding, base=args.base,
+        progress=sys.stderr.isatty() and not args.json,
+    )  # fmt: skip
+    result = _train_and_ship(args, train, partial(_fit_entry, args))
+    return print_result(result, args.json, partial(_print_fit, args))
+
+
+def _fit_entry(args, result) -> tuple[str, dict]:
+    """The object set key and the shipped index entry of the fitted model."""
+    from mentalsim.scene import object_set_key
+
     policy = result["policy"]
+    command = (
+        f"mentalsim dataset fit {' '.join(args.files)} --pair-weights {policy['pair_weights']} "
+        f"--encoding {policy['feature_encoding']} --base {policy['base']} --ship"
+    )
+    return object_set_key(result["object_set"]), {
+        "training_scenes": result["training_scenes"],
+        "trained_on": (
+            f"{' + '.join(result['campaigns'])}: every scene ({result['training_scenes']} "
+            f"{result['scenario']} scenes, {result['samples']} samples)"
+        ),
+        "command": command,
+        "policy": {"rejected_samples": "all planned samples", **policy},
+        "metrics": {"C": result["C"], "cv_tau_w_median": result["cv_tau_w_median"]},
+    }
+
+
+def _print_fit(args, result: dict) -> None:
+    from mentalsim.factory.training import FOLDS
+
     print(f"fit on {' + '.join(result['campaigns'])}: {result['training_scenes']} scenes, "
-          f"{result['variants']} variants, {result['samples']} samples; pair weights "
-          f"{policy['pair_weights']}, features {policy['feature_encoding']}, pair classifiers "
-          f"{policy['base']}")  # fmt: skip
+          f"{result['variants']} variants, {result['samples']} samples; "
+          f"{_policy_text(result['policy'])}")  # fmt: skip
     chosen = "" if result["C"] is None else f"C = {result['C']:.4g} by "
     print(f"{chosen}{FOLDS}-fold cross-validation over base scenes: tau_w median "
           f"{result['cv_tau_w_median']:.3f}; {result['seconds']['fit']:.1f} s")  # fmt: skip
-    if args.model_out:
-        print(f"wrote the model to {args.model_out}")
-    if "shipped" in result:
-        print(f"shipped it as {result['shipped']}")
-    return 0
+    _print_outputs(args, result, "the model")
 
 
-def _cmd_bench_trainer(args) -> int:
+def bench_trainer(args) -> int:
+    """``mentalsim bench trainer``."""
     from mentalsim.app.benchmarks.training import run_benchmark
 
     report = run_benchmark(
         scenes=args.scenes, variants=args.variants, repetitions=args.repetitions, seed=args.seed
     )
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        for key, value in report.items():
-            if not isinstance(value, list | dict):
-                print(f"{key}: {value}")
-    return 0
+    return print_result(report, args.json, print_figures)
 
 
-def add_bench(benches, *, positive) -> None:
-    """Register ``mentalsim bench trainer`` on the ``bench`` subparsers."""
-    bench = benches.add_parser("trainer", help="one retrain + evaluation at 80 x 5 x 100")
+def add_bench_options(bench, *, positive) -> None:
+    """The options of ``mentalsim bench trainer`` (``positive``: the main parser's type)."""
     bench.add_argument("--scenes", type=positive, default=80, help="base scenes")
-    bench.add_argument("--variants", type=positive, default=5, help="variants per scene")
-    bench.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
-    bench.add_argument("--seed", type=int, default=0)
+    add_planning(bench, positive=positive)
     bench.add_argument("--json", action="store_true")
-    bench.set_defaults(func=_cmd_bench_trainer)
+
+
+#: A training policy's options (``pair_weights``: ``--pair-weights``) and their values.
+_POLICY = {
+    "rejected_samples": "discard|keep",
+    "pair_weights": "none|regret",
+    "encoding": "paper|linear",
+    "base": "logistic|boosted_trees",
+}
+
+
+def _add_policy(parser, **helps: str) -> None:
+    """The policy options of :data:`_POLICY` that ``helps`` names, each with its help."""
+    for name, text in helps.items():
+        parser.add_argument("--" + name.replace("_", "-"), metavar=_POLICY[name], help=text)
+
+
+def _add_outputs(parser, model: str, model_out: str) -> None:
+    """``--model-out`` (its help: ``model_out``) and ``--ship`` of ``model``, which
+    :func:`_train_and_ship` reads, and ``--json``."""
+    parser.add_argument("--model-out", help=model_out)
+    parser.add_argument(
+        "--ship", nargs="?", const="", metavar="DIR",
+        help=f"ship {model} as DIR/<object set>.json and its index entry (default DIR: the "
+        "shipped champions, shared/mentalsim/data/champions)",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true")
 
 
 def _add_campaign(commands, *, positive, scale) -> None:
     """Register ``mentalsim campaign create|show``."""
-    campaign = commands.add_parser("campaign", help="trained campaigns (Algorithm 4)")
-    actions = campaign.add_subparsers(dest="action", required=True, metavar="ACTION")
+    actions = add_actions(commands, "campaign", "trained campaigns (Algorithm 4)")
     create = actions.add_parser("create", help="create a trained campaign, queue its first scenes")
     create.add_argument("name", help="campaign name")
     create.add_argument("--scenario", required=True, help="logistics, supermarket or a .json file")
     create.add_argument("--initial", type=positive, default=10, help="initial scenes (batch 0)")
     create.add_argument("--batch", type=positive, default=5, help="scenes per later batch")
     create.add_argument("--max-scenes", type=positive, default=80, help="scenes in all")
-    create.add_argument("--variants", type=positive, default=5, help="variants per scene")
-    create.add_argument("--repetitions", type=positive, default=100, help="plans per variant")
-    create.add_argument("--seed", type=int, default=0)
-    create.add_argument("--noise", type=scale, default=1.0, help="noise scale of the plans")
+    add_planning(create, positive=positive, scale=scale)
     create.add_argument("--types", help="comma-separated object types (default: the scenario's)")
-    create.add_argument(
-        "--rejected-samples", metavar="discard|keep",
-        help="samples of a batch whose model the gate rejects: discard them from later trainings "
-        "(Algorithm 4 line 8) or keep them (default: "
+    _add_policy(
+        create,
+        rejected_samples="samples of a batch whose model the gate rejects: discard them from "
+        "later trainings (Algorithm 4 line 8) or keep them (default: "
         "mentalsim.factory.training.DEFAULT_REJECTED_SAMPLES)",
-    )  # fmt: skip
-    create.add_argument(
-        "--pair-weights", metavar="none|regret",
-        help="weigh every pairwise example alike, or by the planner's regret of its inversion "
-        "(default: mentalsim.factory.training.DEFAULT_PAIR_WEIGHTS)",
-    )  # fmt: skip
+        pair_weights="weigh every pairwise example alike, or by the planner's regret of its "
+        "inversion (default: mentalsim.factory.training.DEFAULT_PAIR_WEIGHTS)",
+    )
     create.set_defaults(func=_cmd_campaign_create)
     show = actions.add_parser("show", help="a campaign's learning curve (tau_w per batch)")
     show.add_argument("name", help="campaign name")
@@ -392,8 +423,7 @@ def _add_campaign(commands, *, positive, scale) -> None:
 
 def _add_dataset(commands, *, positive) -> None:
     """Register ``mentalsim dataset export|replay|fit``."""
-    dataset = commands.add_parser("dataset", help="planned data sets: export, replay, fit")
-    datasets = dataset.add_subparsers(dest="action", required=True, metavar="ACTION")
+    datasets = add_actions(commands, "dataset", "planned data sets: export, replay, fit")
     export = datasets.add_parser("export", help="a campaign's plans as a compact file")
     export.add_argument("--campaign", required=True, help="campaign name (in DATABASE_URL)")
     export.add_argument("--out", required=True, help="output file (gzip JSON, e.g. X.json.gz)")
@@ -403,41 +433,29 @@ def _add_dataset(commands, *, positive) -> None:
     export.set_defaults(func=_cmd_dataset_export)
     again = datasets.add_parser("replay", help="train on a data set batch by batch, as the trainer")
     again.add_argument("file", help="a data set written by dataset export")
-    again.add_argument("--rejected-samples", metavar="discard|keep", help="(default: recorded)")
-    again.add_argument("--pair-weights", metavar="none|regret", help="(default: recorded)")
-    again.add_argument("--encoding", metavar="paper|linear", help="features (default: recorded)")
+    _add_policy(
+        again, rejected_samples="(default: recorded)", pair_weights="(default: recorded)",
+        encoding="features (default: recorded)",
+    )  # fmt: skip
     again.add_argument("--batch", type=positive, help="scenes per retrain (default: recorded)")
     again.add_argument(
         "--splits", type=int, default=5, help="Fig. 13 point: random 2:1 splits (0: none)"
     )
-    again.add_argument("--model-out", help="write the final champion's model JSON here")
-    again.add_argument(
-        "--ship", nargs="?", const="", metavar="DIR",
-        help="ship the final champion as DIR/<object set>.json and its index entry (default DIR: "
-        "the shipped champions, shared/mentalsim/data/champions)",
-    )  # fmt: skip
-    again.add_argument("--json", action="store_true")
+    _add_outputs(again, "the final champion", "write the final champion's model JSON here")
     again.set_defaults(func=_cmd_dataset_replay)
     fit = datasets.add_parser("fit", help="the deployment model: one fit on every scene")
     fit.add_argument("files", nargs="+", metavar="FILE", help="data sets of one object set")
-    fit.add_argument("--pair-weights", metavar="none|regret", help="(default: today's)")
-    fit.add_argument("--encoding", metavar="paper|linear", help="features (default: today's)")
-    fit.add_argument("--base", metavar="logistic|boosted_trees",
-                     help="pair classifiers (default: boosted_trees)")  # fmt: skip
-    fit.add_argument("--model-out", help="write the model JSON here")
-    fit.add_argument(
-        "--ship", nargs="?", const="", metavar="DIR",
-        help="ship the model as DIR/<object set>.json and its index entry (default DIR: the "
-        "shipped champions, shared/mentalsim/data/champions)",
+    _add_policy(
+        fit, pair_weights="(default: today's)", encoding="features (default: today's)",
+        base="pair classifiers (default: boosted_trees)",
     )  # fmt: skip
-    fit.add_argument("--json", action="store_true")
+    _add_outputs(fit, "the model", "write the model JSON here")
     fit.set_defaults(func=_cmd_dataset_fit)
 
 
 def _add_model(commands, *, positive) -> None:
     """Register ``mentalsim model list|rollback|unpin|install-shipped``."""
-    model = commands.add_parser("model", help="the model registry")
-    models = model.add_subparsers(dest="action", required=True, metavar="ACTION")
+    models = add_actions(commands, "model", "the model registry")
     listing = models.add_parser("list", help="model versions, newest first")
     listing.add_argument("--object-set", help="only this object set (e.g. barrel,dhl_box)")
     listing.add_argument("--json", action="store_true")
@@ -456,7 +474,7 @@ def _add_model(commands, *, positive) -> None:
 
 def add_commands(commands, *, positive, scale) -> None:
     """Register the trainer subcommands on the ``mentalsim`` parser (``positive``, ``scale``:
-    the main parser's argument types). ``bench trainer`` is added by :func:`add_bench`."""
+    the main parser's argument types). ``bench trainer``: :func:`add_bench_options`."""
     _add_campaign(commands, positive=positive, scale=scale)
     _add_dataset(commands, positive=positive)
     trainer = commands.add_parser("trainer", help="run the trainer of every trained campaign")
