@@ -460,12 +460,13 @@ def _add_model(commands, *, positive) -> None:
     listing.add_argument("--object-set", help="only this object set (e.g. barrel,dhl_box)")
     listing.add_argument("--json", action="store_true")
     listing.set_defaults(func=_cmd_model_list)
-    back = models.add_parser("rollback", help="make an earlier version the champion again")
-    back.add_argument("version", type=positive, help="model version (see model list)")
-    back.set_defaults(func=_cmd_model_rollback)
-    loose = models.add_parser("unpin", help="let the gate replace a rolled-back champion again")
-    loose.add_argument("version", type=positive, help="model version (see model list)")
-    loose.set_defaults(func=_cmd_model_unpin)
+    for name, help_, command in (
+        ("rollback", "make an earlier version the champion again", _cmd_model_rollback),
+        ("unpin", "let the gate replace a rolled-back champion again", _cmd_model_unpin),
+    ):
+        action = models.add_parser(name, help=help_)
+        action.add_argument("version", type=positive, help="model version (see model list)")
+        action.set_defaults(func=command)
     ship = models.add_parser(
         "install-shipped", help="the shipped champions, for object sets without a model yet"
     )
