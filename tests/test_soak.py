@@ -39,6 +39,7 @@ def soak(tmp_path_factory):
         [*CLI, "soak", "--minutes", MINUTES, "--seed", str(SEED), "--out", str(out), "--json"],
         capture_output=True, text=True, timeout=float(MINUTES) * 60 + 480,
     )  # fmt: skip
+    assert done.stdout, f"the soak wrote no report (exit {done.returncode}): {done.stderr[-3000:]}"
     return done.returncode, json.loads(done.stdout), out
 
 

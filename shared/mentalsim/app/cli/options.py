@@ -1,6 +1,8 @@
-"""A campaign's options on the command line: each option of ``campaign create`` and
-``enqueue`` that is a field of :class:`mentalsim.factory.jobs.CampaignSpec` carries its name
-(``--max-scenes`` is ``max_scenes``), so the spec validates them, once, as it does the API's."""
+"""Options several ``mentalsim`` commands share.
+
+A campaign's: each option of ``campaign create`` and ``enqueue`` that is a field of
+:class:`mentalsim.factory.jobs.CampaignSpec` carries its name (``--max-scenes`` is
+``max_scenes``), so the spec validates them, once, as it does the API's."""
 
 from __future__ import annotations
 
@@ -35,3 +37,9 @@ def campaign_spec(args, **fields: Any):
     if options.get("types"):
         options["types"] = options["types"].split(",")
     return campaign_spec(spelling=flag, **(options | fields))
+
+
+def add_actions(commands, name: str, help_: str):
+    """The subparsers of ``mentalsim NAME ACTION``."""
+    parser = commands.add_parser(name, help=help_)
+    return parser.add_subparsers(dest="action", required=True, metavar="ACTION")
