@@ -87,6 +87,7 @@ def test_an_object_nudged_by_its_grasp_is_grasped_once_more_and_the_order_stays_
     assert plan(scene, exhaustive=True).damage <= run.damage  # the tree did not prune it
 
 
+@pytest.mark.integration  # a pool of two planning processes
 def test_on_a_scene_whose_nominal_optimum_is_brittle_the_robust_answer_does_less_damage(
     brittle_scene,
 ):
@@ -135,6 +136,7 @@ def test_a_robust_answer_with_a_budget_full_of_candidates_is_carried_out_under_n
     assert answer.runs >= 3 and answer.expected_damage < LOST_COST  # scored, not just planned
 
 
+@pytest.mark.integration  # a pool of two planning processes
 def test_a_robust_answer_reports_its_expected_damage_spread_and_lost_objects(regrasp_scene):
     # 5 s: time for runs under noise on a machine 3x slower than the development one, where
     # 1.5 s gave only the nominal plan (an answer with no runs reports no spread)
@@ -152,6 +154,7 @@ def test_a_robust_answer_reports_its_expected_damage_spread_and_lost_objects(reg
     assert report["nominal"]["sequence"] is not None
 
 
+@pytest.mark.integration  # a pool of two planning processes
 def test_a_robust_answer_is_the_same_in_one_process_and_in_two(regrasp_scene):
     one = plan_robust(regrasp_scene, seed=4, time_budget=60, processes=1)
     two = plan_robust(regrasp_scene, seed=4, time_budget=60, processes=2)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from mentalsim.app.benchmarks.strategy import RUN_CAP, STRATEGIES
 from mentalsim.app.cli.main import main
@@ -27,6 +28,7 @@ def _trained_logistics_model(path):
     RPCRanker().fit(np.array(X), np.array(Y), feature_names=features.names).save(path)
 
 
+@pytest.mark.integration  # scenes in forked processes
 def test_the_strategy_benchmark_reports_every_strategy_with_sane_figures(tmp_path, capsys):
     model = tmp_path / "logistics.json"
     _trained_logistics_model(model)
