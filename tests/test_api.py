@@ -898,9 +898,12 @@ def test_schemathesis_with_the_key_finds_no_server_error_and_no_response_outside
             def check(case):
                 # a schema-valid scene may still be refused (an unknown type, outside the
                 # workspace): that is the domain's validation, the one check left out
+                # 120 s, not schemathesis' 10: a fuzzed plan's budget (up to 600 s) ends when
+                # its race is decided, which a parallel run's load can delay past 10 s
                 case.call_and_validate(
-                    headers={"X-API-Key": KEY}, excluded_checks=[positive_data_acceptance]
-                )
+                    headers={"X-API-Key": KEY}, excluded_checks=[positive_data_acceptance],
+                    timeout=120,
+                )  # fmt: skip
 
             try:
                 check()
