@@ -362,6 +362,7 @@ def test_a_replay_names_what_is_wrong_with_its_request(stored):
         assert detail in response.json()["detail"]
 
 
+@pytest.mark.serial  # frames per second: wall time
 def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page):
     # measured once the dashboard has loaded the champion: its first replay after a start
     # reads and loads it (about 0.3 s), later ones find it in memory
