@@ -10,7 +10,6 @@ import sys
 import time
 from datetime import datetime
 from datetime import time as clock
-from functools import partial
 
 import pytest
 from sqlalchemy import func, select
@@ -33,7 +32,7 @@ from mentalsim.factory.jobs import (
     send_queued,
 )
 from mentalsim.factory.load_gate import LoadGate, in_window
-from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.queue import sender
 from mentalsim.factory.settings import load_settings
 from mentalsim.factory.storage import (
     Features,
@@ -69,7 +68,7 @@ def _enqueue(database_url, redis_url, monkeypatch, *, scenes=2, repetitions=4, r
         if raw is not None:
             variant = session.get(Variant, session.get(Job, ids[-1]).variant_id)
             variant.scene_json = raw
-    send_queued(sessions, partial(send_jobs, producer(load_settings())), ids)
+    send_queued(sessions, sender(load_settings()), ids)
     engine.dispose()
     return ids
 
@@ -410,7 +409,7 @@ def test_a_campaign_on_a_user_json_scenario_completes_through_a_worker_without_i
             campaign = get_or_create_campaign(session, spec)
             ids = enqueue_scenes(session, campaign, scenes)
         assert campaign.scenario == "table" and campaign.params["scenario"]["name"] == "table"
-        send_queued(sessions, partial(send_jobs, producer(load_settings())), ids)
+        send_queued(sessions, sender(load_settings()), ids)
         worker = WorkerProcess(factory_env(database, broker.url, var), tmp_path / "w.log")
         try:
             wait_for(lambda: all_finished(database), 240, "the table campaign's jobs to finish")

@@ -15,11 +15,10 @@ import logging
 import os
 import signal
 import threading
-from functools import partial
 
 from mentalsim.errors import MentalsimError
 from mentalsim.factory.campaigns import tick
-from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.queue import sender
 from mentalsim.factory.settings import load_settings, redacted
 from mentalsim.factory.storage import make_engine, make_sessions, migrate
 
@@ -34,7 +33,7 @@ def main() -> int:
     migrate(settings.database_url)
     engine = make_engine(settings.database_url)
     sessions = make_sessions(engine)
-    send = partial(send_jobs, producer(settings))
+    send = sender(settings)
     stop = threading.Event()
     for number in (signal.SIGTERM, signal.SIGINT):
         signal.signal(number, lambda *_: stop.set())

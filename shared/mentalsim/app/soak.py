@@ -386,14 +386,13 @@ class SoakFactory:
         return self.services[2]
 
     def create_campaign(self, spec: CampaignSpec) -> None:
-        from functools import partial
 
         from mentalsim.factory.campaigns import create_campaign
-        from mentalsim.factory.queue import producer, send_jobs
+        from mentalsim.factory.queue import sender
         from mentalsim.factory.settings import load_settings
 
-        create_campaign(self.sessions, spec, send=partial(send_jobs, producer(load_settings(
-            self.env))))  # fmt: skip
+        create_campaign(self.sessions, spec, send=sender(load_settings(
+            self.env)))  # fmt: skip
 
     def stop_services(self) -> None:
         for service in self.services:

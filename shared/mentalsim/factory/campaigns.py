@@ -59,8 +59,8 @@ from mentalsim.scenarios import Scenario
 
 log = logging.getLogger("mentalsim.trainer")
 
-#: Sends job ids to the broker and returns those sent (:func:`mentalsim.factory.queue.send_jobs`
-#: bound to a producer); may raise :class:`mentalsim.factory.queue.BrokerUnavailable`.
+#: Sends job ids to the broker and returns those sent (:func:`mentalsim.factory.queue.sender`);
+#: may raise :class:`mentalsim.factory.queue.BrokerUnavailable`.
 Send = Callable[[list[int]], list[int]]
 
 

@@ -7,7 +7,9 @@ data, so producers and consumers cannot disagree (``docs/facts.md#celery-for-lon
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import contextmanager
+from functools import partial
 
 from celery import Celery
 from kombu.exceptions import OperationalError
@@ -56,6 +58,11 @@ def producer(settings: Settings) -> Celery:
     app = Celery("mentalsim-producer")
     app.conf.update(celery_config(settings))
     return app
+
+
+def sender(settings: Settings) -> Callable[[list[int]], list[int]]:
+    """:func:`send_jobs` through a producer of the broker of ``settings``."""
+    return partial(send_jobs, producer(settings))
 
 
 def send_jobs(app: Celery, job_ids) -> list[int]:

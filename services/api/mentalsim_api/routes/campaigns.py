@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from functools import partial
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, HTTPException, Query
@@ -13,7 +12,7 @@ from mentalsim.errors import ConflictError
 from mentalsim.factory import jobs
 from mentalsim.factory.campaigns import create_campaign, learning_curve
 from mentalsim.factory.jobs import send_queued
-from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.queue import sender
 from mentalsim.factory.storage import Campaign, Job, JobStatus
 from mentalsim.scene import parse_scene
 from mentalsim_api.deps import KeyDep, SessionDep, StateDep
@@ -34,7 +33,7 @@ NO_CAMPAIGN = {404: "no such campaign"}
 
 def _send(state, job_ids: list[int]) -> bool:
     """Send job ids; if the broker is down they stay queued and a worker sends them later."""
-    return send_queued(state.sessions, partial(send_jobs, producer(state.settings)), job_ids)
+    return send_queued(state.sessions, sender(state.settings), job_ids)
 
 
 @router.post(
@@ -44,9 +43,7 @@ def _send(state, job_ids: list[int]) -> bool:
 def post_campaign(body: CampaignCreate, state: StateDep) -> CampaignCreated:
     """Create a trained campaign (Algorithm 4) and queue its initial scenes."""
     spec = jobs.campaign_spec(object_set=[], **body.model_dump())
-    campaign = create_campaign(
-        state.sessions, spec, send=partial(send_jobs, producer(state.settings))
-    )
+    campaign = create_campaign(state.sessions, spec, send=sender(state.settings))
     return CampaignCreated(
         name=campaign.name, object_set=campaign.object_set, params=campaign.params
     )

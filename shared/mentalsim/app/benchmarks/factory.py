@@ -23,7 +23,6 @@ import socket
 import tempfile
 import time
 from datetime import timedelta
-from functools import partial
 from pathlib import Path
 
 from sqlalchemy.exc import SQLAlchemyError
@@ -37,7 +36,7 @@ from mentalsim.factory.jobs import (
     plan_variant,
     send_queued,
 )
-from mentalsim.factory.queue import producer, send_jobs
+from mentalsim.factory.queue import sender
 from mentalsim.factory.settings import load_settings, redacted
 from mentalsim.factory.storage import (
     Job,
@@ -97,7 +96,7 @@ def _through(
             campaign = get_or_create_campaign(session, spec)
             ids = enqueue_scenes(session, campaign, [[s] for (s,) in scenes])
         start = time.perf_counter()
-        send_queued(sessions, partial(send_jobs, producer(settings)), ids)
+        send_queued(sessions, sender(settings), ids)
 
         def done() -> bool:
             with sessions() as session:

@@ -35,11 +35,10 @@ DEMO_SEED = 5
 def _enqueue_demo() -> None:
     """A small trained logistics campaign (Algorithm 4), created only in an empty database:
     9 scenes in batches of 3, so the learning curve gets three points within minutes."""
-    from functools import partial
 
     from mentalsim.factory.campaigns import create_campaign
     from mentalsim.factory.jobs import CampaignSpec
-    from mentalsim.factory.queue import producer, send_jobs
+    from mentalsim.factory.queue import sender
     from mentalsim.factory.settings import load_settings
     from mentalsim.factory.storage import Campaign, make_engine, make_sessions
 
@@ -53,7 +52,7 @@ def _enqueue_demo() -> None:
             name="demo", scenario="logistics", object_set=[], variants=2, repetitions=10,
             initial=3, batch=3, max_scenes=9, seed=DEMO_SEED,
         )  # fmt: skip
-        create_campaign(sessions, spec, send=partial(send_jobs, producer(settings)))
+        create_campaign(sessions, spec, send=sender(settings))
         print("campaign demo: 9 logistics scenes in batches of 3; `mentalsim campaign show demo`")
     engine.dispose()
 
@@ -128,7 +127,6 @@ def enqueue_campaign(spec, *, scenes: int, scene_files: list[str] | None = None)
     """Generate ``scenes`` base scenes of campaign ``spec`` (or read ``scene_files``), store
     them with their jobs, and send the job ids; the campaign is created if new."""
     from dataclasses import replace
-    from functools import partial
 
     from sqlalchemy.exc import IntegrityError
 
@@ -139,7 +137,7 @@ def enqueue_campaign(spec, *, scenes: int, scene_files: list[str] | None = None)
         next_scene_index,
         send_queued,
     )
-    from mentalsim.factory.queue import producer, send_jobs
+    from mentalsim.factory.queue import sender
     from mentalsim.factory.settings import load_settings
     from mentalsim.factory.storage import make_engine, make_sessions, migrate
     from mentalsim.generation import generate_scenes
@@ -180,7 +178,7 @@ def enqueue_campaign(spec, *, scenes: int, scene_files: list[str] | None = None)
                     f"campaign {spec.name!r} kept growing: enqueue again"
                 ) from error
     print(f"campaign {spec.name}: stored {len(job_ids)} jobs ({len(groups)} scenes)")
-    if not send_queued(sessions, partial(send_jobs, producer(settings)), job_ids):
+    if not send_queued(sessions, sender(settings), job_ids):
         print("the broker is down: the jobs stay queued and are sent when a worker runs")
     engine.dispose()
     return job_ids

@@ -379,11 +379,9 @@ def _cmd_reproduce(args) -> int:
 
         settings = load_settings()
         if live_factory(settings.database_url):
-            from functools import partial
+            from mentalsim.factory.queue import sender
 
-            from mentalsim.factory.queue import producer, send_jobs
-
-            database_url, send = settings.database_url, partial(send_jobs, producer(settings))
+            database_url, send = settings.database_url, sender(settings)
     if datasets and database_url:
         raise MentalsimError("--dataset runs here, not in a running factory: unset DATABASE_URL")
     results = run(

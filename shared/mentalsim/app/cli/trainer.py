@@ -30,17 +30,14 @@ def _read(query, *args, **kwargs):
 
 
 def _cmd_campaign_create(args) -> int:
-    from functools import partial
 
     from mentalsim.factory.campaigns import create_campaign
-    from mentalsim.factory.queue import producer, send_jobs
+    from mentalsim.factory.queue import sender
     from mentalsim.scenarios import load_scenario
 
     spec = campaign_spec(args, scenario=load_scenario(args.scenario), object_set=[])
     settings, sessions = _sessions()
-    campaign = create_campaign(
-        sessions, spec, send=partial(send_jobs, producer(settings)), progress=sys.stderr.isatty()
-    )
+    campaign = create_campaign(sessions, spec, send=sender(settings), progress=sys.stderr.isatty())
     print(
         f"campaign {campaign.name}: {spec.initial} initial scenes of {campaign.object_set} queued "
         f"({spec.initial * spec.variants} jobs); the trainer plans up to {spec.max_scenes} "
