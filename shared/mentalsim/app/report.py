@@ -9,6 +9,7 @@ against the planner and simple baselines. Reads nothing but the results dict.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -258,14 +259,39 @@ def _clock(seconds: float) -> str:
     return f"{hours}:{minutes:02d}:{rest:02d}"
 
 
-def _section(title: str, text: str) -> list[str]:
-    """The lines of a section's ``## title`` and its introductory paragraph."""
+@functools.cache
+def _intros() -> dict[str, tuple[str, str]]:
+    """``report_sections.md``'s sections by key (the heading up to its colon): the heading
+    and its paragraph on one line."""
+    intros = {}
+    for block in (Path(__file__).parent / "report_sections.md").read_text().split("\n## ")[1:]:
+        title, _, text = block.partition("\n")
+        intros[title.split(":")[0]] = (title, " ".join(text.split()))
+    return intros
+
+
+def _section(key: str, text: str | None = None) -> list[str]:
+    """The lines of a section's ``## title`` and its introductory paragraph: ``text`` under
+    the heading ``key``, or by default the section ``key`` of ``report_sections.md``."""
+    title = key
+    if text is None:
+        title, text = _intros()[key]
+        text = text.format(run_cap=f"{RUN_CAP:g}")
     return [f"## {title}", "", text, ""]
 
 
-def _figure_lines(scenario: str, title: str, name: str) -> list[str]:
-    """A scenario's ``###`` heading and its figure, the file ``name`` beside the report."""
-    return [f"### {scenario}", "", f"![{title} {scenario}]({name})", ""]
+def _figures(entries: dict[str, Any], title: str, draw, out: Path, below) -> list[str]:
+    """Per scenario with data: its ``###`` heading, its figure ``draw(entry, scenario, path)``
+    drawn into ``out`` beside the report, and ``below(entry, drawn)``'s lines under it."""
+    lines = []
+    for scenario, entry in entries.items():
+        if not entry:
+            continue
+        name = f"{title.lower().replace('. ', '')}_{scenario}.png"  # "Fig. 13" -> fig13_...
+        drawn = draw(entry, scenario, out / name)
+        lines += [f"### {scenario}", "", f"![{title} {scenario}]({name})", "",
+                  *below(entry, drawn), ""]  # fmt: skip
+    return lines
 
 
 def _intro_lines(results: dict[str, Any]) -> list[str]:
@@ -327,14 +353,7 @@ def _time_lines(results: dict[str, Any]) -> list[str]:
 
 def _table2_lines(results: dict[str, Any]) -> list[str]:
     """## Table 2: one table per scenario beside the paper's scenes, then both scenarios."""
-    lines = _section(
-        "Table 2: mental simulation statistics (Section 6.2.3)",
-        "Per scene: means over all its variants and repetitions; costs per node mean ± std over "
-        "the repetitions. Pruned shares count a pruned node with its descendants, of the 40 "
-        "removal nodes of a 4-object tree; significant = simulated nodes costing more than 2.0. "
-        "The paper's scenes 1-2 are logistics scenes, 3-4 supermarket scenes (100 repetitions "
-        "of one world each).",
-    )
+    lines = _section("Table 2")
     table2 = results["table2"]
     for scenario in table2["scenarios"]:
         lines += [f"### {scenario}", "", table2_markdown(table2, scenario), ""]
@@ -348,12 +367,7 @@ def _table2_lines(results: dict[str, Any]) -> list[str]:
 
 def _showcase_lines(results: dict[str, Any], out: Path) -> list[str]:
     """## Figs. 11-12: one figure per showcase scene (drawn into ``out``) and its caption."""
-    lines = _section(
-        "Figs. 11-12: first-ranked sequences and preference weights (6.2.3-6.2.5)",
-        "Two base scenes per scenario (indices 0 and 1, not chosen by their outcome); histogram "
-        "over all samples of the scene (its variants × repetitions), τ and τ_w of each sequence "
-        "against the most frequent one, τ_w with the scene's own w_ij.",
-    )
+    lines = _section("Figs. 11-12")
     for scenario, entries in results["showcase"].items():
         for entry in entries:
             if not entry["histogram"]:
@@ -390,65 +404,33 @@ def _tendencies_lines(results: dict[str, Any]) -> list[str]:
 
 def _fig13_lines(results: dict[str, Any], out: Path) -> list[str]:
     """## Fig. 13: one figure per scenario (drawn into ``out``) and its table of medians."""
-    lines = _section(
-        "Fig. 13: τ_w over random 2:1 splits (Section 6.2.6)",
-        "For N = the first 10, 20, ... scenes: one RPC fit per random split on the training "
-        "scenes (all samples, or a fifth of them per variant), scored on the test scenes "
-        "against their first-ranked sequence and own w_ij (`training.score`: median over the "
-        "test scenes). Soft/binary voting and with/without preference weights are four "
-        "predictions of the same fit. Cells: median [Q1, Q3] over the splits.",
-    )
-    for scenario, rows in results["fig13"].items():
-        if not rows:
-            continue
-        name = f"fig13_{scenario}.png"
-        fig13_figure(rows, scenario, out / name)
-        lines += [*_figure_lines(scenario, "Fig. 13", name), *_fig13_medians(rows), ""]
-    return lines
+    lines = _section("Fig. 13")
+    return lines + _figures(results["fig13"], "Fig. 13", fig13_figure, out,
+                            lambda rows, _: _fig13_medians(rows))  # fmt: skip
 
 
 def _fig14_lines(results: dict[str, Any], out: Path) -> list[str]:
     """## Fig. 14: one figure of the loop per scenario (drawn into ``out``) and its summary."""
-    lines = _section(
-        "Fig. 14: the self-supervised loop (Section 6.2.7, Algorithm 4)",
-        "Each point is one retrain of the trainer's gate (`training.retrain`) after a batch, "
-        "placed at the number of base scenes planned so far: the new model's median τ_w over "
-        "the campaign's test scenes so far, the Q1-Q3 envelope over those scenes, promoted if "
-        "τ_w did not drop below the champion's on the same scenes (under the campaign's "
-        "`discard` policy a rejected batch's samples are then left out of later trainings, "
-        "under `keep` they stay). The paper's envelope is over 10 random splits per point "
-        "instead.",
-    )
-    for scenario, curve in results["fig14"].items():
-        name = f"fig14_{scenario}.png"
-        line = fig14_figure(curve, scenario, out / name)
-        evaluations = curve["evaluations"]
-        fitted = [e for e in evaluations if e.get("retrained", True)]  # older runs: all fitted
-        promoted = sum(e["promoted"] for e in fitted)
-        slope = "-" if line is None else f"{line['slope']:+.4f} per scene"
-        last = next((e for e in reversed(evaluations) if e["tau_w_median"] is not None), None)
-        final = "-" if last is None else f"{last['tau_w_median']:.3f}"
-        lines += [*_figure_lines(scenario, "Fig. 14", name),
-                  f"{len(evaluations)} evaluations, {len(fitted)} models fitted, {promoted} of "
-                  f"them promoted (a batch of test scenes only scores the champion again); "
-                  f"best-fit slope {slope}; "
-                  f"last median τ_w {final}.", ""]  # fmt: skip
-    return lines
+    lines = _section("Fig. 14")
+    return lines + _figures(results["fig14"], "Fig. 14", fig14_figure, out, _fig14_summary)
+
+
+def _fig14_summary(curve: dict[str, Any], line: dict[str, float] | None) -> list[str]:
+    """The line under a scenario's Fig. 14: evaluations, promotions, the fitted slope."""
+    evaluations = curve["evaluations"]
+    fitted = [e for e in evaluations if e.get("retrained", True)]  # older runs: all fitted
+    promoted = sum(e["promoted"] for e in fitted)
+    slope = "-" if line is None else f"{line['slope']:+.4f} per scene"
+    last = next((e for e in reversed(evaluations) if e["tau_w_median"] is not None), None)
+    final = "-" if last is None else f"{last['tau_w_median']:.3f}"
+    return [f"{len(evaluations)} evaluations, {len(fitted)} models fitted, {promoted} of them "
+            f"promoted (a batch of test scenes only scores the champion again); best-fit slope "
+            f"{slope}; last median τ_w {final}."]  # fmt: skip
 
 
 def _damage_lines(results: dict[str, Any], out: Path) -> list[str]:
     """## Damage: the figure (drawn into ``out``) and one table of strategies per scenario."""
-    lines = _section(
-        "Damage: executed orders on held-out scenes",
-        "Each test scene (variant 0) is cleared in simulation with fresh noise "
-        "(`damage.execute`) in the order of each strategy; the k-th execution of every "
-        "strategy on a scene draws the same noise. Learned = the final champion's RPC "
-        "prediction from the scene's features; planner = the most frequent first-ranked "
-        "sequence of the scene's stored plans; random draws a new order each execution. "
-        f"Cost = sum of node costs (1 per node when nothing moves), each run capped at "
-        f"{RUN_CAP:g} (one object rolling across the floor does not decide a mean); the 95 % "
-        "interval is bootstrapped over the test scenes; the uncapped mean beside it.",
-    )
+    lines = _section("Damage")
     if results["damage"]:
         damage_figure(results["damage"], out / "damage.png")
         lines += ["![damage](damage.png)", ""]

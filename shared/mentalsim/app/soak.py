@@ -37,20 +37,18 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim import errors
 from mentalsim.errors import MentalsimError
+from mentalsim.factory import storage
 from mentalsim.factory.jobs import CampaignSpec
 from mentalsim.factory.storage import (
     Campaign,
     Evaluation,
-    Features,
     Job,
     JobStatus,
     Model,
-    ModelStatus,
     Sample,
     Scene,
     Training,
     TrainingStatus,
-    Variant,
     campaign_variants,
 )
 
@@ -645,7 +643,7 @@ def exit_status(invariants: list[Invariant]) -> int:
 
 
 def _variants_of(campaign: Campaign):
-    return campaign_variants(campaign.id, Variant.id)
+    return campaign_variants(campaign.id, storage.Variant.id)
 
 
 def _stored_once(session: Session, campaign: Campaign) -> Invariant:
@@ -664,9 +662,9 @@ def _stored_once(session: Session, campaign: Campaign) -> Invariant:
     jobs = session.scalar(select(func.count()).where(*done))
     no_samples = session.scalar(select(func.count()).where(
         *done, ~select(Sample.id).where(Sample.variant_id == Job.variant_id).exists()))  # fmt: skip
+    features = storage.Features.variant_id
     no_features = session.scalar(select(func.count()).where(
-        *done, ~select(Features.variant_id).where(Features.variant_id == Job.variant_id).exists()
-    ))  # fmt: skip
+        *done, ~select(features).where(features == Job.variant_id).exists()))  # fmt: skip
     problems = {
         "stored twice": twice,
         f"outside repetitions 0-{repetitions - 1}": outside,
@@ -720,7 +718,7 @@ def _one_champion(session: Session, campaign: Campaign) -> Invariant:
         key: list(
             session.scalars(
                 select(Model.version).where(
-                    Model.object_set == key, Model.status == ModelStatus.CHAMPION
+                    Model.object_set == key, Model.status == storage.ModelStatus.CHAMPION
                 )
             )
         )  # fmt: skip
