@@ -15,7 +15,7 @@ counts from each request's scheduled arrival, so a slow answer delays no later r
 clock); the highest rate whose p99 stays
 under 250 ms with no error (saturation: rising rates, 15 s each, up to the first that fails);
 and a burst of 64 concurrent ``mode=plan`` requests with ``budget=600`` on a 12-object scene
-while a probe asks ``/healthz`` every 20 ms.
+while a probe of its own process asks ``/healthz`` every 20 ms.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import re
 import signal
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -283,13 +284,38 @@ async def _open_loop(url: str, bodies, rate: float, seconds: float, rng) -> dict
     }  # fmt: skip
 
 
+#: The burst's ``/healthz`` probe, a process of its own with one keep-alive connection: in the
+#: burst's client it timed that client's own work too (64 bodies to encode and 60 refusals to
+#: read on its event loop), not the server's answer. Arguments: the URL, the seconds to probe;
+#: it prints "ready", then one JSON list of [latency in s, answered 200] per probe.
+_PROBE = """
+import http.client, json, sys, time
+from urllib.parse import urlsplit
+url = urlsplit(sys.argv[1]); end = time.monotonic() + float(sys.argv[2]); probes = []
+connection = http.client.HTTPConnection(url.hostname, url.port, timeout=30)
+print("ready", flush=True)
+while time.monotonic() < end:
+    start = time.perf_counter()
+    try:
+        connection.request("GET", "/healthz"); response = connection.getresponse()
+        response.read(); ok = response.status == 200
+    except OSError:
+        connection.close(); ok = False
+    probes.append([time.perf_counter() - start, ok]); time.sleep(0.02)
+print(json.dumps(probes))
+"""
+
+
 async def _burst(url: str, scene: dict, requests: int, probe_seconds: float) -> dict:
-    """``requests`` concurrent ``mode=plan`` posts with ``budget=600`` while ``/healthz`` is
-    asked every 20 ms; the admitted ones plan on after the probe (the benchmark then stops
-    the server)."""
+    """``requests`` concurrent ``mode=plan`` posts with ``budget=600`` while a process of its
+    own asks ``/healthz`` every 20 ms (:data:`_PROBE`); the admitted ones plan on after the
+    probe (the benchmark then stops the server)."""
+    probe = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", _PROBE, url, str(probe_seconds), stdout=asyncio.subprocess.PIPE
+    )
+    await probe.stdout.readline()  # "ready": its connection is made when the burst starts
     limits = httpx.Limits(max_connections=requests + 8)
     async with httpx.AsyncClient(base_url=url, timeout=probe_seconds + 30, limits=limits) as client:
-        loop = asyncio.get_running_loop()
 
         async def plan() -> int:
             try:
@@ -299,12 +325,7 @@ async def _burst(url: str, scene: dict, requests: int, probe_seconds: float) -> 
             return response.status_code
 
         posts = [asyncio.ensure_future(plan()) for _ in range(requests)]
-        health, end = [], loop.time() + probe_seconds
-        while loop.time() < end:
-            start = loop.time()
-            ok = (await client.get("/healthz")).status_code == 200
-            health.append((loop.time() - start, ok))
-            await asyncio.sleep(0.02)
+        health = json.loads((await probe.communicate())[0])
         done = [p.result() for p in posts if p.done()]
         for post in posts:
             post.cancel()
