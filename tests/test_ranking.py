@@ -17,10 +17,11 @@ from mentalsim.app.benchmarks.ranking import (
     measure_speed,
 )
 from mentalsim.app.cli.main import main
+from mentalsim.boosting import BoostedRPCRanker
 from mentalsim.errors import RankingInputError
 from mentalsim.label_ranking_data import load_label_ranking
 from mentalsim.metrics import order_to_ranks
-from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
+from mentalsim.ranking import PairwiseRanker, RPCRanker, RPCRankerCV, group_folds
 
 
 def _repeated_scene(orders_and_counts):
@@ -196,6 +197,52 @@ def test_rpc_ranker_is_a_scikit_learn_estimator():
     cv = RPCRankerCV(Cs=[0.1, 1.0], cv=3, voting="binary")
     assert clone(cv).get_params() == cv.get_params()
     assert "C" not in cv.get_params() and "C_" not in vars(cv)
+
+
+RANKERS = [RPCRanker, RPCRankerCV, BoostedRPCRanker]
+
+
+@pytest.mark.parametrize("ranker", RANKERS)
+def test_every_parameter_of_a_ranker_is_checked_and_every_check_is_of_a_parameter(ranker):
+    checked = [
+        name for klass in ranker.__mro__ for name in vars(klass).get("_parameter_checks", {})
+    ]
+    assert sorted(checked) == sorted(ranker().get_params())  # each checked once
+    assert repr(ranker()) == f"{ranker.__name__}()"
+    assert repr(ranker(voting="binary")) == f"{ranker.__name__}(voting='binary')"
+
+
+def test_the_rankers_share_one_base_and_only_their_own_parameters():
+    assert all(issubclass(ranker, PairwiseRanker) for ranker in RANKERS)
+    assert not issubclass(RPCRankerCV, RPCRanker) and not issubclass(BoostedRPCRanker, RPCRanker)
+    assert set(RPCRankerCV().get_params()) == {"Cs", "cv", "scoring", "voting",
+                                               "preference_weights", "tol", "max_iter"}  # fmt: skip
+    assert not {"C", "tol", "max_iter"} & set(BoostedRPCRanker().get_params())
+    with pytest.raises(TypeError, match="abstract"):
+        PairwiseRanker()
+    model = BoostedRPCRanker(n_trees=10, min_samples_leaf=2)
+    assert model.set_params(voting="binary") is model and model.voting == "binary"
+    assert clone(model).get_params() == model.get_params()
+
+
+@pytest.mark.parametrize(
+    "ranker", [RPCRanker(), RPCRankerCV(Cs=[0.1, 1.0], cv=2), BoostedRPCRanker(n_trees=5)]
+)
+def test_every_ranker_takes_the_same_fit_arguments(tmp_path, ranker):
+    X, Y, groups = _grouped_scenes(n_groups=6, variants=3)
+    weight = np.linspace(0.5, 1.5, len(X))
+    pair_weight = np.ones((len(X), 6))
+    names = {"label_names": list("abcd"), "feature_names": list("wxyz")}
+    model = clone(ranker).fit(X, Y, weight, pair_weight=pair_weight, groups=groups, **names)
+    assert model.score(X, Y) > 0.5
+    model.save(tmp_path / "model.json")
+    again = PairwiseRanker.load(tmp_path / "model.json")
+    np.testing.assert_array_equal(again.predict_proba_pairs(X), model.predict_proba_pairs(X))
+    with pytest.raises(RankingInputError, match=r"groups must have shape \(18,\)"):
+        clone(ranker).fit(X, Y, groups=groups[:2])
+    if not isinstance(ranker, RPCRankerCV):  # the others ignore the groups
+        ungrouped = clone(ranker).fit(X, Y, weight, pair_weight=pair_weight, **names)
+        assert ungrouped.to_dict() == model.to_dict()
 
 
 def test_a_version_1_model_file_still_loads(tmp_path):

@@ -13,51 +13,42 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
 from scipy.special import expit
 from sklearn.ensemble import HistGradientBoostingClassifier
 from threadpoolctl import threadpool_limits
 
 from mentalsim.errors import RankingInputError
-from mentalsim.ranking import _SHARED_CHECKS, FORMAT, RPCRanker, _merge, json_params
+from mentalsim.ranking import (
+    FORMAT,
+    PairwiseRanker,
+    _is_count,
+    _merge,
+    json_params,
+    ranker_parameters,
+)
 
 BASE = "boosted_trees"  # the model file's "base"
 FORMAT_VERSION = 3  # the first version with "base"
-
-
-def _is_int(low: int):
-    return lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= low
 
 
 def _is_real(low: float, high: float = math.inf):
     return lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool) and low < v < high
 
 
-_CHECKS = {
-    "n_trees": (_is_int(1), "an integer >= 1"),
-    "learning_rate": (_is_real(0.0), "a positive finite number"),
-    "max_depth": (_is_int(1), "an integer >= 1"),
-    "l2_regularization": (lambda v: _is_real(-1e-300)(v) and v >= 0, "a number >= 0"),
-    "max_bins": (lambda v: _is_int(2)(v) and v <= 255, "an integer from 2 to 255"),
-    "min_samples_leaf": (_is_int(1), "an integer >= 1"),
-    "voting": _SHARED_CHECKS["voting"],
-    "preference_weights": _SHARED_CHECKS["preference_weights"],
-}
-
-
-class BoostedRPCRanker(RPCRanker):
+@ranker_parameters
+class BoostedRPCRanker(PairwiseRanker):
     """Label ranking by pairwise comparison with gradient-boosted trees per label pair.
 
     Pair k's classifier is fitted on the merged training rows (identical feature rows carry
-    their summed weight and weighted fraction of "i before j", as in :class:`RPCRanker`): each
-    row enters as a positive example of weight ``w * fraction`` and a negative one of weight
-    ``w * (1 - fraction)``, which is the same log loss. Features are cut into at most
-    ``max_bins`` bins at quantiles of the distinct rows, unweighted; the trees' thresholds
-    are then mapped back to feature values, so a fitted model predicts from raw features.
+    their summed weight and weighted fraction of "i before j", as in
+    :class:`~mentalsim.ranking.RPCRanker`): each row enters as a positive example of weight
+    ``w * fraction`` and a negative one of weight ``w * (1 - fraction)``, which is the same log
+    loss. Features are cut into at most ``max_bins`` bins at quantiles of the distinct rows,
+    unweighted; the trees' thresholds are then mapped back to feature values, so a fitted
+    model predicts from raw features.
 
     Parameters
     ----------
@@ -73,7 +64,7 @@ class BoostedRPCRanker(RPCRanker):
     min_samples_leaf : int, default=20
         Fewest merged rows in a leaf.
     voting, preference_weights
-        As for :class:`RPCRanker`.
+        The vote (Eq. 4.2-4.5), as for :class:`~mentalsim.ranking.PairwiseRanker`.
 
     Attributes
     ----------
@@ -82,48 +73,31 @@ class BoostedRPCRanker(RPCRanker):
         when the pair's outcome never varied, else ``{"baseline": b, "trees": [...]}``, each
         tree the arrays ``feature``, ``threshold``, ``left``, ``right``, ``value`` of its nodes
         (``feature`` -1 at a leaf; a row goes left where ``x[feature] <= threshold``).
+    n_iter_ : int
+        ``n_trees``.
     label_names_, feature_names_in_, n_features_in_, preference_weights_, cross_validation_
-        As for :class:`RPCRanker`.
+        As for :class:`~mentalsim.ranking.PairwiseRanker` (``fit`` sets no cross-validation
+        record; ``mentalsim.factory.training.fit_ranker`` adds the scores of its folds).
     """
 
-    _parameter_checks = _CHECKS
+    n_trees: int = 300
+    learning_rate: float = 0.1
+    max_depth: int = 3
+    l2_regularization: float = 1.0
+    max_bins: int = 255
+    min_samples_leaf: int = 20
 
-    def __init__(
-        self,
-        *,
-        n_trees: int = 300,
-        learning_rate: float = 0.1,
-        max_depth: int = 3,
-        l2_regularization: float = 1.0,
-        max_bins: int = 255,
-        min_samples_leaf: int = 20,
-        voting: str = "soft",
-        preference_weights: str | ArrayLike | None = None,
-    ) -> None:
-        self.n_trees = n_trees
-        self.learning_rate = learning_rate
-        self.max_depth = max_depth
-        self.l2_regularization = l2_regularization
-        self.max_bins = max_bins
-        self.min_samples_leaf = min_samples_leaf
-        self.voting = voting
-        self.preference_weights = preference_weights
+    _parameter_checks = {
+        "n_trees": (_is_count(1), "an integer >= 1"),
+        "learning_rate": (_is_real(0.0), "a positive finite number"),
+        "max_depth": (_is_count(1), "an integer >= 1"),
+        "l2_regularization": (lambda v: _is_real(-1e-300)(v) and v >= 0, "a number >= 0"),
+        "max_bins": (lambda v: _is_count(2)(v) and v <= 255, "an integer from 2 to 255"),
+        "min_samples_leaf": (_is_count(1), "an integer >= 1"),
+    }
 
-    def fit(
-        self,
-        X: ArrayLike,
-        Y: ArrayLike,
-        sample_weight: ArrayLike | None = None,
-        *,
-        pair_weight: ArrayLike | None = None,
-        label_names: Sequence[str] | None = None,
-        feature_names: Sequence[str] | None = None,
-    ) -> BoostedRPCRanker:
-        """Fit one boosted classifier per label pair; the arguments as :meth:`RPCRanker.fit`."""
-        self._check_params()
-        X, Y, weight, _ = self._check_training_data(
-            X, Y, sample_weight, pair_weight, label_names, feature_names
-        )
+    def _fit_samples(self, X, Y, weight, groups) -> None:
+        """Fit one boosted classifier per label pair."""
         data = _merge(X, Y, weight)
         self.preference_weights_ = data.preference_weights
         self._vote_weights()
@@ -140,8 +114,6 @@ class BoostedRPCRanker(RPCRanker):
                 self.pairs_.append(self._fit_pair(binned, edges, data.weight[:, k],
                                                   data.fraction[:, k]))  # fmt: skip
         self.n_iter_ = int(self.n_trees)
-        self.cross_validation_ = None
-        return self
 
     def _fit_pair(self, binned, edges, weight, fraction) -> dict[str, Any]:
         y = np.repeat([1, 0], len(binned))
@@ -158,16 +130,12 @@ class BoostedRPCRanker(RPCRanker):
         trees = [_export_tree(p[0].nodes, edges) for p in classifier._predictors]
         return {"baseline": baseline, "trees": trees}
 
-    def predict_proba_pairs(self, X: ArrayLike) -> np.ndarray:
-        """Pairwise confidences, as :meth:`RPCRanker.predict_proba_pairs`."""
-        X = self._check_predict_features(X)
-        n_labels = len(self.label_names_)
-        first, second = np.triu_indices(n_labels, k=1)
-        P = np.zeros((len(X), n_labels, n_labels))
-        for (i, j), pair in zip(zip(first, second, strict=True), self._compiled(), strict=True):
-            p = pair if isinstance(pair, float) else expit(_raw(pair, X))
-            P[:, i, j], P[:, j, i] = p, 1.0 - p
-        return P
+    def _predict_pairs(self, X: np.ndarray) -> np.ndarray:
+        compiled = self._compiled()
+        p = np.empty((len(X), len(compiled)))
+        for k, pair in enumerate(compiled):
+            p[:, k] = pair if isinstance(pair, float) else expit(_raw(pair, X))
+        return p
 
     def _compiled(self) -> list:
         """Per pair its constant, or its trees as padded node arrays (built once)."""
@@ -200,39 +168,19 @@ class BoostedRPCRanker(RPCRanker):
             "cross_validation": self.cross_validation_,
         }
 
+    def _read_fit(self, data: dict[str, Any]) -> None:
+        self.n_features_in_ = int(data["n_features"])
+        self.cross_validation_ = _check_scores(data["cross_validation"])
+        self.pairs_ = [_check_pair(p, self.n_features_in_) for p in data["pairs"]]
+        self.n_iter_ = int(self.n_trees)
+
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> BoostedRPCRanker:
-        """Rebuild a fitted model from :meth:`to_dict` data; it predicts exactly the same."""
+    def _check_format_version(cls, data: dict[str, Any]) -> None:
         if data.get("format_version") != FORMAT_VERSION or data.get("base") != BASE:
             raise RankingInputError(
                 f"not a boosted RPC model: 'format_version' must be {FORMAT_VERSION} and 'base' "
                 f"{BASE!r}"
             )
-        try:
-            model = cls(**data["params"])
-            model._check_params()
-            model.label_names_ = [str(name) for name in data["label_names"]]
-            names = data["feature_names"]
-            model.feature_names_in_ = None if names is None else [str(n) for n in names]
-            model.n_features_in_ = int(data["n_features"])
-            model.preference_weights_ = np.array(data["preference_weights"], dtype=float)
-            model.cross_validation_ = _check_scores(data["cross_validation"])
-            n_labels = len(model.label_names_)
-            expected = np.column_stack(np.triu_indices(n_labels, k=1)).tolist()
-            if [pair["labels"] for pair in data["pairs"]] != expected:
-                raise ValueError(f"'pairs' must list the label pairs {expected} in order")
-            model.pairs_ = [_check_pair(p, model.n_features_in_) for p in data["pairs"]]
-            if model.preference_weights_.shape != (n_labels, n_labels) or (
-                names is not None and len(names) != model.n_features_in_
-            ):
-                raise ValueError("array sizes do not match the numbers of labels and features")
-            model.n_iter_ = int(model.n_trees)
-            model._vote_weights()
-        except KeyError as error:
-            raise RankingInputError(f"invalid RPCRanker model: missing field {error}") from None
-        except (TypeError, ValueError) as error:
-            raise RankingInputError(f"invalid RPCRanker model: {error}") from None
-        return model
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "pairs_"):

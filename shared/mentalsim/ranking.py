@@ -7,6 +7,11 @@ references 45 and 52). The votes ``C_ij`` are summed per label (Eq. 4.2, optiona
 preference weights, Eq. 4.3-4.5) and the labels are ranked by their sums.
 :class:`RPCRankerCV` chooses the ridge strength by cross-validation over groups of samples
 (the base scenes), as scikit-learn's ``LogisticRegressionCV`` does over folds.
+
+:class:`PairwiseRanker` is what every ranker shares: the parameters of the vote, ``fit``'s
+arguments and checks, prediction and the model file. :class:`RPCRanker`, :class:`RPCRankerCV`
+and :class:`mentalsim.boosting.BoostedRPCRanker` derive from it, each declaring only its own
+parameters and how it fits its pair classifiers.
 """
 
 from __future__ import annotations
@@ -15,10 +20,11 @@ import json
 import math
 import numbers
 import warnings
+from abc import ABCMeta, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -51,28 +57,8 @@ def _is_grid(value: Any) -> bool:
     return len(value) >= 1 and all(_is_positive(c) for c in value)
 
 
-_SHARED_CHECKS = {
-    "voting": (lambda v: isinstance(v, str) and v in ("soft", "binary"), "'soft' or 'binary'"),
-    "preference_weights": (
-        lambda v: v is None or not isinstance(v, str) or v == "training",
-        "None, 'training' or an array of shape (n_labels, n_labels)",
-    ),
-    "tol": (lambda v: _is_number(v) and 0 < v < math.inf, "a positive finite number"),
-    "max_iter": (
-        lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1,
-        "an integer >= 1",
-    ),
-}
-_RANKER_CHECKS = {"C": (_is_positive, "a positive finite number"), **_SHARED_CHECKS}
-_CV_CHECKS = {
-    "Cs": (_is_grid, "an integer >= 1 or a sequence of positive finite numbers"),
-    "cv": (
-        lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 2,
-        "an integer >= 2",
-    ),
-    "scoring": (lambda v: v is None or callable(v), "None or a callable"),
-    **_SHARED_CHECKS,
-}
+def _is_count(low: int) -> Callable[[Any], bool]:
+    return lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= low
 
 
 def json_params(params: dict[str, Any]) -> dict[str, Any]:
@@ -83,22 +69,30 @@ def json_params(params: dict[str, Any]) -> dict[str, Any]:
     return params
 
 
-class RPCRanker(BaseEstimator):
-    """Label ranking by pairwise comparison with ridge logistic base classifiers.
+#: Declares a ranker's parameters as dataclass fields, each in the class that introduces it
+#: (its subclasses inherit it): the generated ``__init__`` is the keyword-only signature that
+#: scikit-learn's ``get_params``, ``set_params`` and ``clone`` introspect, and ``eq=False``,
+#: ``repr=False`` keep ``BaseEstimator``'s repr and the identity equality and hash. Each such
+#: class checks its parameters in its ``_parameter_checks`` (``PairwiseRanker._check_params``).
+ranker_parameters = dataclass(eq=False, repr=False, kw_only=True)
 
-    Each base classifier minimises scikit-learn's ``LogisticRegression(C=C)`` objective
-    ``C * sum_s sample_weight_s * log_loss_s + ||coef||^2 / 2`` (intercept not penalised) on
-    standardised features, by Newton's method; with ``pair_weight`` the sample weight of pair
-    k's classifier is ``sample_weight_s * pair_weight_sk``. Identical feature rows are merged
-    into one row carrying their summed weight and the weighted fraction of "i before j" (per
-    pair): the same objective, so repeated scenes with different rankings (R planning
-    repetitions) make the classifier estimate the preference probability. A pair whose
-    outcome never varies in the training data predicts that outcome with probability exactly 1.
+
+@ranker_parameters
+class PairwiseRanker(BaseEstimator, metaclass=ABCMeta):
+    """Label ranking by pairwise comparison (RPC, Section 4.1): what every ranker shares.
+
+    One base classifier per label pair (i, j), i < j, gives the confidence
+    ``C_ij = P(label i before label j | x)``; every label sums its votes (Eq. 4.2-4.4) and the
+    labels are ranked by their sums. A subclass declares the parameters of its base
+    classifiers and provides their fit (``_fit_samples``), their confidences
+    (``_predict_pairs``) and their part of the model file (``to_dict``, ``_read_fit``,
+    ``_check_format_version``); ``fit`` with the checks of the training data, prediction,
+    scoring and reading the model file are shared. All rankers take the same ``fit``
+    arguments, so any one of them can stand in for another, and :meth:`load` and
+    :meth:`from_dict` read the model file of every one of them.
 
     Parameters
     ----------
-    C : float, default=1.0
-        Inverse ridge (L2) strength of every base classifier, as in scikit-learn.
     voting : {"soft", "binary"}, default="soft"
         ``C_ij`` in the vote (Eq. 4.2): the confidence in [0, 1], or 1 if it exceeds 0.5 and
         0 otherwise.
@@ -107,11 +101,6 @@ default=None
         Preference weights ``w_ij`` of Eq. 4.3-4.5. With weights a label earns
         ``v_ij = w_ij * C_ij`` from pair (i, j) if ``C_ij > 0.5`` and nothing otherwise;
         "training" uses ``preference_weights_``.
-    tol : float, default=1e-6
-        A pair's Newton iteration stops when every component of the gradient of its objective,
-        divided by ``C`` times the pair's summed sample weight, is below ``tol``.
-    max_iter : int, default=100
-        Maximum number of Newton iterations.
 
     Attributes
     ----------
@@ -121,22 +110,13 @@ default=None
         The ``feature_names`` given to ``fit``.
     label_names_ : list of str
         The ``label_names`` given to ``fit``, else ``"0", "1", ...``.
-    mean_, scale_ : ndarray of shape (n_features,)
-        Weighted mean and standard deviation of the training features (scale 1 for a
-        constant feature); the classifiers see ``(X - mean_) / scale_``.
-    coef_ : ndarray of shape (n_pairs, n_features)
-        Coefficients on the standardised features, one row per pair (i, j), i < j, in the
-        order of ``numpy.triu_indices(n_labels, 1)``.
-    intercept_ : ndarray of shape (n_pairs,)
-        Intercepts; ``+inf`` (``-inf``) for a pair where label i always (never) came first.
     preference_weights_ : ndarray of shape (n_labels, n_labels)
         Eq. 4.5 on the training rankings: weighted fraction of samples ranking i before j.
     n_iter_ : int
-        Newton iterations of the last fit (of its slowest pair).
+        Iterations of the last fit (Newton steps of its slowest pair, or trees per pair).
     cross_validation_ : dict or None
-        How ``C`` was chosen when :class:`RPCRankerCV` fitted the model (kept by save and
-        load): the grid ``Cs``, the number of ``folds``, the ``scoring``'s name and the
-        ``scores`` per fold and C. None after :meth:`fit`.
+        How the model's parameters were chosen or scored by cross-validation (kept by save
+        and load); None after a fit that chose nothing.
 
     Notes
     -----
@@ -145,22 +125,18 @@ default=None
     model with ``set_params``.
     """
 
-    _parameter_checks = _RANKER_CHECKS
+    voting: str = "soft"
+    preference_weights: str | ArrayLike | None = None
 
-    def __init__(
-        self,
-        *,
-        C: float = 1.0,
-        voting: str = "soft",
-        preference_weights: str | ArrayLike | None = None,
-        tol: float = 1e-6,
-        max_iter: int = 100,
-    ) -> None:
-        self.C = C
-        self.voting = voting
-        self.preference_weights = preference_weights
-        self.tol = tol
-        self.max_iter = max_iter
+    #: ``{name: (valid, expected)}`` for the parameters this class declares (not inherited
+    #: ones); ``_check_params`` checks those of every class of the ranker.
+    _parameter_checks = {
+        "voting": (lambda v: isinstance(v, str) and v in ("soft", "binary"), "'soft' or 'binary'"),
+        "preference_weights": (
+            lambda v: v is None or not isinstance(v, str) or v == "training",
+            "None, 'training' or an array of shape (n_labels, n_labels)",
+        ),
+    }
 
     def fit(
         self,
@@ -169,10 +145,11 @@ default=None
         sample_weight: ArrayLike | None = None,
         *,
         pair_weight: ArrayLike | None = None,
+        groups: ArrayLike | None = None,
         label_names: Sequence[str] | None = None,
         feature_names: Sequence[str] | None = None,
-    ) -> RPCRanker:
-        """Fit one logistic regression per label pair.
+    ) -> Self:
+        """Fit one base classifier per label pair (Section 4.1).
 
         Parameters
         ----------
@@ -183,32 +160,68 @@ default=None
             row a permutation of 1..n_labels.
         sample_weight : array-like of shape (n_samples,), default=None
             Non-negative weight per sample; samples of weight 0 are ignored. It also weighs
-            the standardisation and ``preference_weights_``.
+            ``preference_weights_`` (and the standardisation of :class:`RPCRanker`).
         pair_weight : array-like of shape (n_samples, n_pairs), default=None
             Non-negative multiplier of ``sample_weight`` per sample and label pair, pairs in
             the order of ``numpy.triu_indices(n_labels, 1)``: pair k's classifier weighs
             sample s by ``sample_weight[s] * pair_weight[s, k]`` (0: it ignores the sample).
             None: all ones (the same fit).
+        groups : array-like of shape (n_samples,), default=None
+            Group of each sample (e.g. its base scene): used by :class:`RPCRankerCV` to form
+            its folds; the other rankers check its shape and ignore it.
         label_names : sequence of str of length n_labels, default=None
         feature_names : sequence of str of length n_features, default=None
 
         Returns
         -------
-        self : RPCRanker
+        self : PairwiseRanker
+            The fitted ranker; ``cross_validation_`` is the record of the fit's
+            cross-validation, None for a ranker that does not cross-validate.
         """
         self._check_params()
-        X, Y, weight, _ = self._check_training_data(
-            X, Y, sample_weight, pair_weight, label_names, feature_names
+        X, Y, weight, groups = self._check_training_data(
+            X, Y, sample_weight, pair_weight, groups, label_names, feature_names
         )
-        with _one_blas_thread():
-            self._fit_pairs(_merge(X, Y, weight), C=float(self.C))
-        self.cross_validation_ = None
+        self.cross_validation_ = self._fit_samples(X, Y, weight, groups)
         return self
 
-    def _check_training_data(self, X, Y, sample_weight, pair_weight, label_names, feature_names):
-        """``X``, ``Y`` and the weights (``sample_weight``, and ``pair_weight`` times it as
-        columns) of the samples of positive sample weight, and which samples those are (a
-        mask); sets the names and ``n_features_in_``."""
+    @abstractmethod
+    def _fit_samples(
+        self, X: np.ndarray, Y: np.ndarray, weight: _Weights, groups: np.ndarray | None
+    ) -> dict[str, Any] | None:
+        """Fit the pair classifiers on the checked samples of positive weight (and their
+        groups, if given); returns the record of the cross-validation, or None."""
+
+    @abstractmethod
+    def _predict_pairs(self, X: np.ndarray) -> np.ndarray:
+        """P(label i before label j) of the checked features ``X``, of shape (n_samples,
+        n_pairs), pairs in the order of ``numpy.triu_indices(n_labels, 1)``."""
+
+    @abstractmethod
+    def to_dict(self) -> dict[str, Any]:
+        """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
+
+    @abstractmethod
+    def _check_fitted(self) -> None:
+        """Raise a :class:`RankingInputError` unless the model is fitted."""
+
+    @abstractmethod
+    def _read_fit(self, data: dict[str, Any]) -> None:
+        """Set the fitted attributes that :meth:`to_dict` wrote of the base classifiers (and
+        ``n_features_in_``, ``n_iter_``, ``cross_validation_``); raise a ``ValueError``
+        (``KeyError``, ``TypeError``) where ``data`` is not consistent."""
+
+    @classmethod
+    @abstractmethod
+    def _check_format_version(cls, data: dict[str, Any]) -> None:
+        """Raise a :class:`RankingInputError` unless this class reads ``data``'s format version."""
+
+    def _check_training_data(
+        self, X, Y, sample_weight, pair_weight, groups, label_names, feature_names
+    ) -> tuple[np.ndarray, np.ndarray, _Weights, np.ndarray | None]:
+        """``X``, ``Y``, the weights (``sample_weight``, and ``pair_weight`` times it as
+        columns) and the ``groups`` of the samples of positive sample weight; sets the names
+        and ``n_features_in_``."""
         X = _check_features(X)
         Y = check_ranks(Y, name="Y")
         if Y.ndim != 2 or len(Y) != len(X):
@@ -223,33 +236,14 @@ default=None
         self.feature_names_in_ = _check_names(feature_names, X.shape[1], "feature_names")
         self.n_features_in_ = X.shape[1]
         kept = sample > 0
-        return X[kept], Y[kept], weight[kept], kept
-
-    def _fit_pairs(
-        self, data: _Merged, *, C: float, start: np.ndarray | None = None
-    ) -> np.ndarray | None:
-        """Fit the pair classifiers on merged rows; returns the parameters of the pairs that
-        vary (coefficients and intercept per row), the warm start of a fit with another C."""
-        self.mean_, self.scale_ = data.mean, data.scale
-        self.preference_weights_ = data.preference_weights
-        self._vote_weights()
-        varies = ~(data.always | data.never)
-        self.coef_ = np.zeros((len(varies), data.rows.shape[1]))
-        self.intercept_ = np.where(data.always, np.inf, np.where(data.never, -np.inf, 0.0))
-        self.n_iter_ = 0
-        if not varies.any():
-            return None
-        params, self.n_iter_ = _fit_logistic(
-            (data.rows - data.mean) / data.scale,
-            data.weight[:, varies],
-            data.fraction[:, varies],
-            C=C,
-            tol=float(self.tol),
-            max_iter=int(self.max_iter),
-            start=start,
-        )
-        self.coef_[varies], self.intercept_[varies] = params[:, :-1], params[:, -1]
-        return params
+        if groups is not None:
+            groups = np.asarray(groups)
+            if groups.shape != kept.shape:
+                raise RankingInputError(
+                    f"groups must have shape {kept.shape}, got shape {groups.shape}"
+                )
+            groups = groups[kept]
+        return X[kept], Y[kept], weight[kept], groups
 
     def predict_proba_pairs(self, X: ArrayLike) -> np.ndarray:
         """Pairwise confidences of the base classifiers.
@@ -265,7 +259,7 @@ default=None
             the diagonal is 0.
         """
         X = self._check_predict_features(X)
-        p = expit(((X - self.mean_) / self.scale_) @ self.coef_.T + self.intercept_)
+        p = self._predict_pairs(X)
         n_labels = len(self.label_names_)
         first, second = np.triu_indices(n_labels, k=1)
         P = np.zeros((len(X), n_labels, n_labels))
@@ -279,6 +273,7 @@ default=None
         Parameters
         ----------
         X : array-like of shape (n_samples, n_features)
+            Scene features, as for :meth:`predict_proba_pairs`.
 
         Returns
         -------
@@ -311,104 +306,33 @@ default=None
         """
         return float(np.mean(kendall_tau(self.predict(X), Y)))
 
-    def to_dict(self) -> dict[str, Any]:
-        """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
-        self._check_fitted()
-        params = json_params(self._ranker_params())
-        params["C"], params["tol"] = float(params["C"]), float(params["tol"])
-        params["max_iter"] = int(params["max_iter"])
-        pairs = []
-        first, second = np.triu_indices(len(self.label_names_), k=1)
-        for i, j, coef, intercept in zip(first, second, self.coef_, self.intercept_, strict=True):
-            pair: dict[str, Any] = {"labels": [int(i), int(j)]}
-            if np.isfinite(intercept):
-                pair.update(coef=coef.tolist(), intercept=float(intercept))
-            else:
-                pair["constant"] = 1.0 if intercept > 0 else 0.0
-            pairs.append(pair)
-        return {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "params": params,
-            "label_names": list(self.label_names_),
-            "feature_names": self.feature_names_in_,
-            "mean": self.mean_.tolist(),
-            "scale": self.scale_.tolist(),
-            "preference_weights": self.preference_weights_.tolist(),
-            "n_iter": int(self.n_iter_),
-            "pairs": pairs,
-            "cross_validation": self.cross_validation_,
-        }
-
-    def _ranker_params(self) -> dict[str, Any]:
-        """The parameters of the :class:`RPCRanker` that predicts as this model."""
-        return self.get_params()
-
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RPCRanker:
+    def from_dict(cls, data: dict[str, Any]) -> PairwiseRanker:
         """Rebuild a fitted model from :meth:`to_dict` data; it predicts exactly the same.
 
-        A model fitted by :class:`RPCRankerCV` comes back as the RPCRanker of its chosen
-        ``C``, with its ``cross_validation_`` record; a file with ``"base": "boosted_trees"``
-        as a :class:`mentalsim.boosting.BoostedRPCRanker`.
+        Every ranker class reads the data of every ranker: a file without a ``"base"`` comes
+        back as an :class:`RPCRanker` (a model fitted by :class:`RPCRankerCV` as the
+        RPCRanker of its chosen ``C``, with its ``cross_validation_`` record), a file with
+        ``"base": "boosted_trees"`` as a :class:`mentalsim.boosting.BoostedRPCRanker`.
         """
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise RankingInputError(f"not an RPCRanker model: 'format' must be {FORMAT!r}")
-        if "base" in data:  # format version 3: the base classifier is named
-            if data["base"] != "boosted_trees":
-                raise RankingInputError(
-                    f"RPCRanker model base {data['base']!r} is not supported (this version "
-                    "reads 'boosted_trees' and files without a base: logistic)"
-                )
-            from mentalsim.boosting import BoostedRPCRanker  # it builds on this module
-
-            return BoostedRPCRanker.from_dict(data)
-        version = data.get("format_version")
-        if version not in _READABLE_VERSIONS:
-            readable = ", ".join(map(str, _READABLE_VERSIONS))
-            raise RankingInputError(
-                f"RPCRanker model format_version {version!r} is not supported (this version "
-                f"reads {readable})"
-            )
+        kind = _ranker_class(data)
+        kind._check_format_version(data)
         try:
-            model = RPCRanker(**data["params"])
+            model = kind(**data["params"])
             model._check_params()
-            model.cross_validation_ = (
-                _check_cross_validation(data["cross_validation"]) if version >= 2 else None
-            )
             model.label_names_ = [str(name) for name in data["label_names"]]
             names = data["feature_names"]
             model.feature_names_in_ = None if names is None else [str(name) for name in names]
-            model.mean_ = np.array(data["mean"], dtype=float)
-            model.scale_ = np.array(data["scale"], dtype=float)
-            model.n_features_in_ = len(model.mean_)
             model.preference_weights_ = np.array(data["preference_weights"], dtype=float)
-            model.n_iter_ = int(data["n_iter"])
             n_labels = len(model.label_names_)
-            pairs = data["pairs"]
             expected = np.column_stack(np.triu_indices(n_labels, k=1)).tolist()
-            if [pair["labels"] for pair in pairs] != expected:
+            if [pair["labels"] for pair in data["pairs"]] != expected:
                 raise ValueError(f"'pairs' must list the label pairs {expected} in order")
-            model.coef_ = np.zeros((len(pairs), model.n_features_in_))
-            model.intercept_ = np.empty(len(pairs))
-            for k, pair in enumerate(pairs):
-                if "constant" in pair:
-                    if pair["constant"] not in (0, 1):
-                        raise ValueError(f"pair {pair['labels']}: 'constant' must be 0 or 1")
-                    model.intercept_[k] = np.inf if pair["constant"] else -np.inf
-                else:
-                    model.coef_[k] = pair["coef"]
-                    model.intercept_[k] = pair["intercept"]
-            shapes_match = (
-                model.scale_.shape == model.mean_.shape
-                and model.preference_weights_.shape == (n_labels, n_labels)
-                and (names is None or len(names) == model.n_features_in_)
-            )
-            if not shapes_match:
+            model._read_fit(data)
+            if model.preference_weights_.shape != (n_labels, n_labels) or (
+                names is not None and len(names) != model.n_features_in_
+            ):
                 raise ValueError("array sizes do not match the numbers of labels and features")
-            finite = [model.mean_, model.scale_, model.coef_, model.preference_weights_]
-            if not all(np.isfinite(a).all() for a in finite) or (model.scale_ <= 0).any():
-                raise ValueError("values must be finite numbers and scales positive")
             model._vote_weights()
         except KeyError as error:
             raise RankingInputError(f"invalid RPCRanker model: missing field {error}") from None
@@ -421,8 +345,8 @@ default=None
         Path(path).write_text(json.dumps(self.to_dict(), allow_nan=False) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> RPCRanker:
-        """Read a model written by :meth:`save`."""
+    def load(cls, path: str | Path) -> PairwiseRanker:
+        """Read a model written by :meth:`save` (of any ranker, as :meth:`from_dict`)."""
         data = read_json(path, "RPCRanker model", RankingInputError)
         try:
             return cls.from_dict(data)
@@ -430,16 +354,14 @@ default=None
             raise RankingInputError(f"{path}: {error}") from None
 
     def _check_params(self) -> None:
-        for name, (valid, expected) in self._parameter_checks.items():
-            value = getattr(self, name)
-            if not valid(value):
-                raise RankingInputError(
-                    f"{type(self).__name__} parameter {name} must be {expected}, got {value!r}"
-                )
-
-    def _check_fitted(self) -> None:
-        if not hasattr(self, "coef_"):
-            raise RankingInputError("this RPCRanker is not fitted yet: call fit(X, Y) first")
+        """Check every parameter by the ``_parameter_checks`` of the class declaring it."""
+        for klass in reversed(type(self).__mro__):
+            for name, (valid, expected) in vars(klass).get("_parameter_checks", {}).items():
+                value = getattr(self, name)
+                if not valid(value):
+                    raise RankingInputError(
+                        f"{type(self).__name__} parameter {name} must be {expected}, got {value!r}"
+                    )
 
     def _check_predict_features(self, X: ArrayLike) -> np.ndarray:
         self._check_fitted()
@@ -469,12 +391,187 @@ default=None
         return w
 
 
+@ranker_parameters
+class _LogisticRPC(PairwiseRanker):
+    """RPC with ridge logistic base classifiers fitted by Newton's method: what
+    :class:`RPCRanker` and :class:`RPCRankerCV` share (their ``tol``, ``max_iter``, the
+    attributes of the fit, prediction and the model file of version 2)."""
+
+    tol: float = 1e-6
+    max_iter: int = 100
+
+    _parameter_checks = {
+        "tol": (_is_positive, "a positive finite number"),
+        "max_iter": (_is_count(1), "an integer >= 1"),
+    }
+
+    def _fit_pairs(
+        self, data: _Merged, *, C: float, start: np.ndarray | None = None
+    ) -> np.ndarray | None:
+        """Fit the pair classifiers on merged rows; returns the parameters of the pairs that
+        vary (coefficients and intercept per row), the warm start of a fit with another C."""
+        self.mean_, self.scale_ = data.mean, data.scale
+        self.preference_weights_ = data.preference_weights
+        self._vote_weights()
+        varies = ~(data.always | data.never)
+        self.coef_ = np.zeros((len(varies), data.rows.shape[1]))
+        self.intercept_ = np.where(data.always, np.inf, np.where(data.never, -np.inf, 0.0))
+        self.n_iter_ = 0
+        if not varies.any():
+            return None
+        params, self.n_iter_ = _fit_logistic(
+            (data.rows - data.mean) / data.scale,
+            data.weight[:, varies],
+            data.fraction[:, varies],
+            C=C,
+            tol=float(self.tol),
+            max_iter=int(self.max_iter),
+            start=start,
+        )
+        self.coef_[varies], self.intercept_[varies] = params[:, :-1], params[:, -1]
+        return params
+
+    def _predict_pairs(self, X: np.ndarray) -> np.ndarray:
+        return expit(((X - self.mean_) / self.scale_) @ self.coef_.T + self.intercept_)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fitted model as JSON-serialisable data (see ``docs/ranking.md``)."""
+        self._check_fitted()
+        params = json_params(self._ranker_params())
+        params["C"], params["tol"] = float(params["C"]), float(params["tol"])
+        params["max_iter"] = int(params["max_iter"])
+        pairs = []
+        first, second = np.triu_indices(len(self.label_names_), k=1)
+        for i, j, coef, intercept in zip(first, second, self.coef_, self.intercept_, strict=True):
+            pair: dict[str, Any] = {"labels": [int(i), int(j)]}
+            if np.isfinite(intercept):
+                pair.update(coef=coef.tolist(), intercept=float(intercept))
+            else:
+                pair["constant"] = 1.0 if intercept > 0 else 0.0
+            pairs.append(pair)
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "params": params,
+            "label_names": list(self.label_names_),
+            "feature_names": self.feature_names_in_,
+            "mean": self.mean_.tolist(),
+            "scale": self.scale_.tolist(),
+            "preference_weights": self.preference_weights_.tolist(),
+            "n_iter": int(self.n_iter_),
+            "pairs": pairs,
+            "cross_validation": self.cross_validation_,
+        }
+
+    def _read_fit(self, data: dict[str, Any]) -> None:
+        version = data["format_version"]
+        self.cross_validation_ = (
+            _check_cross_validation(data["cross_validation"]) if version >= 2 else None
+        )
+        self.mean_ = np.array(data["mean"], dtype=float)
+        self.scale_ = np.array(data["scale"], dtype=float)
+        self.n_features_in_ = len(self.mean_)
+        self.n_iter_ = int(data["n_iter"])
+        pairs = data["pairs"]
+        self.coef_ = np.zeros((len(pairs), self.n_features_in_))
+        self.intercept_ = np.empty(len(pairs))
+        for k, pair in enumerate(pairs):
+            if "constant" in pair:
+                if pair["constant"] not in (0, 1):
+                    raise ValueError(f"pair {pair['labels']}: 'constant' must be 0 or 1")
+                self.intercept_[k] = np.inf if pair["constant"] else -np.inf
+            else:
+                self.coef_[k] = pair["coef"]
+                self.intercept_[k] = pair["intercept"]
+        if self.scale_.shape != self.mean_.shape:
+            raise ValueError("array sizes do not match the numbers of labels and features")
+        finite = [self.mean_, self.scale_, self.coef_, self.preference_weights_]
+        if not all(np.isfinite(a).all() for a in finite) or (self.scale_ <= 0).any():
+            raise ValueError("values must be finite numbers and scales positive")
+
+    @classmethod
+    def _check_format_version(cls, data: dict[str, Any]) -> None:
+        version = data.get("format_version")
+        if version not in _READABLE_VERSIONS:
+            readable = ", ".join(map(str, _READABLE_VERSIONS))
+            raise RankingInputError(
+                f"RPCRanker model format_version {version!r} is not supported (this version "
+                f"reads {readable})"
+            )
+
+    def _ranker_params(self) -> dict[str, Any]:
+        """The parameters of the :class:`RPCRanker` that predicts as this model."""
+        return self.get_params()
+
+    def _logistic_params(self) -> dict[str, Any]:
+        """This model's parameters that every logistic RPC has (all but ``C`` or its search)."""
+        return {field.name: getattr(self, field.name) for field in fields(_LogisticRPC)}
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "coef_"):
+            raise RankingInputError("this RPCRanker is not fitted yet: call fit(X, Y) first")
+
+
+@ranker_parameters
+class RPCRanker(_LogisticRPC):
+    """Label ranking by pairwise comparison with ridge logistic base classifiers.
+
+    Each base classifier minimises scikit-learn's ``LogisticRegression(C=C)`` objective
+    ``C * sum_s sample_weight_s * log_loss_s + ||coef||^2 / 2`` (intercept not penalised) on
+    standardised features, by Newton's method; with ``pair_weight`` the sample weight of pair
+    k's classifier is ``sample_weight_s * pair_weight_sk``. Identical feature rows are merged
+    into one row carrying their summed weight and the weighted fraction of "i before j" (per
+    pair): the same objective, so repeated scenes with different rankings (R planning
+    repetitions) make the classifier estimate the preference probability. A pair whose
+    outcome never varies in the training data predicts that outcome with probability exactly 1.
+
+    Parameters
+    ----------
+    C : float, default=1.0
+        Inverse ridge (L2) strength of every base classifier, as in scikit-learn.
+    voting, preference_weights
+        The vote (Eq. 4.2-4.5), as for :class:`PairwiseRanker`.
+    tol : float, default=1e-6
+        A pair's Newton iteration stops when every component of the gradient of its objective,
+        divided by ``C`` times the pair's summed sample weight, is below ``tol``.
+    max_iter : int, default=100
+        Maximum number of Newton iterations.
+
+    Attributes
+    ----------
+    mean_, scale_ : ndarray of shape (n_features,)
+        Weighted mean and standard deviation of the training features (scale 1 for a
+        constant feature); the classifiers see ``(X - mean_) / scale_``.
+    coef_ : ndarray of shape (n_pairs, n_features)
+        Coefficients on the standardised features, one row per pair (i, j), i < j, in the
+        order of ``numpy.triu_indices(n_labels, 1)``.
+    intercept_ : ndarray of shape (n_pairs,)
+        Intercepts; ``+inf`` (``-inf``) for a pair where label i always (never) came first.
+    n_iter_ : int
+        Newton iterations of the last fit (of its slowest pair).
+    cross_validation_ : dict or None
+        How ``C`` was chosen when :class:`RPCRankerCV` fitted the model (kept by save and
+        load): the grid ``Cs``, the number of ``folds``, the ``scoring``'s name and the
+        ``scores`` per fold and C. None after :meth:`fit`.
+    n_features_in_, feature_names_in_, label_names_, preference_weights_
+        As for :class:`PairwiseRanker`.
+    """
+
+    C: float = 1.0
+
+    _parameter_checks = {"C": (_is_positive, "a positive finite number")}
+
+    def _fit_samples(self, X, Y, weight, groups) -> None:
+        with _one_blas_thread():
+            self._fit_pairs(_merge(X, Y, weight), C=float(self.C))
+
+
 #: ``scoring(estimator, X, Y, *, sample_weight, groups) -> float`` of :class:`RPCRankerCV`:
 #: the score (higher is better) of a fitted model on the held-out samples of one fold.
 Scoring = Callable[..., float]
 
 
-def mean_tau(estimator: RPCRanker, X, Y, *, sample_weight, groups) -> float:
+def mean_tau(estimator: PairwiseRanker, X, Y, *, sample_weight, groups) -> float:
     """The default scoring of :class:`RPCRankerCV`: Kendall's tau (Eq. 4.7) between the
     prediction and each held-out ranking, averaged with the sample weights."""
     return float(np.average(kendall_tau(estimator.predict(X), Y), weights=sample_weight))
@@ -491,14 +588,16 @@ def group_folds(groups: ArrayLike, n_folds: int) -> list[tuple[np.ndarray, np.nd
     return [(np.flatnonzero(fold != f), np.flatnonzero(fold == f)) for f in np.unique(fold)]
 
 
-class RPCRankerCV(RPCRanker):
+@ranker_parameters
+class RPCRankerCV(_LogisticRPC):
     """RPC whose ridge strength ``C`` is chosen by cross-validation over groups of samples.
 
     The scikit-learn pattern of ``LogisticRegressionCV``: for every fold and every ``C`` of
     the grid an :class:`RPCRanker` is fitted on the other folds and scored on the held-out
     one; ``C_`` is the C of the best mean score over the folds (ties: the smaller C, the
     stronger ridge), and the model is refitted with it on all samples. Samples of one group
-    (the repetitions and variants of one base scene) never fall on both sides of a fold.
+    (the repetitions and variants of one base scene) never fall on both sides of a fold:
+    ``fit``'s ``groups`` (at least two; None: samples with identical features form a group).
     Within a fold, each C's fit starts from the previous C's solution.
 
     Parameters
@@ -527,65 +626,21 @@ class RPCRankerCV(RPCRanker):
     Others as :class:`RPCRanker` (of the refit with ``C_``).
     """
 
-    _parameter_checks = _CV_CHECKS
+    Cs: int | Sequence[float] = 8
+    cv: int = 5
+    scoring: Scoring | None = None
 
-    def __init__(
-        self,
-        *,
-        Cs: int | Sequence[float] = 8,
-        cv: int = 5,
-        scoring: Scoring | None = None,
-        voting: str = "soft",
-        preference_weights: str | ArrayLike | None = None,
-        tol: float = 1e-6,
-        max_iter: int = 100,
-    ) -> None:
-        self.Cs = Cs
-        self.cv = cv
-        self.scoring = scoring
-        self.voting = voting
-        self.preference_weights = preference_weights
-        self.tol = tol
-        self.max_iter = max_iter
+    _parameter_checks = {
+        "Cs": (_is_grid, "an integer >= 1 or a sequence of positive finite numbers"),
+        "cv": (_is_count(2), "an integer >= 2"),
+        "scoring": (lambda v: v is None or callable(v), "None or a callable"),
+    }
 
-    def fit(
-        self,
-        X: ArrayLike,
-        Y: ArrayLike,
-        sample_weight: ArrayLike | None = None,
-        *,
-        pair_weight: ArrayLike | None = None,
-        groups: ArrayLike | None = None,
-        label_names: Sequence[str] | None = None,
-        feature_names: Sequence[str] | None = None,
-    ) -> RPCRankerCV:
-        """Choose C by cross-validation, then fit on all samples with it.
-
-        Parameters
-        ----------
-        X, Y, sample_weight, pair_weight, label_names, feature_names
-            As for :meth:`RPCRanker.fit`; every fold's fit weighs its samples and pairs so.
-        groups : array-like of shape (n_samples,), default=None
-            Group of each sample (e.g. its base scene); at least two groups. None: samples
-            with identical features form a group (the repetitions of one scene).
-
-        Returns
-        -------
-        self : RPCRankerCV
-        """
-        self._check_params()
-        X, Y, weight, kept = self._check_training_data(
-            X, Y, sample_weight, pair_weight, label_names, feature_names
-        )
+    def _fit_samples(self, X, Y, weight, groups) -> dict[str, Any]:
+        """Choose C by cross-validation, then fit on all samples with it; every fold's fit
+        weighs its samples and pairs as ``fit``'s arguments say."""
         if groups is None:
             groups = _unique_rows(X)[1]
-        else:
-            groups = np.asarray(groups)
-            if groups.shape != kept.shape:
-                raise RankingInputError(
-                    f"groups must have shape {kept.shape}, got shape {groups.shape}"
-                )
-            groups = groups[kept]
         folds = group_folds(groups, int(self.cv))
         if len(folds) < 2:
             raise RankingInputError("cross-validation needs samples of at least 2 groups")
@@ -595,10 +650,7 @@ class RPCRankerCV(RPCRanker):
             else np.sort(np.asarray(self.Cs, dtype=float))
         )
         scoring = mean_tau if self.scoring is None else self.scoring
-        fold_model = RPCRanker(
-            voting=self.voting, preference_weights=self.preference_weights, tol=self.tol,
-            max_iter=self.max_iter,
-        )  # fmt: skip
+        fold_model = RPCRanker(**self._logistic_params())
         fold_model.label_names_ = self.label_names_
         fold_model.feature_names_in_ = self.feature_names_in_
         fold_model.n_features_in_ = self.n_features_in_
@@ -615,17 +667,32 @@ class RPCRankerCV(RPCRanker):
             self.Cs_, self.scores_ = grid, scores
             self.C_ = float(grid[int(np.argmax(scores.mean(axis=0)))])  # the first of a tie
             self._fit_pairs(_merge(X, Y, weight), C=self.C_)
-        self.cross_validation_ = {
+        return {
             "Cs": grid.tolist(),
             "folds": len(folds),
             "scoring": getattr(scoring, "__name__", type(scoring).__name__),
             "scores": scores.tolist(),
         }
-        return self
 
     def _ranker_params(self) -> dict[str, Any]:
-        params = {k: v for k, v in self.get_params().items() if k in _SHARED_CHECKS}
-        return {"C": self.C_, **params}
+        return RPCRanker(C=self.C_, **self._logistic_params()).get_params()
+
+
+def _ranker_class(data: Any) -> type[PairwiseRanker]:
+    """The ranker of model file data: named by its ``"base"`` (format version 3), else the
+    logistic :class:`RPCRanker`."""
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise RankingInputError(f"not an RPCRanker model: 'format' must be {FORMAT!r}")
+    if "base" not in data:  # format versions 1 and 2: logistic base classifiers
+        return RPCRanker
+    if data["base"] != "boosted_trees":
+        raise RankingInputError(
+            f"RPCRanker model base {data['base']!r} is not supported (this version "
+            "reads 'boosted_trees' and files without a base: logistic)"
+        )
+    from mentalsim.boosting import BoostedRPCRanker  # it builds on this module
+
+    return BoostedRPCRanker
 
 
 def _one_blas_thread():
