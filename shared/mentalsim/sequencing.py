@@ -35,7 +35,7 @@ from mentalsim.features import encoding_of, scene_features
 from mentalsim.metrics import ranks_to_order
 from mentalsim.noise import NOISELESS, NoiseDraw
 from mentalsim.planner import SIGNIFICANT_COST
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import PairwiseRanker
 from mentalsim.robust import DEFAULT_BUDGET, Stop, plan_robust
 from mentalsim.scene import Scene, object_set_key
 
@@ -52,7 +52,7 @@ VERIFY_COST_PER_NODE = SIGNIFICANT_COST
 VERIFY_BUDGET = 0.3
 
 #: object set key -> (model version, model) of its champion, or None
-Champions = Callable[[str], tuple[int, RPCRanker] | None]
+Champions = Callable[[str], tuple[int, PairwiseRanker] | None]
 
 
 class NoModelError(NotFoundError):
@@ -92,7 +92,7 @@ class Decision:
         return asdict(self)
 
 
-def _predict(scene: Scene, model: RPCRanker, visibility) -> tuple[list[str], np.ndarray]:
+def _predict(scene: Scene, model: PairwiseRanker, visibility) -> tuple[list[str], np.ndarray]:
     """The model's order from the scene's features in the encoding the model was trained on."""
     features = scene_features(
         scene,

@@ -17,7 +17,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from mentalsim.errors import UnavailableError
 from mentalsim.factory.storage import Model, ModelStatus
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import PairwiseRanker
 
 log = logging.getLogger("mentalsim.api")
 
@@ -31,10 +31,10 @@ _MODEL = select(Model.model).where(Model.version == bindparam("version"))
 class Champions:
     def __init__(self, engine: Engine):
         self.engine = engine
-        self._models: dict[str, tuple[int, RPCRanker]] = {}
+        self._models: dict[str, tuple[int, PairwiseRanker]] = {}
         self._lock = threading.Lock()
 
-    def __call__(self, object_set: str) -> tuple[int, RPCRanker] | None:
+    def __call__(self, object_set: str) -> tuple[int, PairwiseRanker] | None:
         try:
             return self._lookup(object_set)
         except SQLAlchemyError as error:
@@ -45,7 +45,7 @@ class Champions:
                 raise UnavailableError("the model registry is unavailable") from None
             return cached
 
-    def _lookup(self, object_set: str) -> tuple[int, RPCRanker] | None:
+    def _lookup(self, object_set: str) -> tuple[int, PairwiseRanker] | None:
         with self.engine.connect() as connection:
             version = connection.scalar(_VERSION, {"object_set": object_set})
             if version is None:
@@ -54,7 +54,7 @@ class Champions:
             if cached is not None and cached[0] == version:
                 return cached
             data = connection.scalar(_MODEL, {"version": version})
-        loaded = (version, RPCRanker.from_dict(data))
+        loaded = (version, PairwiseRanker.from_dict(data))
         with self._lock:
             self._models[object_set] = loaded
         return loaded

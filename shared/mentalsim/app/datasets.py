@@ -464,11 +464,11 @@ def _final(row, data, model_out) -> dict[str, Any]:
     least ``cost.LOST_COST`` (as bad as losing an object)."""
     from mentalsim.cost import LOST_COST
     from mentalsim.factory.training import reference_rankings, regret_bounds, score
-    from mentalsim.ranking import RPCRanker
+    from mentalsim.ranking import PairwiseRanker
 
     if row is None:
         return {"model_version": None, "training_scenes": None}
-    model = RPCRanker.from_dict(row.model)
+    model = PairwiseRanker.from_dict(row.model)
     if model_out is not None:
         model.save(model_out)
     bounds = regret_bounds(model, data.split("test"))

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 
 from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
 from mentalsim.factory.storage import Model, ModelEvent, ModelStatus
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import PairwiseRanker
 from mentalsim.scene import object_set_key
 
 
@@ -51,11 +51,11 @@ def champion_row(session: Session, object_set: str | Iterable[str], *, lock: boo
     return session.scalars(query.order_by(Model.version.desc())).first()
 
 
-def current_champion(session: Session, object_set: str | Iterable[str]) -> RPCRanker | None:
+def current_champion(session: Session, object_set: str | Iterable[str]) -> PairwiseRanker | None:
     """The champion of an object set (a key or a list of type names), loaded; None if the
     object set has no model yet. What every service uses to predict."""
     row = champion_row(session, object_set)
-    return None if row is None else RPCRanker.from_dict(row.model)
+    return None if row is None else PairwiseRanker.from_dict(row.model)
 
 
 def record_event(session: Session, row: Model, actor: str, reason: str | None = None) -> None:

@@ -20,7 +20,7 @@ from mentalsim.catalogue import Shape
 from mentalsim.factory.campaigns import UnknownCampaignError, find_campaign
 from mentalsim.factory.storage import Model, ModelStatus, Variant
 from mentalsim.factory.storage import Scene as SceneRow
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import PairwiseRanker
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import Scene, parse_scene
 from mentalsim.sequencing import Champions
@@ -124,7 +124,7 @@ def registry_champions(session: Session, cache: dict | None = None) -> Champions
             return None
         if cache is not None and cache.get(key, (None,))[0] == version:
             return cache[key]
-        loaded = (version, RPCRanker.from_dict(session.get(Model, version).model))
+        loaded = (version, PairwiseRanker.from_dict(session.get(Model, version).model))
         if cache is not None:
             cache[key] = loaded
         return loaded

@@ -3,7 +3,7 @@
 The learned strategy is what the system exists for (Section 4): a fresh install should answer
 ``POST /v1/sequence`` with a good learned order before it has run any campaign of its own.
 ``data/champions/`` holds one RPC model file per object set of the built-in scenarios
-(``<object set key>.json``, :meth:`mentalsim.ranking.RPCRanker.load`) and ``index.json``
+(``<object set key>.json``, :meth:`mentalsim.ranking.PairwiseRanker.load`) and ``index.json``
 with what each was trained on and how (the command that re-derives it without planning again).
 
 :func:`install` puts them into a registry as the champions of object sets that have no model
@@ -45,9 +45,9 @@ def ship(
     """Ship the model file ``model_path`` as the champion of ``object_set`` (its registry key):
     copy it to ``directory/<key>.json`` and record ``entry`` (``training_scenes``,
     ``trained_on``, ``command``, ``metrics``) in the index, replacing that object set's entry."""
-    from mentalsim.ranking import RPCRanker
+    from mentalsim.ranking import PairwiseRanker
 
-    RPCRanker.load(model_path)  # only a model that loads is shipped
+    PairwiseRanker.load(model_path)  # only a model that loads is shipped
     directory.mkdir(parents=True, exist_ok=True)
     target = directory / f"{object_set}.json"
     if Path(model_path).resolve() != target.resolve():
@@ -64,14 +64,14 @@ def install(session: Session, directory: Path = DIRECTORY) -> list[int]:
     model of that object set yet; returns the new versions. Call inside a transaction."""
     from mentalsim.factory.registry import record_event
     from mentalsim.factory.storage import Model, ModelStatus
-    from mentalsim.ranking import RPCRanker
+    from mentalsim.ranking import PairwiseRanker
 
     versions = []
     for entry in entries(directory):
         key = entry["object_set"]
         if session.scalar(select(Model.version).where(Model.object_set == key).limit(1)):
             continue
-        model = RPCRanker.load(directory / entry["file"])  # checks the file before it serves
+        model = PairwiseRanker.load(directory / entry["file"])  # checks the file before it serves
         row = Model(
             object_set=key,
             campaign_id=None,

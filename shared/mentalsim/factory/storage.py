@@ -265,7 +265,7 @@ class Model(Base):
     parent_version: Mapped[int | None] = mapped_column(Integer)  # the champion it challenged
     training_scenes: Mapped[int] = mapped_column(Integer)
     metrics: Mapped[dict] = mapped_column(JSON)
-    model: Mapped[dict] = mapped_column(JSON)  # RPCRanker.to_dict()
+    model: Mapped[dict] = mapped_column(JSON)  # PairwiseRanker.to_dict()
     pinned: Mapped[bool] = mapped_column(Boolean, default=False)  # chosen by hand: kept
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 

@@ -59,7 +59,7 @@ from mentalsim.factory.storage import (
 )
 from mentalsim.features import slot_names
 from mentalsim.metrics import order_to_ranks, preference_weights, weighted_kendall_tau
-from mentalsim.ranking import RPCRanker, RPCRankerCV, group_folds
+from mentalsim.ranking import PairwiseRanker, RPCRankerCV, group_folds
 from mentalsim.scene import object_set_key
 
 #: The 2:1 training/testing split (Algorithm 4 line 3): every block of three consecutive base
@@ -232,13 +232,17 @@ def load_campaign_data(
 
 
 class Rows(NamedTuple):
-    """The training set of :func:`training_rows`, in the arguments of ``RPCRankerCV.fit``."""
+    """The training set of :func:`training_rows`, in the arguments of ``PairwiseRanker.fit``."""
 
     X: np.ndarray  # (n_rows, n_features)
     Y: np.ndarray  # (n_rows, n_labels), rankings
     weight: np.ndarray  # (n_rows,), sample_weight
     groups: np.ndarray  # (n_rows,), base scene index
     pair_weight: np.ndarray | None  # (n_rows, n_pairs) or None: every pair alike
+
+    def take(self, index: np.ndarray) -> Rows:
+        """The rows at ``index`` (of a fold)."""
+        return Rows(*(None if column is None else column[index] for column in self))
 
 
 def training_rows(data: CampaignData, pair_weights: str = "none") -> Rows:
@@ -292,7 +296,9 @@ def _regrets(scene: SceneData) -> list[np.ndarray | None]:
     return scene.regrets or [None] * len(scene.features)
 
 
-def fit_ranker(data: CampaignData, pair_weights: str = "none", base: str = "logistic") -> RPCRanker:
+def fit_ranker(
+    data: CampaignData, pair_weights: str = "none", base: str = "logistic"
+) -> PairwiseRanker:
     """RPC on the training scenes: soft voting, no preference weights (Section 6.2.6).
 
     ``logistic``: the ridge strength C chosen from :data:`CS` by cross-validation over the
@@ -308,22 +314,22 @@ def fit_ranker(data: CampaignData, pair_weights: str = "none", base: str = "logi
     rows = training_rows(data, pair_weights)
     if len(np.unique(rows.groups)) < 2:
         raise ModelError("cross-validation needs at least 2 training scenes")
-    names = {"label_names": data.labels, "feature_names": data.feature_names}
+
+    def fit(model: PairwiseRanker, part: Rows) -> PairwiseRanker:
+        return model.fit(part.X, part.Y, part.weight, pair_weight=part.pair_weight,
+                         groups=part.groups, label_names=data.labels,
+                         feature_names=data.feature_names)  # fmt: skip
+
     if base == "logistic":
-        model = RPCRankerCV(Cs=CS, cv=FOLDS, scoring=tau_w_scorer(data), voting="soft")
-        return model.fit(rows.X, rows.Y, rows.weight, pair_weight=rows.pair_weight,
-                         groups=rows.groups, **names)  # fmt: skip
+        return fit(RPCRankerCV(Cs=CS, cv=FOLDS, scoring=tau_w_scorer(data), voting="soft"), rows)
     from mentalsim.boosting import BoostedRPCRanker
 
     scoring, scores = tau_w_scorer(data), []
     for train, test in group_folds(rows.groups, FOLDS):
-        pair_weight = None if rows.pair_weight is None else rows.pair_weight[train]
-        fold = BoostedRPCRanker().fit(rows.X[train], rows.Y[train], rows.weight[train],
-                                      pair_weight=pair_weight, **names)  # fmt: skip
-        scores.append(scoring(fold, rows.X[test], rows.Y[test], sample_weight=rows.weight[test],
-                              groups=rows.groups[test]))  # fmt: skip
-    model = BoostedRPCRanker().fit(rows.X, rows.Y, rows.weight, pair_weight=rows.pair_weight,
-                                   **names)  # fmt: skip
+        fold, held_out = fit(BoostedRPCRanker(), rows.take(train)), rows.take(test)
+        scores.append(scoring(fold, held_out.X, held_out.Y, sample_weight=held_out.weight,
+                              groups=held_out.groups))  # fmt: skip
+    model = fit(BoostedRPCRanker(), rows)
     model.cross_validation_ = {"folds": len(scores), "scoring": "median_tau_w", "scores": scores}
     return model
 
@@ -355,7 +361,7 @@ def tau_w_scorer(data: CampaignData):
     held_out = replace(data, scenes=[replace(s, split="test") for s in data.split("train")])
     references = {scene.index: (scene, r, w) for scene, r, w in reference_rankings(held_out)}
 
-    def median_tau_w(estimator: RPCRanker, X, Y, *, sample_weight, groups) -> float:
+    def median_tau_w(estimator: PairwiseRanker, X, Y, *, sample_weight, groups) -> float:
         return score(estimator, [references[int(g)] for g in np.unique(groups)]).median
 
     return median_tau_w
@@ -387,7 +393,7 @@ def reference_rankings(data: CampaignData) -> list[tuple[SceneData, np.ndarray, 
     return references
 
 
-def score(model: RPCRanker, references) -> Score:
+def score(model: PairwiseRanker, references) -> Score:
     """``tau_w`` of ``model`` per test scene (mean over its variants) and over the scenes."""
     if not references:
         return Score(None, None, None, [])
@@ -404,7 +410,7 @@ def score(model: RPCRanker, references) -> Score:
     return Score(median, q1, q3, per_scene)
 
 
-def regret_bounds(model: RPCRanker, scenes: list[SceneData]) -> np.ndarray:
+def regret_bounds(model: PairwiseRanker, scenes: list[SceneData]) -> np.ndarray:
     """How much damage the model's orders do at least, per variant of ``scenes`` that has pair
     regrets: the largest ``pair_regret[a][b]`` over the pairs (a before b) of the predicted
     order, a lower bound on how much more than the best order it does in the variant's
@@ -418,7 +424,7 @@ def regret_bounds(model: RPCRanker, scenes: list[SceneData]) -> np.ndarray:
     return np.where(before, np.array([r for _, r in known]), 0.0).max(axis=(1, 2))
 
 
-def _compatible(model: RPCRanker, data: CampaignData) -> bool:
+def _compatible(model: PairwiseRanker, data: CampaignData) -> bool:
     """Whether ``model`` ranks these labels from these features (names: one encoding)."""
     return model.label_names_ == data.labels and model.feature_names_in_ == data.feature_names
 
@@ -517,7 +523,7 @@ def _train_and_record(sessions, campaign_id, batch, key, training_id, start, pau
         data = load_campaign_data(session, campaign_id, up_to_batch=batch)
         champion = champion_row(session, key)
         champion_version = None if champion is None else champion.version
-        champion_model = None if champion is None else RPCRanker.from_dict(champion.model)
+        champion_model = None if champion is None else PairwiseRanker.from_dict(champion.model)
         champion_set = None if champion is None else champion.metrics.get("training_set")
     references = reference_rankings(data)
     n_train = len(data.split("train"))

@@ -18,7 +18,7 @@ strategy's mean cost (Section 3.1, each run capped at ``RUN_CAP``), lost objects
 could not remove per run, means over the scenes of the per-scene means, and the ratios of
 ``model`` to ``planner`` and to ``nearest_first`` and of ``auto`` to ``planner``.
 
-The champions are JSON models (:meth:`mentalsim.ranking.RPCRanker.load`) of each scenario's
+The champions are JSON models (:meth:`mentalsim.ranking.PairwiseRanker.load`) of each scenario's
 object set, the shipped champions by default (``mentalsim.factory.shipped.DIRECTORY/<object set
 key>.json``). Scenes are processed two at a time
 in forked processes; the robust plans (the planner's, and ``auto``'s where it falls back) run
@@ -41,7 +41,7 @@ from mentalsim.errors import MentalsimError, SceneError
 from mentalsim.factory import shipped
 from mentalsim.generation import generate_scenes
 from mentalsim.noise import Noise, NoiseDraw
-from mentalsim.ranking import RPCRanker
+from mentalsim.ranking import PairwiseRanker
 from mentalsim.robust import DEFAULT_BUDGET, plan_robust
 from mentalsim.scenarios import BUILTIN_SCENARIOS
 from mentalsim.scene import object_set_key
@@ -175,7 +175,7 @@ def run_benchmark(*, models: dict[str, Path], scenes_per_scenario: int = 40, dra
                   progress: bool = False) -> dict:  # fmt: skip
     """The strategy comparison (module docstring) of the scenarios in ``models`` (scenario ->
     model file, :func:`champion_paths`)."""
-    loaded = {name: RPCRanker.load(path) for name, path in models.items()}
+    loaded = {name: PairwiseRanker.load(path) for name, path in models.items()}
     for name, model in loaded.items():
         labels, objects = len(model.label_names_), len(BUILTIN_SCENARIOS[name].object_set)
         if labels != objects:

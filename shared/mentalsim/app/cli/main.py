@@ -187,7 +187,7 @@ def _registry_champions():
     from mentalsim.factory.registry import champion_row
     from mentalsim.factory.settings import load_settings
     from mentalsim.factory.storage import make_engine, make_sessions, migrate
-    from mentalsim.ranking import RPCRanker
+    from mentalsim.ranking import PairwiseRanker
 
     url = load_settings().database_url
     migrate(url)  # a new embedded database starts with the shipped champions
@@ -196,7 +196,7 @@ def _registry_champions():
     def champions(key: str):
         with sessions() as session:
             row = champion_row(session, key)
-            return None if row is None else (row.version, RPCRanker.from_dict(row.model))
+            return None if row is None else (row.version, PairwiseRanker.from_dict(row.model))
 
     return champions
 
