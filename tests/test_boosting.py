@@ -65,6 +65,15 @@ def test_a_boosted_model_file_loads_as_a_boosted_ranker_that_predicts_identicall
     assert json.loads((tmp_path / "model.json").read_text())["base"] == "boosted_trees"
 
 
+def test_a_refit_predicts_with_its_own_trees():
+    X, Y = _threshold_rule(400)
+    model = BoostedRPCRanker(**SMALL).fit(X, Y)
+    model.predict(X[:5])  # compiles the first fit's trees
+    model.fit(X, Y[:, [1, 0, 2]])
+    fresh = BoostedRPCRanker(**SMALL).fit(X, Y[:, [1, 0, 2]])
+    np.testing.assert_array_equal(model.predict_proba_pairs(X), fresh.predict_proba_pairs(X))
+
+
 def test_the_same_data_give_the_same_model_file():
     X, Y = _threshold_rule(400)
     first = BoostedRPCRanker(**SMALL).fit(X, Y).to_dict()

@@ -98,6 +98,7 @@ class BoostedRPCRanker(PairwiseRanker):
 
     def _fit_samples(self, X, Y, weight, groups) -> None:
         """Fit one boosted classifier per label pair."""
+        self._compiled_pairs = None  # a refit's trees are compiled anew
         data = _merge(X, Y, weight)
         self.preference_weights_ = data.preference_weights
         self._vote_weights()
