@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import timedelta
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -397,14 +398,25 @@ class _Claim:
                 Job.attempts == self.attempt, Job.worker == self.worker)  # fmt: skip
 
 
-def _fail(sessions: sessionmaker, claim: _Claim, reason: str) -> str:
+def _fail(sessions: sessionmaker, claim: _Claim, reason: str) -> Outcome:
     with sessions.begin() as session:
         changed = session.execute(
             update(Job)
             .where(*claim.fence)
             .values(status=JobStatus.FAILED, error=reason[:2000], finished_at=db_utcnow())
         ).rowcount
-    return JobStatus.FAILED if changed else "superseded"
+    return Outcome.FAILED if changed else Outcome.SUPERSEDED
+
+
+class Outcome(StrEnum):
+    """What :func:`execute_job` did with a job: the worker task's result."""
+
+    DONE = "done"  # planned, its samples and features stored
+    FAILED = "failed"  # given up, its reason in ``jobs.error``
+    RETRY = "retry"  # queued again after an error that may pass
+    BUSY = "busy"  # a duplicate delivery: another worker holds the job
+    SUPERSEDED = "superseded"  # this attempt was reaped and another took over: nothing written
+    MISSING = "missing"  # no such job
 
 
 def execute_job(
@@ -416,10 +428,8 @@ def execute_job(
     heartbeat: float,
     stale_after: float,
     work: Callable[[dict, dict, tuple[int, ...]], WorkResult] = plan_variant,
-) -> str:
-    """Run one job; returns ``done``, ``failed``, ``retry`` (queued again), ``busy`` (another
-    worker holds it), ``superseded`` (this attempt was reaped and another took the job over:
-    nothing of it is written) or ``missing``.
+) -> Outcome:
+    """Run one job; returns what became of it (:class:`Outcome`).
 
     Safe to call twice for the same job: a finished job is left alone. A database that is
     locked or away while the job is claimed is tried again (:data:`CLAIM_RETRIES`): left
@@ -455,22 +465,22 @@ def _claim(sessions, job_id, worker, max_attempts, stale_after):
     with sessions.begin() as session:
         job = session.get(Job, job_id, with_for_update=True)
         if job is None:
-            return "missing"
+            return Outcome.MISSING
         if job.status in (JobStatus.DONE, JobStatus.FAILED):
-            return job.status
+            return Outcome(job.status)
         now = database_now(session)  # every host's liveness by one clock (R5)
         if (
             job.status == JobStatus.RUNNING
             and job.heartbeat_at
             and job.heartbeat_at > now - timedelta(seconds=stale_after)
         ):
-            return "busy"  # a duplicate delivery while another worker is on it
+            return Outcome.BUSY  # a duplicate delivery while another worker is on it
         if job.attempts >= max_attempts:
             job.status, job.finished_at = JobStatus.FAILED, now
             job.error = f"gave up after {job.attempts} attempts: the worker was lost each time" + (
                 f" (last error: {job.error})" if job.error else ""
             )
-            return JobStatus.FAILED
+            return Outcome.FAILED
         job.attempts += 1
         job.status, job.worker = JobStatus.RUNNING, worker
         job.started_at = job.heartbeat_at = now
@@ -483,7 +493,7 @@ def _claim(sessions, job_id, worker, max_attempts, stale_after):
         return claim, variant.id, scene_json, params, entropy
 
 
-def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entropy) -> str:
+def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entropy) -> Outcome:
     """Plan the claimed job, then store it (:data:`STORE_RETRIES`) or queue it again."""
     start = time.perf_counter()
     try:
@@ -508,7 +518,7 @@ def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entro
                     error=f"{type(error).__name__}: {error}",
                 )  # fmt: skip
             ).rowcount
-        return "retry" if changed else "superseded"
+        return Outcome.RETRY if changed else Outcome.SUPERSEDED
     seconds = time.perf_counter() - start
     for wait in STORE_RETRIES:
         try:
@@ -527,10 +537,11 @@ def _plan_and_store(sessions, claim, variant_id, work, scene_json, params, entro
 STORE_RETRIES = (1.0, 4.0, 16.0)
 
 
-def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *, fence=()) -> str:
+def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *, fence=()) -> Outcome:
     """Put running jobs back in the queue without a message (:func:`dispatch` sends them), for
     a fault that is not theirs (a store that failed, a worker shut down by its operator): the
-    attempt is not counted. ``fence``: more conditions on the rows. Returns ``"retry"``."""
+    attempt is not counted. ``fence``: more conditions on the rows.
+    Returns :attr:`Outcome.RETRY`."""
     if job_ids:
         with sessions.begin() as session:
             session.execute(
@@ -544,7 +555,7 @@ def requeue(sessions: sessionmaker, job_ids: list[int], reason: str, *, fence=()
                     attempts=Job.attempts - 1,
                 )  # fmt: skip
             )
-    return "retry"
+    return Outcome.RETRY
 
 
 def requeue_failed(session: Session, campaign: Campaign | None = None) -> int:
@@ -568,7 +579,7 @@ def requeue_failed(session: Session, campaign: Campaign | None = None) -> int:
     return result.rowcount
 
 
-def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> str:
+def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> Outcome:
     """Samples, features and the job's completion in one transaction; duplicates are skipped.
     Returns ``"done"``, or ``"superseded"`` (nothing stored) when another attempt holds the job.
 
@@ -583,7 +594,7 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
             .values(status=JobStatus.DONE, finished_at=db_utcnow(), seconds=seconds, error=None)
         ).rowcount
         if not finished:
-            return "superseded"  # the other attempt stores the same samples (same entropy)
+            return Outcome.SUPERSEDED  # the other attempt stores the same samples (same entropy)
         known = set(
             session.scalars(select(Sample.repetition).where(Sample.variant_id == variant_id))
         )
@@ -606,7 +617,7 @@ def _store(sessions, claim: _Claim, variant_id, samples, features, seconds) -> s
                 )
         if features is not None and session.get(Features, variant_id) is None:
             session.add(Features(variant_id=variant_id, **features))
-    return JobStatus.DONE
+    return Outcome.DONE
 
 
 #: Job ids per send and per ``sent_at`` update: far below PostgreSQL's 65,535 bound

@@ -39,8 +39,14 @@ from urllib.parse import urlsplit
 import httpx
 import numpy as np
 
-from mentalsim.factory.jobs import CampaignSpec, enqueue_scenes, execute_job, get_or_create_campaign
-from mentalsim.factory.storage import JobStatus, make_engine, make_sessions, migrate
+from mentalsim.factory.jobs import (
+    CampaignSpec,
+    Outcome,
+    enqueue_scenes,
+    execute_job,
+    get_or_create_campaign,
+)
+from mentalsim.factory.storage import make_engine, make_sessions, migrate
 from mentalsim.factory.training import retrain, scene_split
 from mentalsim.generation import generate_scenes
 from mentalsim.scenarios import BUILTIN_SCENARIOS
@@ -78,7 +84,7 @@ def train_champion(database_url: str, name: str = "bench"):
         status = execute_job(
             sessions, job_id, worker="bench", max_attempts=1, heartbeat=60, stale_after=60
         )
-        if status != JobStatus.DONE:
+        if status != Outcome.DONE:
             raise RuntimeError(f"job {job_id} of the training campaign ended {status}")
     outcome = retrain(sessions, campaign.id, 0)
     engine.dispose()
