@@ -6,6 +6,8 @@ finishes every job."""
 
 from __future__ import annotations
 
+import functools
+import sqlite3
 import tempfile
 import threading
 from pathlib import Path
@@ -48,25 +50,48 @@ def _samples():
     ]  # fmt: skip
 
 
+@functools.cache
+def _initial_database() -> tuple[tempfile.TemporaryDirectory, Path]:
+    """A migrated database holding one campaign's JOBS queued jobs, none sent, made once per
+    process: every example starts from a copy of it (migrating was most of an example's
+    cost). The directory is removed when the process exits."""
+    directory = tempfile.TemporaryDirectory(prefix="mentalsim-lifecycle-initial-")
+    url = f"sqlite:///{Path(directory.name) / 'jobs.db'}"
+    migrate(url, shipped_champions=False)
+    engine = make_engine(url)
+    spec = CampaignSpec(name="c", scenario="logistics", object_set=[], repetitions=REPETITIONS)
+    with make_sessions(engine).begin() as session:
+        campaign = get_or_create_campaign(session, spec)
+        scene = Scene(campaign_id=campaign.id, index=0, split="train", batch=0)
+        session.add(scene)
+        session.flush()
+        for v in range(JOBS):
+            variant = Variant(scene_id=scene.id, variant=v, scene_json={})
+            session.add(variant)
+            session.flush()
+            session.add(Job(variant_id=variant.id, campaign_id=campaign.id))
+    engine.dispose()
+    return directory, Path(directory.name) / "jobs.db"
+
+
+def _copy_database(source: Path, target: Path) -> None:
+    """SQLite's online backup: a consistent copy, whatever of it is still in the WAL."""
+    source_connection, target_connection = sqlite3.connect(source), sqlite3.connect(target)
+    try:
+        source_connection.backup(target_connection)
+    finally:
+        source_connection.close()
+        target_connection.close()
+
+
 class JobLifecycle(RuleBasedStateMachine):
     def __init__(self):
         super().__init__()
         self.directory = tempfile.TemporaryDirectory(prefix="mentalsim-lifecycle-")
-        url = f"sqlite:///{Path(self.directory.name) / 'jobs.db'}"
-        migrate(url, shipped_champions=False)
-        self.engine = make_engine(url)
+        path = Path(self.directory.name) / "jobs.db"
+        _copy_database(_initial_database()[1], path)
+        self.engine = make_engine(f"sqlite:///{path}")
         self.sessions = make_sessions(self.engine)
-        spec = CampaignSpec(name="c", scenario="logistics", object_set=[], repetitions=REPETITIONS)
-        with self.sessions.begin() as session:
-            campaign = get_or_create_campaign(session, spec)
-            scene = Scene(campaign_id=campaign.id, index=0, split="train", batch=0)
-            session.add(scene)
-            session.flush()
-            for v in range(JOBS):
-                variant = Variant(scene_id=scene.id, variant=v, scene_json={})
-                session.add(variant)
-                session.flush()
-                session.add(Job(variant_id=variant.id, campaign_id=campaign.id))
         self.queue: list[int] = []  # the broker: messages of job ids, at least once
         self.stalled: list[tuple[threading.Event, threading.Thread]] = []
         self.workers = 0
@@ -113,9 +138,15 @@ class JobLifecycle(RuleBasedStateMachine):
                 go.wait(60)
                 return _samples(), None
 
-            thread = threading.Thread(target=self._run, args=(job_id, stalled))
+            def run():
+                try:
+                    self._run(job_id, stalled)
+                finally:  # a job it cannot claim (done, failed, busy) returns without working
+                    started.set()
+
+            thread = threading.Thread(target=run)
             thread.start()
-            started.wait(10)
+            started.wait(10)  # it works, or it has returned: not 10 s for a finished job
             self.stalled.append((go, thread))
 
     @precondition(lambda self: self.stalled)
@@ -148,8 +179,10 @@ class JobLifecycle(RuleBasedStateMachine):
             self.send_unsent()
             while self.queue:
                 self._run(self.queue.pop(0), lambda *a: (_samples(), None))
-        with self.sessions() as session:
-            states = session.scalars(select(Job.status)).all()
+            with self.sessions() as session:
+                states = session.scalars(select(Job.status)).all()
+            if set(states) <= {"done", "failed"}:
+                break  # finished: the reaper, the dispatcher and a delivery leave such jobs be
         self.engine.dispose()
         self.directory.cleanup()
         assert set(states) <= {"done", "failed"}, states
