@@ -98,18 +98,36 @@ def test_eight_objects_are_planned_into_one_sequence_that_keeps_stacks_in_order(
     assert len(result.node_costs) == 7
 
 
-def test_a_scene_index_whose_stream_gives_no_stable_scene_is_drawn_again_not_fatal():
+def test_a_scene_index_whose_stream_gives_no_stable_scene_is_drawn_again_not_fatal(monkeypatch):
     """Scene 248 of seed 0 (logistics, 2 variants) has no stable scene in its stream: a trained
     campaign used to stall on it at every tick. It is drawn from a further stream, and the
-    scenes around it are exactly what they were."""
+    scenes around it are exactly what they were.
+
+    Every draw of ``generate_scenes`` is recorded (its stream's entropy and its scenes or error)
+    rather than repeated: the failing stream costs all of its 50 attempts each time."""
+    from mentalsim import generation
     from mentalsim.generation import UnstableSceneError, generate_scene
 
+    draws = []
+
+    def recorded(scenario, rng, **kwargs):
+        entropy = tuple(rng.bit_generator.seed_seq.entropy)
+        try:
+            scenes = generate_scene(scenario, rng, **kwargs)
+        except UnstableSceneError as error:
+            draws.append((entropy, error))
+            raise
+        draws.append((entropy, scenes))
+        return scenes
+
     scenario = BUILTIN_SCENARIOS["logistics"]
-    stream = np.random.default_rng(np.random.SeedSequence([0, 248]))
-    with pytest.raises(UnstableSceneError, match="could not generate a stable logistics scene"):
-        generate_scene(scenario, stream, variants=2)
+    monkeypatch.setattr(generation, "generate_scene", recorded)
     before, failing, after = generate_scenes(scenario, 3, seed=0, variants=2, first=247)
+    monkeypatch.undo()
+    assert [entropy for entropy, _ in draws] == [(0, 247), (0, 248), (0, 248, 1), (0, 249)]
+    with pytest.raises(UnstableSceneError, match="could not generate a stable logistics scene"):
+        raise draws[1][1]  # what the stream of scene 248 itself gave
     assert len(failing) == 2 and failing[0] != before[0] and failing[0] != after[0]
-    again = generate_scene(scenario, np.random.default_rng(np.random.SeedSequence([0, 247])),
+    again = generate_scene(scenario, np.random.default_rng(np.random.SeedSequence([0, 249])),
                            variants=2)  # fmt: skip
-    assert before == again  # an index whose stream works is drawn as before
+    assert after == again  # an index whose stream works is drawn as before, after a redraw too
