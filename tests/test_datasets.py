@@ -29,10 +29,13 @@ from mentalsim.factory.training import DEFAULT_PAIR_WEIGHTS, DEFAULT_REJECTED_SA
 from mentalsim.features import feature_names
 from mentalsim.ranking import RPCRanker
 
-#: A real trained campaign: 5 shelf scenes x 2 variants x 3 repetitions, retrained after the 3
-#: initial scenes and after each further scene.
+#: A real trained campaign: 5 shelf scenes x 2 variants x 2 repetitions, retrained after the 3
+#: initial scenes and after each further scene. Its gate promotes the first model and rejects
+#: the next two, so a replay must repeat a rejection too. (Planning the jobs is most of the
+#: module's time: 2 repetitions plan a third less than 3, and seed 5 gives with 2 what seed 1
+#: gave with 3, a promotion and two rejections.)
 SPEC = CampaignSpec(
-    name="tiny", scenario="supermarket", object_set=[], variants=2, repetitions=3, seed=1,
+    name="tiny", scenario="supermarket", object_set=[], variants=2, repetitions=2, seed=5,
     initial=3, batch=1, max_scenes=5,
 )  # fmt: skip
 
@@ -59,12 +62,13 @@ def test_a_replay_evaluates_every_batch_as_the_live_trainer_did(planned, tmp_pat
     with pytest.MonkeyPatch.context() as env:
         env.setenv("DATABASE_URL", url)
         assert main(["dataset", "export", "--campaign", "tiny", "--out", str(path)]) == 0
-    assert "5 scenes, 30 samples" in capsys.readouterr().out
+    assert "5 scenes, 20 samples" in capsys.readouterr().out
     assert main(["dataset", "replay", str(path), "--json", "--model-out", str(model)]) == 0
     result = json.loads(capsys.readouterr().out)
     fields = ("training_scenes", "tau_w_median", "champion_tau_w_median", "promoted", "retrained")
     live = [{k: e[k] for k in ("batch", *fields)} for e in curve["evaluations"]]
     assert [{k: b[k] for k in ("batch", *fields)} for b in result["batches"]] == live
+    assert [e["promoted"] for e in live] == [True, False, False]  # the gate's both answers
     assert len(live) == 3 and result["policy"]["rejected_samples"] == DEFAULT_REJECTED_SAMPLES
     champion = RPCRanker.load(model)
     assert champion.feature_names_in_ == feature_names(4, "paper")
@@ -99,7 +103,7 @@ def test_a_deployment_fit_trains_on_every_scene_and_ships_what_a_registry_serves
     result = json.loads(capsys.readouterr().out)
     loop = max(e["training_scenes"] for e in curve["evaluations"])
     assert result["training_scenes"] == 5 > loop  # the loop's test scenes are trained on too
-    assert result["samples"] == 30 and result["C"] is None  # boosted trees: no ridge to choose
+    assert result["samples"] == 20 and result["C"] is None  # boosted trees: no ridge to choose
     assert result["policy"]["base"] == training.DEFAULT_DEPLOYMENT_BASE == "boosted_trees"
     assert 0 < result["cv_tau_w_median"] <= 1
     (entry,) = shipped.entries(directory)
@@ -116,9 +120,15 @@ def test_a_deployment_fit_trains_on_every_scene_and_ships_what_a_registry_serves
         engine.dispose()
 
 
-def test_a_logistic_deployment_fit_chooses_its_c_by_cross_validation(planned):
-    result = fit([read_dataset(planned[2])], base="logistic")
-    assert result["C"] in training.CS and result["policy"]["base"] == "logistic"
+@pytest.fixture(scope="module")
+def logistic_fit(planned):
+    """``fit`` of the exported campaign alone with the logistic base (its result is not
+    changed by the tests)."""
+    return fit([read_dataset(planned[2])], base="logistic")
+
+
+def test_a_logistic_deployment_fit_chooses_its_c_by_cross_validation(logistic_fit):
+    assert logistic_fit["C"] in training.CS and logistic_fit["policy"]["base"] == "logistic"
 
 
 def test_an_unknown_pair_classifier_is_refused_in_one_line(planned, capsys):
@@ -127,9 +137,11 @@ def test_an_unknown_pair_classifier_is_refused_in_one_line(planned, capsys):
     assert "base must be logistic or boosted_trees, got 'forest'" in err and "Traceback" not in err
 
 
-def test_a_fit_on_two_data_sets_keeps_their_alike_numbered_scenes_apart(planned):
+def test_a_fit_on_two_data_sets_keeps_their_alike_numbered_scenes_apart(planned, logistic_fit):
+    # the scenes and samples counted are those merged before any classifier is fitted, so
+    # the logistic base (0.5 s a fit) serves as well as the default boosted trees (3.5 s)
     dataset = read_dataset(planned[2])
-    once, twice = fit([dataset]), fit([dataset, dataset])
+    once, twice = logistic_fit, fit([dataset, dataset], base="logistic")
     assert (once["training_scenes"], twice["training_scenes"]) == (5, 10)
     assert twice["samples"] == 2 * once["samples"]
 
@@ -157,7 +169,7 @@ def test_an_exported_campaign_loads_back_with_its_table_2(planned, tmp_path):
             assert campaign_table2(session, "tiny") == before
             sequences = session.scalars(select(Sample.sequence)).all()
         engine.dispose()
-    assert len(sequences) == 30 and all(len(s) == 4 for s in sequences)
+    assert len(sequences) == 20 and all(len(s) == 4 for s in sequences)
 
 
 def test_a_replay_in_another_encoding_and_batch_size_computes_the_features_again(planned):
