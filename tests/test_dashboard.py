@@ -21,6 +21,8 @@ import json
 import os
 import subprocess
 import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -409,6 +411,37 @@ def test_the_replay_plays_to_the_end_and_marks_the_lost_object(stored, open_page
     )
     assert planned["firstFrameMs"] <= planned["answeredMs"]["left"]  # the model's side first
     assert planned["answeredMs"]["left"] <= 1500 + 5000  # within its budget, then as above
+    page.assert_clean()
+
+
+def test_a_replay_refused_while_every_slot_is_busy_is_tried_again_and_shown(stored, open_page):
+    """Every replay slot (one per core) held by other clients: the page's requests get 429,
+    say so, wait their Retry-After and are drawn once a slot frees, with no error left."""
+    from mentalsim.repetitions import default_processes
+
+    body = {"campaign": "stacked", "scene_index": 0, "order": "planner"}
+    page = open_page(f"{stored.url}/?campaign=stacked")
+    page.page.wait_for_selector("#replay-scene option[value='0']", state="attached")
+    end = time.monotonic() + 4.0
+
+    def hold() -> None:  # back-to-back planner replays: a slot is free only between them
+        while time.monotonic() < end:
+            _replay(stored.url, body)
+
+    with ThreadPoolExecutor(default_processes()) as holders:
+        held = [holders.submit(hold) for _ in range(default_processes())]
+        time.sleep(0.5)
+        page.page.click("#replay-load")
+        page.page.wait_for_function("window.mentalsimReplay.stats.busy > 0", timeout=10_000)
+        assert "slot is busy" in page.page.inner_text("#replay-panel")
+        for each in held:
+            each.result()
+    page.page.wait_for_function("window.mentalsimReplay.stats.readyMs !== null", timeout=30_000)
+    assert "damage" in page.page.inner_text("#replay-left .replay-summary")
+    assert "damage" in page.page.inner_text("#replay-right .replay-summary")
+    assert "ready in" in page.page.inner_text("#replay-status")
+    assert page.errors and all("429" in e for e in page.errors)  # the refused tries
+    page.errors.clear()
     page.assert_clean()
 
 

@@ -37,6 +37,7 @@ const stats = {
   fps: null,
   pixelRatio: 1, // the canvas resolution the last playback ended at
   plays: 0,
+  busy: 0, // answers 429 (every replay slot taken) tried again, since the page was opened
 };
 const replay = { stats, views: {}, frame: 0, frames: 0, fps: 30, playing: false, show: null };
 window.mentalsimReplay = replay;
@@ -424,15 +425,25 @@ function sceneOf() {
   }
 }
 
-async function fetchSide(body) {
-  const response = await fetch("/api/replay", {
-    method: "POST",
-    headers: { "Content-Type": "application/json" },
-    body: JSON.stringify(body),
-  });
-  const answer = await response.json().catch(() => ({ detail: response.statusText }));
-  if (!response.ok) throw new Error(answer.detail || response.statusText);
-  return answer;
+const BUSY_TRIES = 30; // a 429 (every replay slot taken) is tried again after its Retry-After
+
+async function fetchSide(body, waiting) {
+  for (let tried = 1; ; tried += 1) {
+    const response = await fetch("/api/replay", {
+      method: "POST",
+      headers: { "Content-Type": "application/json" },
+      body: JSON.stringify(body),
+    });
+    const answer = await response.json().catch(() => ({ detail: response.statusText }));
+    if (response.ok) return answer;
+    if (response.status !== 429 || tried === BUSY_TRIES) {
+      throw new Error(answer.detail || response.statusText);
+    }
+    stats.busy += 1;
+    const seconds = Math.max(1, Number(response.headers.get("Retry-After")) || 1);
+    waiting(`every simulation slot is busy: trying again in ${seconds} s (${tried} of ${BUSY_TRIES - 1})…`);
+    await new Promise((resolve) => setTimeout(resolve, 1000 * seconds));
+  }
 }
 
 async function load(event) {
@@ -462,7 +473,10 @@ async function load(event) {
       order === "planner" ? "planning (at most 1.5 s)…" : "simulating…";
     view.show(null);
     try {
-      const run = await fetchSide({ ...where, order, seed });
+      const caption = view.figure.querySelector(".replay-summary");
+      const run = await fetchSide({ ...where, order, seed }, (text) => {
+        caption.textContent = text;
+      });
       stats.answeredMs[side] = performance.now() - began;
       replay.fps = run.replay.fps; // frames per simulated second
       if (!built) {
