@@ -293,21 +293,22 @@ async def _open_loop(url: str, bodies, rate: float, seconds: float, rng) -> dict
 #: The burst's ``/healthz`` probe, a process of its own with one keep-alive connection: in the
 #: burst's client it timed that client's own work too (64 bodies to encode and 60 refusals to
 #: read on its event loop), not the server's answer. Arguments: the URL, the seconds to probe;
-#: it prints "ready", then one JSON list of [latency in s, answered 200] per probe.
+#: it prints "ready", then one JSON list of [latency in s, answered 200, seconds since its
+#: start] per probe.
 _PROBE = """
 import http.client, json, sys, time
 from urllib.parse import urlsplit
-url = urlsplit(sys.argv[1]); end = time.monotonic() + float(sys.argv[2]); probes = []
+url = urlsplit(sys.argv[1]); begin = time.perf_counter(); probes = []
 connection = http.client.HTTPConnection(url.hostname, url.port, timeout=30)
 print("ready", flush=True)
-while time.monotonic() < end:
+while time.perf_counter() - begin < float(sys.argv[2]):
     start = time.perf_counter()
     try:
         connection.request("GET", "/healthz"); response = connection.getresponse()
         response.read(); ok = response.status == 200
     except OSError:
         connection.close(); ok = False
-    probes.append([time.perf_counter() - start, ok]); time.sleep(0.02)
+    probes.append([time.perf_counter() - start, ok, start - begin]); time.sleep(0.02)
 print(json.dumps(probes))
 """
 
@@ -340,9 +341,10 @@ async def _burst(url: str, scene: dict, requests: int, probe_seconds: float) -> 
         "answered": {str(s): done.count(s) for s in sorted(set(done))},
         "still_planning": requests - len(done),
         "server_errors": sum(s >= 500 or s == 0 for s in done),
-        "healthz": {**_percentiles([t for t, _ in health]),
-                    "max_ms": 1000 * max(t for t, _ in health),
-                    "failed": sum(not ok for _, ok in health)},
+        "healthz": {**_percentiles([t for t, _, _ in health]),
+                    "max_ms": 1000 * max(t for t, _, _ in health),
+                    "max_at_s": max(health)[2],  # when the slowest probe was sent
+                    "failed": sum(not ok for _, ok, _ in health)},
     }  # fmt: skip
 
 
