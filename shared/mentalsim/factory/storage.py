@@ -20,12 +20,10 @@ from pathlib import Path
 
 from sqlalchemy import (
     JSON,
-    Boolean,
     DateTime,
     Float,
     ForeignKey,
     Index,
-    Integer,
     Select,
     String,
     Text,
@@ -83,7 +81,7 @@ def database_now(session: Session) -> datetime:
 
 
 class Base(DeclarativeBase):
-    type_annotation_map = {dict: JSON, list: JSON}
+    type_annotation_map = {dict: JSON, list: JSON, float: Float}
 
 
 class Campaign(Base):
@@ -93,9 +91,9 @@ class Campaign(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     scenario: Mapped[str] = mapped_column(String(200))
-    object_set: Mapped[list] = mapped_column(JSON)
-    params: Mapped[dict] = mapped_column(JSON)  # variants, repetitions, seed, noise, ...
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    object_set: Mapped[list]
+    params: Mapped[dict]  # variants, repetitions, seed, noise, ...
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
     scenes: Mapped[list[Scene]] = relationship(back_populates="campaign")
 
 
@@ -106,23 +104,27 @@ class Scene(Base):
     __table_args__ = (UniqueConstraint("campaign_id", "index"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
-    index: Mapped[int] = mapped_column(Integer)
+    index: Mapped[int]
     split: Mapped[str] = mapped_column(String(10), default="train")  # train | test
-    batch: Mapped[int] = mapped_column(Integer, default=0)
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    batch: Mapped[int] = mapped_column(default=0)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
     campaign: Mapped[Campaign] = relationship(back_populates="scenes")
     variants: Mapped[list[Variant]] = relationship(back_populates="scene")
 
 
 class Variant(Base):
-    """One noisy variant of a base scene: the poses that are planned (Section 2.2)."""
+    """One noisy variant of a base scene: the poses that are planned (Section 2.2).
+
+    Variant 0 is the base scene itself (:func:`mentalsim.generation.generate_scene`); each
+    variant is planned by one :class:`Job`, with all its repetitions.
+    """
 
     __tablename__ = "variants"
     __table_args__ = (UniqueConstraint("scene_id", "variant"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     scene_id: Mapped[int] = mapped_column(ForeignKey("scenes.id"), index=True)
-    variant: Mapped[int] = mapped_column(Integer)
-    scene_json: Mapped[dict] = mapped_column(JSON)
+    variant: Mapped[int]
+    scene_json: Mapped[dict]
     scene: Mapped[Scene] = relationship(back_populates="variants")
 
 
@@ -143,14 +145,14 @@ class Job(Base):
     variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), unique=True)
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
     status: Mapped[str] = mapped_column(String(10), default=JobStatus.QUEUED, index=True)
-    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    attempts: Mapped[int] = mapped_column(default=0)
     worker: Mapped[str | None] = mapped_column(String(200))
-    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
-    queued_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    sent_at: Mapped[datetime | None] = mapped_column(DateTime)  # message handed to the broker
-    started_at: Mapped[datetime | None] = mapped_column(DateTime)
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime, index=True)  # the history
-    seconds: Mapped[float | None] = mapped_column(Float)  # planning time of the last attempt
+    heartbeat_at: Mapped[datetime | None]
+    queued_at: Mapped[datetime] = mapped_column(default=utcnow)
+    sent_at: Mapped[datetime | None]  # message handed to the broker
+    started_at: Mapped[datetime | None]
+    finished_at: Mapped[datetime | None] = mapped_column(index=True)  # the history
+    seconds: Mapped[float | None]  # planning time of the last attempt
     error: Mapped[str | None] = mapped_column(Text)
 
 
@@ -162,20 +164,20 @@ class Sample(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), index=True)
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), index=True)
-    repetition: Mapped[int] = mapped_column(Integer)
-    sequence: Mapped[list | None] = mapped_column(JSON)  # object ids, first removed first
-    cost: Mapped[float | None] = mapped_column(Float)
-    node_costs: Mapped[list] = mapped_column(JSON)
-    second_cost: Mapped[float | None] = mapped_column(Float)
-    second_node_costs: Mapped[list] = mapped_column(JSON)
-    pruned: Mapped[dict] = mapped_column(JSON)
-    total_nodes: Mapped[int] = mapped_column(Integer)
-    simulated_nodes: Mapped[int] = mapped_column(Integer)
-    significant_nodes: Mapped[int] = mapped_column(Integer)
-    relaxed: Mapped[bool] = mapped_column(Boolean, default=False)
-    lost: Mapped[list | None] = mapped_column(JSON)  # objects that fell out (relaxed plans)
-    seconds: Mapped[float] = mapped_column(Float)
-    rejected: Mapped[bool] = mapped_column(Boolean, default=False)  # set by the trainer
+    repetition: Mapped[int]
+    sequence: Mapped[list | None]  # object ids, first removed first
+    cost: Mapped[float | None]
+    node_costs: Mapped[list]
+    second_cost: Mapped[float | None]
+    second_node_costs: Mapped[list]
+    pruned: Mapped[dict]
+    total_nodes: Mapped[int]
+    simulated_nodes: Mapped[int]
+    significant_nodes: Mapped[int]
+    relaxed: Mapped[bool] = mapped_column(default=False)
+    lost: Mapped[list | None]  # objects that fell out (relaxed plans)
+    seconds: Mapped[float]
+    rejected: Mapped[bool] = mapped_column(default=False)  # set by the trainer
 
 
 class Features(Base):
@@ -183,12 +185,12 @@ class Features(Base):
 
     __tablename__ = "features"
     variant_id: Mapped[int] = mapped_column(ForeignKey("variants.id"), primary_key=True)
-    labels: Mapped[list] = mapped_column(JSON)  # object ids in label order
-    names: Mapped[list] = mapped_column(JSON)
-    values: Mapped[list] = mapped_column(JSON)
+    labels: Mapped[list]  # object ids in label order
+    names: Mapped[list]
+    values: Mapped[list]
     # [a][b]: how much more damage than the best the cheapest order removing label a before
     # label b does, from the nominal exhaustive search (PlanResult.pair_regret); None: not known
-    pair_regret: Mapped[list | None] = mapped_column(JSON)
+    pair_regret: Mapped[list | None]
 
 
 class WorkerStatus(StrEnum):
@@ -208,14 +210,14 @@ class Worker(Base):
     __tablename__ = "workers"
     name: Mapped[str] = mapped_column(String(200), primary_key=True)
     state: Mapped[str] = mapped_column(String(20), default=WorkerStatus.STARTING)
-    heartbeat_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    host_cpu: Mapped[float | None] = mapped_column(Float)  # percent, all processes
-    other_cpu: Mapped[float | None] = mapped_column(Float)  # percent, without the host's workers
-    own_cpu: Mapped[float | None] = mapped_column(Float)  # percent, this worker's process tree
+    heartbeat_at: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    host_cpu: Mapped[float | None]  # percent, all processes
+    other_cpu: Mapped[float | None]  # percent, without the host's workers
+    own_cpu: Mapped[float | None]  # percent, this worker's process tree
     # the machine it runs on (load_gate.host_id): workers of one host count each other as own
     host_id: Mapped[str | None] = mapped_column(String(64), index=True)
-    concurrency: Mapped[int] = mapped_column(Integer, default=1)
+    concurrency: Mapped[int] = mapped_column(default=1)
 
 
 class WorkerState(Base):
@@ -228,7 +230,7 @@ class WorkerState(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     worker: Mapped[str] = mapped_column(String(200))
     state: Mapped[str] = mapped_column(String(20))  # a WorkerStatus
-    at: Mapped[datetime] = mapped_column(DateTime, index=True)
+    at: Mapped[datetime] = mapped_column(index=True)
 
 
 class ModelStatus(StrEnum):
@@ -262,12 +264,12 @@ class Model(Base):
     campaign_id: Mapped[int | None] = mapped_column(ForeignKey("campaigns.id"), index=True)
     status: Mapped[str] = mapped_column(String(10), index=True)  # a ModelStatus
     reason: Mapped[str] = mapped_column(Text, default="")
-    parent_version: Mapped[int | None] = mapped_column(Integer)  # the champion it challenged
-    training_scenes: Mapped[int] = mapped_column(Integer)
-    metrics: Mapped[dict] = mapped_column(JSON)
-    model: Mapped[dict] = mapped_column(JSON)  # PairwiseRanker.to_dict()
-    pinned: Mapped[bool] = mapped_column(Boolean, default=False)  # chosen by hand: kept
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    parent_version: Mapped[int | None]  # the champion it challenged
+    training_scenes: Mapped[int]
+    metrics: Mapped[dict]
+    model: Mapped[dict]  # PairwiseRanker.to_dict()
+    pinned: Mapped[bool] = mapped_column(default=False)  # chosen by hand: kept
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class ModelEvent(Base):
@@ -279,28 +281,31 @@ class ModelEvent(Base):
     status: Mapped[str] = mapped_column(String(10))  # the ModelStatus it had then
     reason: Mapped[str] = mapped_column(Text)
     actor: Mapped[str] = mapped_column(String(200))  # trainer host:pid, api, cli user@host
-    at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class Evaluation(Base):
-    """One retrain + evaluation after a batch: a point of the learning curve (Section 6.2.7)."""
+    """One retrain + evaluation after a batch: a point of the learning curve (Section 6.2.7).
+
+    The learning curve (Fig. 14) plots ``median`` against ``training_scenes``, a point a batch.
+    """
 
     __tablename__ = "evaluations"
     __table_args__ = (UniqueConstraint("campaign_id", "batch"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
-    batch: Mapped[int] = mapped_column(Integer)
+    batch: Mapped[int]
     model_version: Mapped[int | None] = mapped_column(ForeignKey("models.version"))
-    training_scenes: Mapped[int] = mapped_column(Integer)
-    test_scenes: Mapped[int] = mapped_column(Integer)
-    median: Mapped[float | None] = mapped_column(Float)  # tau_w over the test scenes
-    q1: Mapped[float | None] = mapped_column(Float)
-    q3: Mapped[float | None] = mapped_column(Float)
-    champion_median: Mapped[float | None] = mapped_column(Float)  # the old champion, same tests
-    per_scene: Mapped[list] = mapped_column(JSON)  # [{"scene": index, "tau_w": value}, ...]
-    promoted: Mapped[bool] = mapped_column(Boolean)
-    seconds: Mapped[float] = mapped_column(Float)
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    training_scenes: Mapped[int]
+    test_scenes: Mapped[int]
+    median: Mapped[float | None]  # tau_w over the test scenes
+    q1: Mapped[float | None]
+    q3: Mapped[float | None]
+    champion_median: Mapped[float | None]  # the old champion, same tests
+    per_scene: Mapped[list]  # [{"scene": index, "tau_w": value}, ...]
+    promoted: Mapped[bool]
+    seconds: Mapped[float]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class TrainingStatus(StrEnum):
@@ -318,12 +323,12 @@ class Training(Base):
     __tablename__ = "trainings"
     id: Mapped[int] = mapped_column(primary_key=True)
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"), index=True)
-    batch: Mapped[int] = mapped_column(Integer)
+    batch: Mapped[int]
     status: Mapped[str] = mapped_column(String(10), default=TrainingStatus.RUNNING)
     trainer: Mapped[str] = mapped_column(String(200))  # host:pid
     error: Mapped[str | None] = mapped_column(Text)
-    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[datetime | None]
 
 
 class ScenePost(Base):
@@ -336,8 +341,8 @@ class ScenePost(Base):
     campaign_id: Mapped[int] = mapped_column(ForeignKey("campaigns.id"))
     key: Mapped[str] = mapped_column(String(200))
     digest: Mapped[str] = mapped_column(String(64))  # sha256 of the request's scenes
-    job_ids: Mapped[list] = mapped_column(JSON)
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    job_ids: Mapped[list]
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 def campaign_variants(campaign_id: int, *columns) -> Select:
