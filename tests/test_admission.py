@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import os
 import subprocess
@@ -29,11 +31,10 @@ def _scene(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-@pytest.fixture(scope="module")
-def api(tmp_path_factory):
+@contextlib.contextmanager
+def _serve(tmp: Path):
     """A uvicorn process of the API on a fresh SQLite database, with no broker, its planning
     processes started and warmed up by one plan."""
-    tmp = tmp_path_factory.mktemp("admission")
     port = free_port()
     env = dict(
         os.environ, DATABASE_URL=f"sqlite:///{tmp / 'api.db'}", MENTALSIM_VAR=str(tmp / "var"),
@@ -63,6 +64,12 @@ def api(tmp_path_factory):
         server.terminate()
         server.wait(timeout=30)
         log.close()
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    with _serve(tmp_path_factory.mktemp("admission")) as served:
+        yield served
 
 
 def test_the_whole_request_budget_is_honoured_on_a_12_object_scene(api):
@@ -161,6 +168,38 @@ def test_a_burst_gets_429_while_healthz_answers(api):
             assert "MENTALSIM_API_MAX_PLANS" in response.json()["detail"]
     assert max(health) < 1.0 and max(ready) < 1.0, (health, ready)
     assert model.status_code in (200, 404), model.text  # answered or no model: never 429
+
+
+def test_a_bursts_excess_is_refused_before_it_takes_a_thread(tmp_path):
+    """32 ``mode=plan`` requests at once on a fresh server: MAX_PLANS plan and the rest get 429
+    while the server starts no more than a thread per slot for them. The excess is refused on
+    the event loop, so none of it parses its scene in a thread while ``/healthz`` waits."""
+    scene = _scene(DATA / "logistics_12_scene.json")
+    burst = 32
+    with _serve(tmp_path) as api:
+        server = psutil.Process(api.pid)
+        before = server.num_threads()
+
+        async def arrive() -> tuple[list[int], int]:  # all at once, as a fleet's burst does
+            limits = httpx.Limits(max_connections=burst)
+            async with httpx.AsyncClient(base_url=api.url, timeout=30, limits=limits) as client:
+                posts = [
+                    asyncio.ensure_future(
+                        client.post(
+                            "/v1/sequence", params={"mode": "plan", "budget": 2}, json=scene
+                        )
+                    )  # fmt: skip
+                    for _ in range(burst)
+                ]
+                peak = before
+                while not all(p.done() for p in posts):
+                    peak = max(peak, server.num_threads())
+                    await asyncio.sleep(0.005)
+                return sorted(p.result().status_code for p in posts), peak
+
+        statuses, peak = asyncio.run(arrive())
+    assert statuses == [200] * MAX_PLANS + [429] * (burst - MAX_PLANS), statuses
+    assert peak - before <= MAX_PLANS, (before, peak)
 
 
 def test_the_fleet_benchmark_measures_an_open_loop_and_a_burst_that_gets_429_not_5xx():

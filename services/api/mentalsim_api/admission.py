@@ -47,23 +47,14 @@ class Admission:
         self._generations = itertools.count(1)
         self._lock = threading.Lock()
 
-    def _refuse_if_full(self, now: float) -> None:
-        if len(self._ends) >= self.limit:
-            raise PlanningBusy(self.limit, max(1, math.ceil(min(self._ends.values()) - now)))
-
-    def refuse_if_full(self) -> None:
-        """:class:`PlanningBusy` now if no slot is free: a request that will plan is refused
-        before any work (its slot is taken later, by :meth:`slot`)."""
-        with self._lock:
-            self._refuse_if_full(time.monotonic())
-
     @contextmanager
     def slot(self, seconds: float, stop: Stop | None = None) -> Iterator[None]:
         """Hold a slot for a request with ``seconds`` of budget left, ``stop`` bound to its flag
         meanwhile; :class:`PlanningBusy` when none is free."""
         with self._lock:
             now = time.monotonic()
-            self._refuse_if_full(now)
+            if not self._free:
+                raise PlanningBusy(self.limit, max(1, math.ceil(min(self._ends.values()) - now)))
             key = self._free.pop()
             self._ends[key] = now + seconds
             generation = next(self._generations)
@@ -79,20 +70,32 @@ class Admission:
                 self._free.append(key)
 
 
-async def until_disconnect(request: Request, work: Callable[[Stop], T]) -> T | Response:
+async def until_disconnect(
+    request: Request,
+    work: Callable[[Stop], T],
+    admission: Admission | None = None,
+    seconds: float = 0.0,
+) -> T | Response:
     """``work(stop)`` in the thread pool; if the client disconnects first, ``stop`` is set (its
     plans stop within 0.1 s, in the planning processes too) and, once ``work`` has returned,
-    the answer is a 499 nobody reads. A server shutting down past its grace stops it too."""
+    the answer is a 499 nobody reads. A server shutting down past its grace stops it too.
+
+    ``admission``: one of its slots is taken for ``seconds`` first, on the event loop, and held
+    until ``work`` returns; none free is :class:`PlanningBusy` (429). A burst's excess is so
+    refused before it takes a thread: no request can slip in before the admitted ones hold
+    their slots, to parse its scene in a thread of its own while ``/healthz`` waits.
+    """
     stop = Stop()
-    task = asyncio.ensure_future(run_in_threadpool(work, stop))
-    try:
-        while not (await asyncio.wait({task}, timeout=DISCONNECT_POLL))[0]:
-            if await request.is_disconnected():
-                stop.set()
-                with contextlib.suppress(Exception):
-                    await task  # the slot is free again once it returns
-                return Response(status_code=CLIENT_CLOSED)
-    except asyncio.CancelledError:  # the server's shutdown grace is over
-        stop.set()
-        raise
-    return task.result()
+    with admission.slot(seconds, stop) if admission is not None else contextlib.nullcontext():
+        task = asyncio.ensure_future(run_in_threadpool(work, stop))
+        try:
+            while not (await asyncio.wait({task}, timeout=DISCONNECT_POLL))[0]:
+                if await request.is_disconnected():
+                    stop.set()
+                    with contextlib.suppress(Exception):
+                        await task  # the slot is free again once it returns
+                    return Response(status_code=CLIENT_CLOSED)
+        except asyncio.CancelledError:  # the server's shutdown grace is over
+            stop.set()
+            raise
+        return task.result()

@@ -45,9 +45,10 @@ async def post_sequence(
     predicts. A request that plans takes one of ``MENTALSIM_API_MAX_PLANS`` slots, or gets 429;
     its planning stops when its client disconnects."""
     start = time.perf_counter()  # the budget counts from here: parsing a scene takes time too
-    if mode == "plan":
-        state.admission.refuse_if_full()  # before parsing: a burst's excess costs nothing
-    return await until_disconnect(request, partial(_answer, scene_in, state, mode, budget, start))
+    work = partial(_answer, scene_in, state, mode, budget, start)
+    if mode == "plan":  # its slot taken before parsing: a burst's excess costs nothing
+        return await until_disconnect(request, work, state.admission, budget)
+    return await until_disconnect(request, work)  # a slot taken if it must plan
 
 
 def _answer(scene_in: SceneIn, state, mode, budget, start, stop) -> SequencePublic:
@@ -56,7 +57,7 @@ def _answer(scene_in: SceneIn, state, mode, budget, start, stop) -> SequencePubl
         scene, mode=mode, champions=state.champions,
         time_budget=max(budget - (time.perf_counter() - start), 0.0),
         visibility=state.visibility, executor=state.planning_pool(),
-        admit=partial(state.admission.slot, stop=stop), stop=stop,
+        admit=None if mode == "plan" else partial(state.admission.slot, stop=stop), stop=stop,
     )  # fmt: skip
     versions = [c.model_version for c in decision.clusters if c.model_version is not None]
     planned = all(c.expected_damage is not None for c in decision.clusters)

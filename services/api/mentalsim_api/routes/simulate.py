@@ -43,17 +43,16 @@ async def post_simulate(
     ``MENTALSIM_API_MAX_PLANS`` planning slots, or gets 429; its planning stops when its
     client disconnects."""
     start = time.perf_counter()
-    state.admission.refuse_if_full()
-    return await until_disconnect(request, partial(_answer, body, state, budget, start))
+    work = partial(_answer, body, state, budget, start)
+    return await until_disconnect(request, work, state.admission, budget)
 
 
 def _answer(body: SimulateIn, state, budget, start, stop) -> SimulationPublic:
     scene = parse_scene(body.scene.to_scene_json())
     order = body.order if isinstance(body.order, str) else list(body.order)
-    with state.admission.slot(budget, stop=stop):
-        answer = simulate(
-            scene, order, seed=body.seed, trajectories=body.trajectories,
-            champions=state.champions, executor=state.planning_pool(),
-            time_budget=max(budget - (time.perf_counter() - start), 0.0), stop=stop,
-        )  # fmt: skip
+    answer = simulate(
+        scene, order, seed=body.seed, trajectories=body.trajectories,
+        champions=state.champions, executor=state.planning_pool(),
+        time_budget=max(budget - (time.perf_counter() - start), 0.0), stop=stop,
+    )  # fmt: skip
     return SimulationPublic(**answer.to_dict(trajectories=body.trajectories))
