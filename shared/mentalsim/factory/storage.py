@@ -81,6 +81,9 @@ def database_now(session: Session) -> datetime:
 
 
 class Base(DeclarativeBase):
+    """A column's type follows its annotation; ``float`` is the migrations' ``FLOAT``, not
+    SQLAlchemy 2's default ``DOUBLE``."""
+
     type_annotation_map = {dict: JSON, list: JSON, float: Float}
 
 
