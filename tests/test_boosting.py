@@ -129,8 +129,3 @@ def test_a_broken_boosted_model_file_is_refused_naming_the_problem(tmp_path):
     (tmp_path / "forest.json").write_text(json.dumps(data))
     with pytest.raises(RankingInputError, match="base 'forest' is not supported"):
         RPCRanker.load(tmp_path / "forest.json")
-
-
-def test_predicting_needs_a_fitted_model():
-    with pytest.raises(RankingInputError, match="not fitted yet"):
-        BoostedRPCRanker().predict([[0.0, 1.0]])

@@ -403,11 +403,20 @@ def test_invalid_parameters_are_rejected_with_a_clear_message(params, fit_kwargs
         RPCRanker(**params).fit(X, Y, **fit_kwargs)
 
 
-def test_predicting_needs_a_fitted_model_and_the_fitted_feature_count():
-    with pytest.raises(RankingInputError, match="not fitted yet"):
-        RPCRanker().predict(np.zeros((1, 2)))
-    model = RPCRanker().fit(*SPLIT_SCENE)
-    with pytest.raises(RankingInputError, match="X has 3 features, but .* fitted with 2"):
+@pytest.mark.parametrize(
+    "estimator",
+    [RPCRanker(), RPCRankerCV(Cs=(1.0,), cv=2), BoostedRPCRanker(n_trees=2)],
+    ids=lambda e: type(e).__name__,
+)
+def test_predicting_needs_a_fitted_model_and_the_fitted_feature_count_and_names_the_estimator(
+    estimator,
+):
+    name = type(estimator).__name__
+    with pytest.raises(RankingInputError, match=f"this {name} is not fitted yet"):
+        estimator.predict(np.zeros((1, 2)))
+    X, Y = SPLIT_SCENE
+    model = clone(estimator).fit(X, Y, groups=np.arange(len(X)) % 2)  # two folds for the CV
+    with pytest.raises(RankingInputError, match=f"X has 3 features, but this {name} was fitted"):
         model.predict(np.zeros((1, 3)))
 
 

@@ -368,7 +368,7 @@ default=None
         X = _check_features(X)
         if X.shape[1] != self.n_features_in_:
             raise RankingInputError(
-                f"X has {X.shape[1]} features, but this RPCRanker was fitted with "
+                f"X has {X.shape[1]} features, but this {type(self).__name__} was fitted with "
                 f"{self.n_features_in_}"
             )
         return X
@@ -509,7 +509,9 @@ class _LogisticRPC(PairwiseRanker):
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "coef_"):
-            raise RankingInputError("this RPCRanker is not fitted yet: call fit(X, Y) first")
+            raise RankingInputError(
+                f"this {type(self).__name__} is not fitted yet: call fit(X, Y) first"
+            )
 
 
 @ranker_parameters
