@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
-from mentalsim.damage import BASELINES, execute
+from mentalsim.damage import BASELINES, execute, execute_many
+from mentalsim.noise import Noise, NoiseDraw
 
 
 def _mean_cost(scene, order, runs=4):
@@ -47,6 +50,16 @@ def test_execution_is_deterministic_given_the_seed(stacked_boxes):
     first = execute(stacked_boxes, order, rng=np.random.default_rng(5))
     again = execute(stacked_boxes, order, rng=np.random.default_rng(5))
     assert first == again
+
+
+def test_orders_carried_out_together_do_what_each_does_alone(stacked_boxes):
+    """``execute_many`` simulates a shared beginning once and restores its saved state for each
+    continuation: every one of the 24 orders still meets exactly what it meets alone."""
+    orders = [list(order) for order in itertools.permutations(stacked_boxes.ids)]
+    draw = NoiseDraw.from_rng(np.random.default_rng(3), Noise())
+    together = execute_many(stacked_boxes, orders, draw=draw)
+    assert together == [execute(stacked_boxes, order, draw=draw) for order in orders]
+    assert len({round(e.damage, 6) for e in together}) > 3  # orders that differ, not one outcome
 
 
 def test_an_order_that_is_not_a_permutation_of_the_scene_is_rejected(stacked_boxes):
