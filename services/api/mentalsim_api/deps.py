@@ -13,13 +13,13 @@ from fastapi import Depends, HTTPException, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session, sessionmaker
 
+from mentalsim.factory.registry import RegistryChampions
 from mentalsim.factory.settings import Settings
 from mentalsim.factory.storage import migrate
 from mentalsim.repetitions import default_processes
 from mentalsim.robust import install_stop_flags
 from mentalsim.visibility import VisibilityCalibration, load_calibration, scenario_key, type_key
 from mentalsim_api.admission import Admission
-from mentalsim_api.champions import Champions
 from mentalsim_api.security import key_matches
 
 PLANNING_NICENESS = 5
@@ -32,7 +32,7 @@ workers run at 19 and yield to both."""
 class State:
     settings: Settings
     sessions: sessionmaker
-    champions: Champions
+    champions: RegistryChampions
     api_key: str
     migrated: bool = True  # False: the database was down at start; /readyz migrates it
     admission: Admission = field(init=False)

@@ -12,9 +12,9 @@ from sqlalchemy.exc import OperationalError
 
 from mentalsim import __version__
 from mentalsim.app.http import install_error_handlers
+from mentalsim.factory.registry import RegistryChampions
 from mentalsim.factory.settings import Settings, load_settings
 from mentalsim.factory.storage import make_engine, make_sessions, migrate, reader
-from mentalsim_api.champions import Champions
 from mentalsim_api.deps import State
 from mentalsim_api.middleware import BodyLimit, Measure
 from mentalsim_api.routes import campaigns, health, models, sequence, simulate
@@ -51,7 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.mentalsim = State(
         settings=settings,
         sessions=sessions,
-        champions=Champions(reader(engine)),
+        champions=RegistryChampions(reader(engine)),
         api_key=load_or_create_key(settings),
         migrated=migrated,
     )

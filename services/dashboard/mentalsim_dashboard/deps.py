@@ -14,6 +14,7 @@ from fastapi import Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 
 from mentalsim.errors import BusyError
+from mentalsim.factory.registry import RegistryChampions
 from mentalsim.factory.settings import Settings
 from mentalsim.repetitions import default_processes
 
@@ -27,10 +28,10 @@ class State:
     settings: Settings
     sessions: sessionmaker
     refresh: float  # seconds between the page's polls of the live panels
+    champions: RegistryChampions  # for a replay of the model's order
     _replays: threading.BoundedSemaphore = field(
         default_factory=lambda: threading.BoundedSemaphore(default_processes())
     )
-    champions: dict = field(default_factory=dict)  # object set -> (version, model) loaded
     _planning: ProcessPoolExecutor | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 

@@ -19,8 +19,9 @@ from fastapi.staticfiles import StaticFiles
 
 from mentalsim import __version__
 from mentalsim.app.http import install_error_handlers
+from mentalsim.factory.registry import RegistryChampions
 from mentalsim.factory.settings import Settings, load_settings
-from mentalsim.factory.storage import make_engine, make_sessions, migrate
+from mentalsim.factory.storage import make_engine, make_sessions, migrate, reader
 from mentalsim_dashboard.deps import State
 from mentalsim_dashboard.routes import campaigns, factory, replay
 
@@ -48,6 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """The dashboard on ``settings`` (default: read from the environment)."""
     settings = settings or load_settings()
     migrate(settings.database_url)
+    engine = make_engine(settings.database_url)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -64,8 +66,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.mentalsim = State(
         settings=settings,
-        sessions=make_sessions(make_engine(settings.database_url)),
+        sessions=make_sessions(engine),
         refresh=settings.dashboard_refresh,
+        champions=RegistryChampions(reader(engine)),
     )
     app.include_router(campaigns.router)
     app.include_router(factory.router)

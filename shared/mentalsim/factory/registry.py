@@ -2,7 +2,8 @@
 
 Each trained model is a row of ``models`` (:class:`mentalsim.factory.storage.Model`); at most
 one per object set is the **champion**, what every service predicts with
-(:func:`current_champion`). The trainer's gate (Algorithm 4 line 8,
+(:func:`current_champion`; :class:`RegistryChampions` for the services, which reload a champion
+as soon as it changes). The trainer's gate (Algorithm 4 line 8,
 :func:`mentalsim.factory.training.retrain`) stores new models here as champion or rejected;
 by hand, :func:`rollback` makes an earlier version the champion again and pins it until
 :func:`unpin`. Every status change is logged in ``model_events`` (:func:`record_event`), and
@@ -12,13 +13,16 @@ readers always find exactly one champion.
 
 from __future__ import annotations
 
+import logging
+import threading
 from collections.abc import Iterable
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import Engine, bindparam, select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
-from mentalsim.errors import ConflictError, MentalsimError, NotFoundError
+from mentalsim.errors import ConflictError, MentalsimError, NotFoundError, UnavailableError
 from mentalsim.factory.storage import Model, ModelEvent, ModelStatus
 from mentalsim.ranking import PairwiseRanker
 from mentalsim.scene import object_set_key
@@ -49,6 +53,56 @@ def champion_row(session: Session, object_set: str | Iterable[str], *, lock: boo
     if lock:
         query = query.with_for_update()
     return session.scalars(query.order_by(Model.version.desc())).first()
+
+
+_CHAMPION_VERSION = select(Model.version).where(
+    Model.object_set == bindparam("object_set"), Model.status == ModelStatus.CHAMPION
+)
+_MODEL = select(Model.model).where(Model.version == bindparam("version"))
+log = logging.getLogger("mentalsim.registry")
+
+
+class RegistryChampions:
+    """The champions of the registry on ``engine``, as :func:`mentalsim.sequencing.decide` asks
+    for them (object set key -> ``(version, model)`` or None), reloaded as soon as one changes.
+
+    Each call looks up the champion's version of its object set (one indexed query, through a
+    plain connection: an ORM session cost 0.7 ms a request); only when the version changed is
+    the model JSON read and loaded again (about 0.3 s for a shipped one), so no service needs a
+    restart after a promotion. While the database does not answer, the champion loaded last is
+    served; an object set never loaded raises :class:`UnavailableError` (``mode=auto`` then
+    plans instead). Thread-safe.
+    """
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self._models: dict[str, tuple[int, PairwiseRanker]] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, object_set: str) -> tuple[int, PairwiseRanker] | None:
+        try:
+            return self._lookup(object_set)
+        except SQLAlchemyError as error:
+            cached = self._models.get(object_set)
+            serving = "serving the champion loaded last" if cached else "no model to serve"
+            log.warning("model registry unavailable (%s): %s", type(error).__name__, serving)
+            if cached is None:
+                raise UnavailableError("the model registry is unavailable") from None
+            return cached
+
+    def _lookup(self, object_set: str) -> tuple[int, PairwiseRanker] | None:
+        with self.engine.connect() as connection:
+            version = connection.scalar(_CHAMPION_VERSION, {"object_set": object_set})
+            if version is None:
+                return None
+            cached = self._models.get(object_set)
+            if cached is not None and cached[0] == version:
+                return cached
+            data = connection.scalar(_MODEL, {"version": version})
+        loaded = (version, PairwiseRanker.from_dict(data))
+        with self._lock:
+            self._models[object_set] = loaded
+        return loaded
 
 
 def current_champion(session: Session, object_set: str | Iterable[str]) -> PairwiseRanker | None:

@@ -18,9 +18,8 @@ from sqlalchemy.orm import Session
 
 from mentalsim.catalogue import Shape
 from mentalsim.factory.campaigns import UnknownCampaignError, find_campaign
-from mentalsim.factory.storage import Model, ModelStatus, Variant
 from mentalsim.factory.storage import Scene as SceneRow
-from mentalsim.ranking import PairwiseRanker
+from mentalsim.factory.storage import Variant
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import Scene, parse_scene
 from mentalsim.sequencing import Champions
@@ -103,33 +102,6 @@ def stored_scene(session: Session, campaign_name: str, scene_index: int) -> Scen
     if data is None:
         raise UnknownCampaignError(f"campaign {campaign_name!r} has no scene {scene_index}")
     return parse_scene(data)
-
-
-def registry_champions(session: Session, cache: dict | None = None) -> Champions:
-    """The registry's champions, as :func:`mentalsim.sequencing.decide` asks for them.
-
-    ``cache`` (object set -> ``(version, model)``) keeps loaded models between calls: a model is
-    read and loaded again (about 0.3 s for a shipped one) only when its object set's champion
-    changed.
-    """
-
-    def champions(key: str):
-        version = session.scalar(
-            select(Model.version)
-            .where(Model.object_set == key, Model.status == ModelStatus.CHAMPION)
-            .order_by(Model.version.desc())
-            .limit(1)
-        )
-        if version is None:
-            return None
-        if cache is not None and cache.get(key, (None,))[0] == version:
-            return cache[key]
-        loaded = (version, PairwiseRanker.from_dict(session.get(Model, version).model))
-        if cache is not None:
-            cache[key] = loaded
-        return loaded
-
-    return champions
 
 
 def replay(

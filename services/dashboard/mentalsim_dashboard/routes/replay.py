@@ -11,7 +11,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from mentalsim.factory.replay import registry_champions, replay, stored_scene
+from mentalsim.factory.replay import replay, stored_scene
 from mentalsim.robust import DEFAULT_BUDGET
 from mentalsim.scene import parse_scene
 from mentalsim.whatif import STRATEGIES
@@ -66,10 +66,9 @@ def post_replay(
         scene = parse_scene(body.scene, files=False)
     else:
         scene = stored_scene(session, body.campaign, body.scene_index)
-    champions = registry_champions(session, state.champions)
     planning = state.planning_pool() if body.order == "planner" else None
     with state.replay_slot():
         return replay(
-            scene, body.order, seed=body.seed, champions=champions, time_budget=budget,
+            scene, body.order, seed=body.seed, champions=state.champions, time_budget=budget,
             executor=planning,
         )  # fmt: skip

@@ -184,21 +184,13 @@ def _cmd_simulate(args) -> int:
 
 def _registry_champions():
     """Object set key -> (version, model) of its champion in the configured database."""
-    from mentalsim.factory.registry import champion_row
+    from mentalsim.factory.registry import RegistryChampions
     from mentalsim.factory.settings import load_settings
-    from mentalsim.factory.storage import make_engine, make_sessions, migrate
-    from mentalsim.ranking import PairwiseRanker
+    from mentalsim.factory.storage import make_engine, migrate
 
     url = load_settings().database_url
     migrate(url)  # a new embedded database starts with the shipped champions
-    sessions = make_sessions(make_engine(url))
-
-    def champions(key: str):
-        with sessions() as session:
-            row = champion_row(session, key)
-            return None if row is None else (row.version, PairwiseRanker.from_dict(row.model))
-
-    return champions
+    return RegistryChampions(make_engine(url))
 
 
 def _cmd_generate(args) -> int:
